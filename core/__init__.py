@@ -1,0 +1,1 @@
+"""Shared foundations: the config schema, the scene model, atomic file writes, the demo scene."""

@@ -1,0 +1,140 @@
+"""The one config schema (`scene.yaml`). Paths are relative to the YAML file. Unknown keys are
+errors, so a misspelt key never silently falls back to a default."""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Annotated, Literal, Optional
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+PosInt = Annotated[int, Field(gt=0)]
+NonNegInt = Annotated[int, Field(ge=0)]
+PosFloat = Annotated[float, Field(gt=0)]
+
+
+class SceneCfg(Strict):
+    colmap: Path = Field(description="COLMAP sparse model folder (cameras/images/points3D .bin or .txt)")
+    images: Path = Field(description="folder with the images named in the COLMAP model")
+    downscale: PosInt = Field(1, description="integer image downscale factor")
+    test_every: NonNegInt = Field(8, description="every k-th image (sorted by name) is held out; 0 = none")
+    gt_mesh: Optional[Path] = Field(None, description="optional ground-truth mesh for evaluation")
+    distorted: Literal["undistort", "reject"] = Field(
+        "undistort", description="what to do with cameras that have lens distortion")
+    image_cache_mb: PosInt = Field(512, description="RAM budget for decoded images, per process")
+
+
+class PartitionCfg(Strict):
+    cells: tuple[PosInt, PosInt] = (2, 2)
+    up: Optional[tuple[float, float, float]] = Field(
+        None, description="override the up axis (world frame); default: found from the data")
+    levels: Optional[PosInt] = Field(None, description="LOD levels K; default from the scene")
+    v0: Optional[PosFloat] = Field(None, description="coarsest anchor voxel size; default from the scene")
+    fork: Annotated[int, Field(ge=2)] = 2
+    base_layer: Annotated[int, Field(ge=0)] = 7
+    min_voxel: Optional[PosFloat] = Field(None, description="finest voxel size allowed (caps K)")
+    depth_buffer: tuple[PosInt, PosInt] = Field((160, 120), description="visibility buffer size (w, h)")
+
+
+class TrainCfg(Strict):
+    iterations: PosInt = 3000
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    feat_dim: PosInt = 32
+    n_offsets: PosInt = 10
+    appearance_dim: NonNegInt = 32
+    lambda_dssim: float = 0.2
+    lambda_app_ssim: float = 0.25
+    lambda_flatten: float = 100.0
+    lambda_local: float = 0.015
+    local_from: float = Field(0.25, description="fraction of iterations where the local loss starts")
+    lambda_ncc: float = 0.15
+    lambda_geo: float = 0.03
+    multiview_from: float = Field(0.35, description="fraction of iterations where the multi-view losses start")
+    densify_from: float = 0.05
+    densify_until: float = 0.8
+    densify_every: PosInt = 100
+    grad_threshold: PosFloat = 0.0002
+    prune_opacity: PosFloat = 0.005
+    checkpoint_every: PosInt = 500
+    log_every: PosInt = 50
+    threads: NonNegInt = Field(0, description="torch threads; 0 = the worker's CPU share")
+
+
+class MergeCfg(Strict):
+    voxel: Optional[PosFloat] = Field(None, description="TSDF voxel size; default from the scene")
+    trunc_voxels: PosFloat = 4.0
+    max_depth: Optional[PosFloat] = None
+    memory_budget_mb: PosInt = 1500
+    min_component_fraction: float = Field(0.01, ge=0, le=1, description="cleaned mesh drops smaller components")
+
+
+class ClusterCfg(Strict):
+    address: str = Field("", description="'' = start a local Ray cluster; 'auto' or host:port = join one")
+    workers: Optional[PosInt] = Field(None, description="cap on the number of block actors")
+    cpus_per_worker: PosInt = 1
+    max_retries: NonNegInt = 3
+
+
+class Config(Strict):
+    scene: SceneCfg
+    partition: PartitionCfg = PartitionCfg()
+    train: TrainCfg = TrainCfg()
+    merge: MergeCfg = MergeCfg()
+    cluster: ClusterCfg = ClusterCfg()
+    output: Path = Path("runs/scene")
+    seed: int = 0
+
+    def resolved(self, base: Path) -> "Config":
+        """Return a copy with every relative path made absolute against `base` (the YAML's folder)."""
+        def fix(p: Optional[Path]) -> Optional[Path]:
+            if p is None:
+                return None
+            return p if p.is_absolute() else (base / p).resolve()
+        c = self.model_copy(deep=True)
+        c.scene.colmap = fix(c.scene.colmap)
+        c.scene.images = fix(c.scene.images)
+        c.scene.gt_mesh = fix(c.scene.gt_mesh)
+        c.output = fix(c.output)
+        return c
+
+    def stage_hash(self, *sections: str) -> str:
+        """A short hash of the named config sections: a stage's outputs are reused only while it matches."""
+        data = {s: json.loads(getattr(self, s).model_dump_json()) for s in sections}
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+class ConfigError(Exception):
+    """A config that cannot be used; the message names the file, the key path and the value."""
+
+
+def _loc(loc) -> str:
+    return ".".join(str(p) for p in loc) or "<root>"
+
+
+def load_config(path: str | Path) -> Config:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    try:
+        cfg = Config.model_validate(data)
+    except ValidationError as e:
+        lines = []
+        for err in e.errors():
+            val = err.get("input")
+            shown = "" if err["type"] == "missing" else f" (got {val!r})"
+            lines.append(f"{path}: {_loc(err['loc'])}: {err['msg']}{shown}")
+        raise ConfigError("\n".join(lines)) from None
+    return cfg.resolved(path.resolve().parent)

@@ -1,0 +1,292 @@
+"""The one scene model: pinhole cameras (world-to-camera pose, intrinsics, image size, image
+path), sparse points with colours and tracks, and a bounded lazy image cache. Cameras with lens
+distortion are undistorted to pinhole here (images and intrinsics), never silently treated as
+pinhole."""
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+
+class SceneError(Exception):
+    """Unusable scene input; the message names the file and the problem."""
+
+
+# COLMAP model -> (OpenCV distortion coefficients from params, fx, fy, cx, cy)
+def _colmap_to_opencv(model: str, p: np.ndarray):
+    if model == "SIMPLE_PINHOLE":
+        return p[0], p[0], p[1], p[2], None
+    if model == "PINHOLE":
+        return p[0], p[1], p[2], p[3], None
+    if model == "SIMPLE_RADIAL":
+        return p[0], p[0], p[1], p[2], np.array([p[3], 0, 0, 0], float)
+    if model == "RADIAL":
+        return p[0], p[0], p[1], p[2], np.array([p[3], p[4], 0, 0], float)
+    if model == "OPENCV":
+        return p[0], p[1], p[2], p[3], np.array(p[4:8], float)
+    if model == "FULL_OPENCV":
+        return p[0], p[1], p[2], p[3], np.array(p[4:12], float)
+    raise SceneError(
+        f"camera model {model} is not supported (fisheye/FOV models need a different undistortion); "
+        "undistort the images with COLMAP's image_undistorter and point scene.colmap at its output")
+
+
+@dataclass
+class Undistortion:
+    """OpenCV remap from the distorted input image to the pinhole image."""
+    K_in: np.ndarray
+    dist: np.ndarray
+    K_out: np.ndarray
+    size: tuple[int, int]  # (w, h) of the output, before downscale
+    _maps: Optional[tuple] = field(default=None, repr=False)
+
+    def maps(self):
+        import cv2
+        if self._maps is None:
+            self._maps = cv2.initUndistortRectifyMap(self.K_in, self.dist, None, self.K_out,
+                                                     self.size, cv2.CV_32FC1)
+        return self._maps
+
+    def points(self, xy: np.ndarray) -> np.ndarray:
+        import cv2
+        if len(xy) == 0:
+            return xy.reshape(0, 2)
+        out = cv2.undistortPoints(xy.reshape(-1, 1, 2).astype(np.float64), self.K_in, self.dist,
+                                  P=self.K_out)
+        return out.reshape(-1, 2)
+
+
+@dataclass
+class Camera:
+    """A pinhole camera. `R`, `t` map world to camera (x right, y down, z forward, as COLMAP)."""
+    name: str
+    K: np.ndarray          # 3x3
+    R: np.ndarray          # 3x3
+    t: np.ndarray          # 3
+    width: int
+    height: int
+    image_path: Path
+    undistort: Optional[Undistortion] = None
+    downscale: int = 1
+
+    @property
+    def center(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+    @property
+    def viewmat(self) -> np.ndarray:
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = self.R, self.t
+        return m
+
+    @property
+    def forward(self) -> np.ndarray:
+        return self.R[2]
+
+    def project(self, X: np.ndarray):
+        """World points [N,3] -> pixel coords [N,2] and camera depth [N]."""
+        Xc = X @ self.R.T + self.t
+        z = Xc[:, 2]
+        uv = (Xc @ self.K.T)[:, :2] / np.where(np.abs(z) < 1e-12, 1e-12, z)[:, None]
+        return uv, z
+
+
+@dataclass
+class Scene:
+    cameras: list[Camera]          # sorted by image name
+    points: np.ndarray             # [P,3] float64, world frame
+    colors: np.ndarray             # [P,3] uint8
+    track_offsets: np.ndarray      # [P+1] CSR offsets into track_cams / track_xy
+    track_cams: np.ndarray         # camera indices (into `cameras`)
+    track_xy: np.ndarray           # [T,2] observations in the pinhole (undistorted, downscaled) images
+    camera_models: list[str]
+    cache: "ImageCache" = field(repr=False, default=None)
+
+    def camera_index(self, name: str) -> int:
+        return self._name_to_idx()[name]
+
+    def _name_to_idx(self) -> dict:
+        if not hasattr(self, "_n2i"):
+            self._n2i = {c.name: i for i, c in enumerate(self.cameras)}
+        return self._n2i
+
+    def image(self, i: int) -> np.ndarray:
+        """RGB float32 [H,W,3] in [0,1] of camera i (undistorted, downscaled), via the cache."""
+        return self.cache.get(self.cameras[i])
+
+    def test_indices(self, every: int) -> list[int]:
+        if every <= 0:
+            return []
+        return [i for i in range(len(self.cameras)) if i % every == every - 1]
+
+    def bbox(self):
+        allp = np.concatenate([self.points, np.stack([c.center for c in self.cameras])]) \
+            if len(self.points) else np.stack([c.center for c in self.cameras])
+        return allp.min(0), allp.max(0)
+
+    def summary(self) -> dict:
+        lo, hi = (self.points.min(0), self.points.max(0)) if len(self.points) else (np.zeros(3), np.zeros(3))
+        return {
+            "images": self._num_images,
+            "registered_images": len(self.cameras),
+            "points": int(len(self.points)),
+            "bbox": {"min": [float(x) for x in lo], "max": [float(x) for x in hi]},
+            "camera_models": sorted(set(self.camera_models)),
+        }
+
+
+class ImageCache:
+    """Decoded images, least recently used evicted beyond a byte budget. Thread-safe."""
+
+    def __init__(self, budget_mb: int = 512):
+        self.budget = budget_mb * 2**20
+        self._d: "OrderedDict[str, np.ndarray]" = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._d)
+
+    @property
+    def nbytes(self) -> int:
+        return self._bytes
+
+    def get(self, cam: Camera) -> np.ndarray:
+        key = str(cam.image_path)
+        with self._lock:
+            if key in self._d:
+                self._d.move_to_end(key)
+                return self._d[key]
+        img = load_image(cam)
+        with self._lock:
+            self._d[key] = img
+            self._bytes += img.nbytes
+            while self._bytes > self.budget and len(self._d) > 1:
+                _, old = self._d.popitem(last=False)
+                self._bytes -= old.nbytes
+        return img
+
+
+def load_image(cam: Camera) -> np.ndarray:
+    import cv2
+    raw = cv2.imread(str(cam.image_path), cv2.IMREAD_COLOR)
+    if raw is None:
+        raise SceneError(f"{cam.image_path}: image missing or unreadable")
+    if cam.undistort is not None:
+        w0, h0 = cam.undistort.size
+        if raw.shape[1] != w0 or raw.shape[0] != h0:
+            raise SceneError(f"{cam.image_path}: image is {raw.shape[1]}x{raw.shape[0]}, the COLMAP "
+                             f"camera says {w0}x{h0}")
+        m1, m2 = cam.undistort.maps()
+        raw = cv2.remap(raw, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    if raw.shape[1] != cam.width or raw.shape[0] != cam.height:
+        if raw.shape[1] != cam.width * cam.downscale or raw.shape[0] != cam.height * cam.downscale:
+            raise SceneError(f"{cam.image_path}: image is {raw.shape[1]}x{raw.shape[0]}, expected "
+                             f"{cam.width * cam.downscale}x{cam.height * cam.downscale}")
+        raw = cv2.resize(raw, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(raw[:, :, ::-1], dtype=np.float32) / 255.0
+
+
+def _read_reconstruction(folder: Path):
+    import pycolmap
+    if not folder.is_dir():
+        raise SceneError(f"{folder}: COLMAP model folder not found")
+    has_bin = all((folder / f"{n}.bin").is_file() for n in ("cameras", "images", "points3D"))
+    has_txt = all((folder / f"{n}.txt").is_file() for n in ("cameras", "images", "points3D"))
+    if not (has_bin or has_txt):
+        raise SceneError(f"{folder}: no COLMAP model here (need cameras, images and points3D as .bin or .txt)")
+    try:
+        return pycolmap.Reconstruction(str(folder))
+    except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on corrupt files
+        kind = "bin" if has_bin else "txt"
+        raise SceneError(f"{folder}: cannot read the COLMAP model ({kind} files corrupt or truncated?): "
+                         f"{str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__}") from None
+
+
+def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
+               distorted: str = "undistort", cache_mb: int = 512, check_images: bool = True) -> Scene:
+    """Read a COLMAP model (binary or text) into the scene model."""
+    colmap, images = Path(colmap), Path(images)
+    rec = _read_reconstruction(colmap)
+    if not images.is_dir():
+        raise SceneError(f"{images}: image folder not found")
+    reg = [im for im in rec.images.values() if im.has_pose]
+    if len(reg) == 0:
+        raise SceneError(f"{colmap}: the model has no registered images")
+    reg.sort(key=lambda im: im.name)
+    undist: dict[int, tuple] = {}
+    cams: list[Camera] = []
+    models = []
+    missing = []
+    for im in reg:
+        c = rec.cameras[im.camera_id]
+        model = c.model_name
+        if model not in undist:
+            fx, fy, cx, cy, dist = _colmap_to_opencv(model, np.asarray(c.params, float))
+            K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+            if dist is not None and np.any(dist != 0):
+                if distorted == "reject":
+                    raise SceneError(f"{colmap}: camera {c.camera_id} is {model} with distortion "
+                                     f"{dist.tolist()}; scene.distorted is 'reject'")
+                import cv2
+                Kn, _ = cv2.getOptimalNewCameraMatrix(K, dist, (c.width, c.height), 0.0,
+                                                      (c.width, c.height))
+                undist[model, c.camera_id] = (Undistortion(K, dist, Kn, (c.width, c.height)), Kn)
+            else:
+                undist[model, c.camera_id] = (None, K)
+        ud, K = undist[model, c.camera_id]
+        s = 1.0 / downscale
+        Ks = K.copy()
+        Ks[:2] *= s
+        w, h = int(c.width // downscale), int(c.height // downscale)
+        cfw = im.cam_from_world()
+        path = images / im.name
+        if check_images and not path.is_file():
+            missing.append(str(path))
+        cams.append(Camera(im.name, Ks, np.asarray(cfw.rotation.matrix(), float),
+                           np.asarray(cfw.translation, float), w, h, path, ud, downscale))
+        models.append(model)
+    if missing:
+        more = f" (and {len(missing) - 5} more)" if len(missing) > 5 else ""
+        raise SceneError(f"{images}: {len(missing)} image(s) named in {colmap} are missing: "
+                         f"{', '.join(missing[:5])}{more}")
+    id_to_idx = {im.image_id: i for i, im in enumerate(reg)}
+    pts, cols, offs, tcams, txy = [], [], [0], [], []
+    for pid in sorted(rec.points3D.keys()):
+        p = rec.points3D[pid]
+        els = [(id_to_idx[e.image_id], e.point2D_idx) for e in p.track.elements if e.image_id in id_to_idx]
+        if not els:
+            continue
+        pts.append(p.xyz)
+        cols.append(p.color)
+        for ci, p2 in els:
+            tcams.append(ci)
+            txy.append(rec.images[reg[ci].image_id].points2D[p2].xy)
+        offs.append(len(tcams))
+    txy = np.asarray(txy, float).reshape(-1, 2)
+    tcams = np.asarray(tcams, np.int64)
+    # observations into the pinhole, downscaled images
+    for ci, cam in enumerate(cams):
+        sel = tcams == ci
+        if not sel.any():
+            continue
+        xy = txy[sel]
+        if cam.undistort is not None:
+            xy = cam.undistort.points(xy)
+        txy[sel] = xy / downscale
+    scene = Scene(cams, np.asarray(pts, float).reshape(-1, 3), np.asarray(cols, np.uint8).reshape(-1, 3),
+                  np.asarray(offs, np.int64), tcams, txy, models, ImageCache(cache_mb))
+    scene._num_images = rec.num_images()
+    if len(scene.points) == 0:
+        raise SceneError(f"{colmap}: the model has no 3D points")
+    return scene
+
+
+def scene_from_config(cfg, check_images: bool = True) -> Scene:
+    s = cfg.scene
+    return load_scene(s.colmap, s.images, s.downscale, s.distorted, s.image_cache_mb, check_images)

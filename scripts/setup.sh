@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Sets up .venv with everything giga-orchestrate needs. Idempotent; quick when done already.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=.venv
+PY=${PYTHON:-python3}
+
+# Open3D links the system library libusb-1.0; install it when we are root, else say how.
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "[setup] installing system library libusb-1.0-0 (needed by Open3D)"
+    apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q libusb-1.0-0 >/dev/null; }
+  else
+    echo "[setup] Open3D needs the system library libusb-1.0. Install it, e.g.:" >&2
+    echo "        sudo apt-get install libusb-1.0-0     (Debian/Ubuntu)" >&2
+    echo "        sudo dnf install libusb1              (Fedora/RHEL)" >&2
+    exit 1
+  fi
+fi
+
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "[setup] creating virtual environment in $VENV"
+  "$PY" -m venv "$VENV"
+  "$VENV/bin/pip" install -q --upgrade pip wheel setuptools
+fi
+if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
+  # Prefer the CPU build that lies on disk on the project machines; otherwise any torch.
+  "$VENV/bin/pip" install -q "torch==2.13.0" 2>/dev/null || "$VENV/bin/pip" install -q torch
+fi
+echo "[setup] installing giga-orchestrate and its dependencies"
+"$VENV/bin/pip" install -q -e ".[dev]"
+echo "[setup] building the native CPU rasterizer"
+"$VENV/bin/python" -m worker.render.native
+touch "$VENV/.installed"

@@ -1,0 +1,4 @@
+"""The renderer: one functional API, `rasterize(...)`, tensors in, tensors out."""
+from .rasterize import RenderOutput, rasterize, quat_to_rotmat, select_backend
+
+__all__ = ["RenderOutput", "rasterize", "quat_to_rotmat", "select_backend"]

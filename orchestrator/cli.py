@@ -81,6 +81,20 @@ def demo_scene(out_dir: Path = typer.Argument(..., help="folder to write (replac
                f"{info['n_buildings']} buildings")
 
 
+@app.command()
+def plan(config: Path = typer.Argument(..., help="scene YAML"),
+         out: Optional[Path] = typer.Option(None, "--out", help="run folder (default: the config's output)")):
+    """Plan the partition: align, build LOD anchors, split cells, assign cameras, write RUN_DIR/plan."""
+    from orchestrator.stages import stage_plan
+    cfg, scene = _load(config)
+    run_dir = out or cfg.output
+    p = stage_plan(cfg, scene, run_dir, force=True)
+    for b in p.blocks:
+        typer.echo(f"block {b.id}: {len(b.core_cameras)} core cameras, {len(b.cameras)} cameras, "
+                   f"{b.core_anchors} core / {b.train_anchors} train anchors")
+    typer.echo(f"wrote {run_dir / 'plan' / 'plan.json'} and {run_dir / 'plan' / 'partition.png'}")
+
+
 def main():  # pragma: no cover
     app()
 

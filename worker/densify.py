@@ -1,0 +1,108 @@
+"""Anchor growing and pruning on the Octree-GS schedule. Statistics accumulate per offset (2D
+gradient norm of the projected centre) and per anchor (opacity); every `every` iterations new
+anchors are grown where offsets have large gradients (threshold scaled per level by fork^(0.2 l)),
+at that level's voxel grid, and anchors with low mean opacity are pruned."""
+from __future__ import annotations
+
+import torch
+
+from .optim import replace_rows
+
+
+class DensifyStats:
+    def __init__(self, n_anchors: int, n_offsets: int):
+        self.n = n_offsets
+        self.grad = torch.zeros(n_anchors, n_offsets)
+        self.denom = torch.zeros(n_anchors, n_offsets)
+        self.opacity = torch.zeros(n_anchors)
+        self.anchor_denom = torch.zeros(n_anchors)
+
+    def state(self) -> dict:
+        return {"grad": self.grad, "denom": self.denom, "opacity": self.opacity, "anchor_denom": self.anchor_denom}
+
+    @classmethod
+    def from_state(cls, s: dict) -> "DensifyStats":
+        d = cls(0, s["grad"].shape[1])
+        d.grad, d.denom, d.opacity, d.anchor_denom = s["grad"], s["denom"], s["opacity"], s["anchor_denom"]
+        return d
+
+    @torch.no_grad()
+    def update(self, dec, means2d_grad: torch.Tensor, visible: torch.Tensor, width: int, height: int):
+        idx = dec.anchor_vis
+        self.opacity[idx] += dec.opacity_all.clamp_min(0).sum(1)
+        self.anchor_denom[idx] += 1
+        g = torch.zeros(len(idx), self.n)
+        v = torch.zeros(len(idx), self.n)
+        # gradient in NDC-like units as 3DGS: scale pixel gradients by half the image size
+        gn = (means2d_grad * torch.tensor([width / 2, height / 2])).norm(dim=-1)
+        g[dec.offset_mask] = gn * visible
+        v[dec.offset_mask] = visible.float()
+        self.grad[idx] += g
+        self.denom[idx] += v
+
+    def reset(self, n_anchors: int):
+        self.__init__(n_anchors, self.n)
+
+
+@torch.no_grad()
+def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_threshold: float,
+                   prune_opacity: float, min_anchors: int = 16) -> dict:
+    """One densification step. Returns counts of grown and pruned anchors."""
+    K, fork, v0 = levels.K, levels.fork, levels.v0
+    A = model.num_anchors
+    ok = stats.denom > every * 0.4
+    mean_grad = torch.where(ok, stats.grad / stats.denom.clamp_min(1), torch.zeros_like(stats.grad))
+    lev = model.level
+    sc = torch.exp(model.scaling.data)
+    pos = model.xyz[:, None] + model.offsets.data * sc[:, None, :3]          # [A,n,3]
+    new_xyz, new_lev, new_feat = [], [], []
+    existing = {}
+    for l in range(K):
+        v = v0 / fork ** l
+        keys = torch.floor(model.xyz[lev == l] / v).long()
+        existing[l] = set(map(tuple, keys.tolist()))
+    for dl, mult in ((0, 1.0), (1, 2.0)):
+        thr = grad_threshold * mult * (fork ** (0.2 * lev.float()))
+        cand = mean_grad > thr[:, None]
+        a_idx, o_idx = torch.nonzero(cand, as_tuple=True)
+        if len(a_idx) == 0:
+            continue
+        tl = (lev[a_idx] + dl).clamp(max=K - 1)
+        for l in tl.unique().tolist():
+            sel = tl == l
+            v = v0 / fork ** l
+            p = pos[a_idx[sel], o_idx[sel]]
+            keys = torch.floor(p / v).long()
+            uk, inv = torch.unique(keys, dim=0, return_inverse=True)
+            first = torch.full((len(uk),), len(inv), dtype=torch.long).scatter_reduce(
+                0, inv, torch.arange(len(inv)), "amin")
+            fresh = [i for i, k in enumerate(map(tuple, uk.tolist())) if k not in existing[l]]
+            if not fresh:
+                continue
+            fresh = torch.tensor(fresh)
+            for k in map(tuple, uk[fresh].tolist()):
+                existing[l].add(k)
+            new_xyz.append((uk[fresh].float() + 0.5) * v)
+            new_lev.append(torch.full((len(fresh),), l, dtype=torch.long))
+            new_feat.append(model.anchor_feat.data[a_idx[sel][first[fresh]]])
+    grown = 0
+    if new_xyz:
+        xyz, lv, ft = torch.cat(new_xyz), torch.cat(new_lev), torch.cat(new_feat)
+        rows = model.extend(xyz, lv, ft, v0 / fork ** lv.float())
+        replace_rows(opt, model, None, rows)
+        grown = len(xyz)
+    # prune: anchors seen often enough whose mean opacity stayed low
+    n_total = model.num_anchors
+    seen = torch.zeros(n_total); op = torch.zeros(n_total)
+    seen[:A] = stats.anchor_denom; op[:A] = stats.opacity
+    low = (seen > every * 0.4) & (op / seen.clamp_min(1) < prune_opacity)
+    if (n_total - low.sum()) < min_anchors:
+        low[:] = False
+    pruned = int(low.sum())
+    if pruned:
+        keep = ~low
+        model.xyz = model.xyz[keep]
+        model.level = model.level[keep]
+        replace_rows(opt, model, keep, None)
+    stats.reset(model.num_anchors)
+    return {"grown": grown, "pruned": pruned, "anchors": model.num_anchors}

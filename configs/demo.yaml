@@ -8,7 +8,7 @@ scene:
 partition:
   cells: [2, 2]
 train:
-  iterations: 1500
+  iterations: 1000
 cluster:
   workers: 2
 output: ../runs/demo

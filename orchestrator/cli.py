@@ -95,6 +95,172 @@ def plan(config: Path = typer.Argument(..., help="scene YAML"),
     typer.echo(f"wrote {run_dir / 'plan' / 'plan.json'} and {run_dir / 'plan' / 'partition.png'}")
 
 
+def _setup_logging(verbose: bool):
+    import logging
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+def _summary(out: dict):
+    m = out["metrics"]
+    rd = Path(out["run_dir"])
+    typer.echo(f"\nrun folder      {rd}")
+    typer.echo(f"merged model    {rd / 'merged' / 'model.pt'}")
+    typer.echo(f"Gaussians (PLY) {rd / 'merged' / 'gaussians.ply'}  ({m.get('gaussians')} Gaussians)")
+    typer.echo(f"mesh            {rd / 'merged' / 'mesh_clean.ply'}")
+    typer.echo(f"dashboard       {rd / 'run.rrd'}  (giga-orchestrate view {rd})")
+    if m.get("psnr") is not None:
+        typer.echo(f"test views      PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f} "
+                   f"({len(m['views'])} views, renders in {rd / 'eval' / 'renders'})")
+    if "mesh" in m:
+        mm = m["mesh"]
+        typer.echo(f"mesh vs GT      F-score {mm['fscore@tau']:.3f} at tau={mm['tau']:.3f} "
+                   f"(P {mm['precision@tau']:.3f}, R {mm['recall@tau']:.3f}), Chamfer {mm['chamfer']:.3f}")
+    typer.echo(f"metrics         {rd / 'metrics.json'}")
+
+
+@app.command()
+def run(config: Path = typer.Argument(..., help="scene YAML"),
+        fresh: bool = typer.Option(False, "--fresh", help="start over in a new run folder (the old one is kept)"),
+        rerun_serve: bool = typer.Option(False, "--rerun-serve", help="also serve a live rerun web viewer on 127.0.0.1"),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="no live table or progress bars"),
+        verbose: bool = typer.Option(False, "--verbose", "-v")):
+    """Run everything: plan, train all blocks in parallel on Ray, merge, mesh, evaluate. Rerunning resumes."""
+    from orchestrator.run import RunFailed
+    from orchestrator.run import run as run_all
+    _setup_logging(verbose)
+    _load(config, check_images=True)
+    server = None
+    url = None
+    if rerun_serve:
+        from orchestrator.viewer import serve
+        server, url = serve(None)
+    try:
+        out = run_all(config, fresh=fresh, rerun_url=url, quiet=quiet)
+    except RunFailed as e:
+        _fail(f"run failed: {e}", 1)
+    finally:
+        if server is not None:
+            typer.echo("rerun viewer still serving; press Ctrl-C to stop", err=True)
+    _summary(out)
+    if server is not None:
+        try:
+            server.wait()
+        except KeyboardInterrupt:
+            server.terminate()
+
+
+@app.command()
+def demo(fresh: bool = typer.Option(False, "--fresh", help="start the demo run over in a new folder"),
+         quiet: bool = typer.Option(False, "--quiet", "-q")):
+    """Create the built-in demo scene on first use, then run the whole pipeline on configs/demo.yaml."""
+    cfgp = REPO / "configs" / "demo.yaml"
+    scene_dir = REPO / ".demo" / "scene"
+    if not (scene_dir / "demo.json").exists():
+        demo_scene(scene_dir, seed=0)
+    run(cfgp, fresh=fresh, rerun_serve=False, quiet=quiet, verbose=False)
+
+
+@app.command("train-block")
+def train_block_cmd(run_dir: Path = typer.Argument(..., help="run folder with a plan"),
+                    block_id: int = typer.Argument(..., help="block id from the plan"),
+                    config: Optional[Path] = typer.Option(None, help="scene YAML (default: the one the run used)")):
+    """Train (or resume) one block by hand, with a progress bar."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+    from core.config import ConfigError, load_config
+    from core.scene import SceneError, scene_from_config
+    from orchestrator.journal import read_events
+    from worker.checkpoint import CheckpointError
+    from worker.train import train_block
+    if config is None:
+        started = [e for e in read_events(run_dir) if e.get("event") == "run_started"]
+        if not started:
+            _fail(f"{run_dir}: no journal says which config made this run; pass --config")
+        config = Path(started[-1]["config"])
+    try:
+        cfg = load_config(config)
+        cfg.output = run_dir
+        scene = scene_from_config(cfg)
+    except (ConfigError, SceneError) as e:
+        _fail(str(e))
+    if not (run_dir / "plan" / "plan.json").is_file():
+        _fail(f"{run_dir / 'plan' / 'plan.json'}: no plan; run `giga-orchestrate plan {config} --out {run_dir}`")
+    with Progress(TextColumn("block {task.fields[b]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TextColumn("{task.fields[info]}"), TimeRemainingColumn()) as prog:
+        task = prog.add_task("train", total=cfg.train.iterations, b=block_id, info="")
+
+        def cb(ev):
+            if ev["event"] == "progress":
+                prog.update(task, completed=ev["iteration"],
+                            info=f"loss {ev['loss']:.4f} PSNR {ev['psnr']:.2f} {ev['gaussians']} G {ev['it_per_s']:.1f} it/s")
+        try:
+            r = train_block(run_dir / "plan", block_id, scene, cfg, run_dir / "blocks" / str(block_id), progress=cb)
+        except CheckpointError as e:
+            _fail(str(e))
+    typer.echo(json.dumps(r, indent=2))
+
+
+@app.command()
+def status(run_dir: Path = typer.Argument(..., help="run folder"),
+           as_json: bool = typer.Option(False, "--json", help="print JSON")):
+    """Blocks and stages of a run, from all its journal files (truncated ones too)."""
+    from orchestrator.status import render_table, summarize
+    if not run_dir.is_dir():
+        _fail(f"{run_dir}: no such run folder")
+    s = summarize(run_dir)
+    if as_json:
+        typer.echo(json.dumps(s, indent=2))
+    else:
+        render_table(s)
+
+
+@app.command("eval")
+def eval_cmd(run_dir: Path = typer.Argument(..., help="run folder with a merged model"),
+             config: Optional[Path] = typer.Option(None, help="scene YAML (default: the one the run used)"),
+             as_json: bool = typer.Option(False, "--json", help="print metrics.json")):
+    """Render the test views of the merged model and score them (and the mesh, given scene.gt_mesh)."""
+    from core.config import load_config
+    from orchestrator.journal import read_events
+    from orchestrator.stages import stage_eval
+    from planner.plan import load_plan
+    if config is None:
+        started = [e for e in read_events(run_dir) if e.get("event") == "run_started"]
+        if not started:
+            _fail(f"{run_dir}: no journal says which config made this run; pass --config")
+        config = Path(started[-1]["config"])
+    cfg, scene = _load(config)
+    if not (run_dir / "merged" / "model.pt").is_file():
+        _fail(f"{run_dir / 'merged' / 'model.pt'}: no merged model; run `giga-orchestrate run` first")
+    m = stage_eval(cfg, scene, load_plan(run_dir), run_dir)
+    if as_json:
+        typer.echo(json.dumps(m))
+    else:
+        typer.echo(f"PSNR {m.get('psnr')}, SSIM {m.get('ssim')}; wrote {run_dir / 'metrics.json'}")
+
+
+@app.command()
+def view(run_dir: Path = typer.Argument(..., help="run folder"),
+         web: bool = typer.Option(True, help="web viewer on 127.0.0.1 (else the native viewer)")):
+    """Open the run's rerun recording (RUN_DIR/run.rrd), served on 127.0.0.1 only."""
+    from orchestrator.viewer import view_recording
+    rrd = run_dir / "run.rrd"
+    if not rrd.is_file():
+        _fail(f"{rrd}: no recording yet (it is written when a run stops)")
+    view_recording(rrd, web)
+
+
+@app.command()
+def submit(config: Path = typer.Argument(..., help="scene YAML (its paths must be visible to every node)"),
+           address: str = typer.Option(..., "--address", help="Ray dashboard address, e.g. http://HEAD:8265"),
+           wait: bool = typer.Option(True, "--wait/--no-wait", help="follow the job's logs until it ends"),
+           python: Optional[str] = typer.Option(None, help="interpreter on the cluster (default: this one)")):
+    """Submit `run` as a Ray job to an existing cluster; prints the job id."""
+    from orchestrator.submit import submit_job
+    _load(config, check_images=False)
+    code = submit_job(config, address, wait=wait, python=python)
+    raise typer.Exit(code)
+
+
 def main():  # pragma: no cover
     app()
 

@@ -2,19 +2,31 @@
 were made from the same config (hash of the sections it depends on) is skipped."""
 from __future__ import annotations
 
+import json
 import logging
+import time
 from pathlib import Path
 
+import numpy as np
 from rich.progress import Progress
+
+from core.atomic import atomic_dir, write_json
 
 log = logging.getLogger(__name__)
 
 PLAN_SECTIONS = ("scene", "partition")
-TRAIN_SECTIONS = ("scene", "partition", "train")
 
 
 def plan_hash(cfg) -> str:
     return cfg.stage_hash(*PLAN_SECTIONS) + f"-{cfg.seed}"
+
+
+def train_hash(cfg) -> str:
+    return cfg.stage_hash("train") + f"-{cfg.seed}"
+
+
+def merge_hash(cfg) -> str:
+    return cfg.stage_hash("scene", "partition", "train", "merge") + f"-{cfg.seed}"
 
 
 def stage_plan(cfg, scene, run_dir: Path, force: bool = False, quiet: bool = False):
@@ -35,3 +47,143 @@ def stage_plan(cfg, scene, run_dir: Path, force: bool = False, quiet: bool = Fal
                                       progress=lambda i, n: prog.update(task, completed=i))
     write_plan(run_dir, p, arrays, extras)
     return p
+
+
+def block_done(run_dir: Path, cfg, plan, block_id: int) -> bool:
+    r = Path(run_dir) / "blocks" / str(block_id) / "result.json"
+    if not r.is_file():
+        return False
+    try:
+        res = json.loads(r.read_text())
+    except ValueError:
+        return False
+    return res.get("plan_hash") == plan.config_hash and res.get("config_hash") == train_hash(cfg)
+
+
+def default_voxel(plan, cfg) -> float:
+    return cfg.merge.voxel or float(plan.levels.v0 / plan.levels.fork ** max(0, plan.levels.K - 1)) * 0.5
+
+
+def render_frames(merged, scene, plan, indices):
+    from merger.tsdf import Frame
+    from worker.train import aligned_views
+    frames = []
+    for v in aligned_views(scene, plan.T, indices):
+        out = merged.render(v)
+        depth = out.depth[..., 0].numpy().astype(np.float32)
+        depth[out.alpha[..., 0].numpy() < 0.5] = 0
+        frames.append(Frame(depth, out.image.clamp(0, 1).numpy(), v.K.numpy().astype(np.float64),
+                            v.viewmat.numpy().astype(np.float64)))
+    return frames
+
+
+def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: bool = False, journal=None) -> Path:
+    """Prune + stitch -> merged/model.pt, gaussians.ply; TSDF -> mesh.ply, mesh_clean.ply. All or nothing."""
+    import open3d as o3d
+    from merger.merge import merge_blocks, save_merged
+    from merger.ply import neutral_gaussians, to_world, write_ply
+    from merger.tsdf import clean, fuse
+    run_dir = Path(run_dir)
+    out = run_dir / "merged"
+    h = merge_hash(cfg)
+    info_p = out / "merge.json"
+    if not force and info_p.is_file() and json.loads(info_p.read_text()).get("hash") == h:
+        log.info("merge: up to date, skipped")
+        return out
+    t0 = time.perf_counter()
+    merged = merge_blocks(run_dir, cfg, plan)
+    test = set(scene.test_indices(cfg.scene.test_every))
+    train_idx = [i for i in range(len(scene.cameras)) if i not in test]
+    with atomic_dir(out) as tmp:
+        save_merged(tmp / "model.pt", merged, plan)
+        n_ply = write_ply(tmp / "gaussians.ply", to_world(neutral_gaussians(merged), plan.T))
+        t1 = time.perf_counter()
+        with Progress(transient=True, disable=quiet) as prog:
+            task = prog.add_task("meshing: rendering depth", total=len(train_idx))
+            frames = []
+            for k in range(0, len(train_idx), 8):
+                frames += render_frames(merged, scene, plan, train_idx[k:k + 8])
+                prog.update(task, completed=len(frames))
+            voxel = default_voxel(plan, cfg)
+            trunc = cfg.merge.trunc_voxels * voxel
+            depth_max = cfg.merge.max_depth or plan.levels.d_max * 1.5
+            prog.update(task, description="meshing: TSDF tiles", completed=0, total=None)
+            mesh, st = fuse(frames, voxel, trunc, cfg.merge.memory_budget_mb, depth_max,
+                            progress=lambda i, n: prog.update(task, completed=i, total=n))
+        Ti = np.linalg.inv(plan.T)
+        mesh.transform(Ti)
+        mesh.compute_vertex_normals()
+        o3d.io.write_triangle_mesh(str(tmp / "mesh.ply"), mesh)
+        cm = clean(mesh, cfg.merge.min_component_fraction)
+        o3d.io.write_triangle_mesh(str(tmp / "mesh_clean.ply"), cm)
+        info = {"hash": h, "anchors": merged.num_anchors, "gaussians": n_ply,
+                "anchors_per_block": {str(i): m.num_anchors for i, m in merged.blocks},
+                "mesh_triangles": len(mesh.triangles), "clean_triangles": len(cm.triangles),
+                "tsdf": st, "merge_seconds": t1 - t0, "mesh_seconds": time.perf_counter() - t1,
+                "frame": "input world frame (the COLMAP model's)"}
+        write_json(tmp / "merge.json", info)
+    return out
+
+
+def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
+    import cv2
+    import open3d as o3d
+    import torch
+    from merger.evaluate import border_distance, image_metrics, mesh_metrics
+    from merger.merge import load_merged
+    from planner.align import apply
+    from worker.train import aligned_views
+    run_dir = Path(run_dir)
+    merged = load_merged(run_dir / "merged" / "model.pt", cfg)
+    test = scene.test_indices(cfg.scene.test_every)
+    views = aligned_views(scene, plan.T, test)
+    per = {}
+    with atomic_dir(run_dir / "eval") as tmp:
+        (tmp / "renders").mkdir()
+        for v in views:
+            out = merged.render(v)
+            gt = torch.from_numpy(scene.image(v.index))
+            name = scene.cameras[v.index].name
+            per[name] = image_metrics(out.image, gt)
+            img = (out.image.clamp(0, 1).numpy()[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
+            cv2.imwrite(str(tmp / "renders" / f"{Path(name).stem}.png"), img)
+    m = {"views": per}
+    if per:
+        m["psnr"] = float(np.mean([x["psnr"] for x in per.values()]))
+        m["ssim"] = float(np.mean([x["ssim"] for x in per.values()]))
+        xy = np.stack([v.center[:2].numpy() for v in views])
+        bd = border_distance(xy, plan)
+        cell = np.median([abs(b.bounds.max[0] - b.bounds.min[0]) for b in plan.blocks
+                          if b.bounds.max[0] is not None and b.bounds.min[0] is not None] or [np.inf])
+        near = bd < max(0.15 * cell, 1e-9) if np.isfinite(cell) else bd < np.percentile(bd, 30)
+        ps = np.array([x["psnr"] for x in per.values()])
+        m["seam"] = {"border_psnr": float(ps[near].mean()) if near.any() else None,
+                     "interior_psnr": float(ps[~near].mean()) if (~near).any() else None,
+                     "border_views": int(near.sum())}
+    merge_info = json.loads((run_dir / "merged" / "merge.json").read_text())
+    m["gaussians"] = merge_info["gaussians"]
+    m["anchors"] = merge_info["anchors"]
+    blocks = {}
+    for b in plan.blocks:
+        r = run_dir / "blocks" / str(b.id) / "result.json"
+        if r.is_file():
+            blocks[str(b.id)] = json.loads(r.read_text())
+    m["blocks"] = {k: {"test_psnr": v.get("test_psnr"), "train_seconds": v.get("train_seconds")} for k, v in blocks.items()}
+    m["timings"] = {"plan_s": sum(plan.timings.values()), "merge_s": merge_info["merge_seconds"],
+                    "mesh_s": merge_info["mesh_seconds"],
+                    "train_s": {k: v.get("train_seconds") for k, v in blocks.items()}}
+    if cfg.scene.gt_mesh is not None:
+        gt = o3d.io.read_triangle_mesh(str(cfg.scene.gt_mesh))
+        if len(gt.triangles) == 0:
+            raise ValueError(f"{cfg.scene.gt_mesh}: ground-truth mesh has no triangles")
+        mesh = o3d.io.read_triangle_mesh(str(run_dir / "merged" / "mesh_clean.ply"))
+        # compare in the aligned frame, cropped to the observed region of the SfM points
+        gt.transform(plan.T); mesh.transform(plan.T)
+        pts = apply(plan.T, scene.points)
+        lo, hi = np.quantile(pts, 0.01, 0), np.quantile(pts, 0.99, 0)
+        lo[2], hi[2] = -np.inf, np.inf
+        cams = [(v.K.numpy().astype(np.float64), v.viewmat.numpy().astype(np.float64), v.width, v.height)
+                for v in aligned_views(scene, plan.T, range(len(scene.cameras)))]
+        m["mesh"] = mesh_metrics(mesh, gt, lo, hi, cams=cams)
+    write_json(run_dir / "metrics.json", m)
+    return m

@@ -183,6 +183,11 @@ def train_block(plan_dir: Path, block_id: int, scene, cfg, out_dir: Path,
                          "levels": plan.levels.model_dump(), "alignment": plan.alignment})
         if progress:
             progress({"event": "checkpoint", "iteration": it, "path": str(path)})
+            with torch.no_grad():
+                _, o = render_view(model, views[0], level_of)
+            n = o.normal / o.normal.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+            progress({"event": "render", "iteration": it, "color": o.image.numpy(), "depth": o.depth[..., 0].numpy(),
+                      "normal": n.numpy()})
 
     for it in range(start, total):
         if stop_at is not None and it >= stop_at:

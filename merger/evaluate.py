@@ -1,0 +1,99 @@
+"""Evaluation: test-view renders (appearance off) with PSNR / SSIM, mesh precision / recall /
+F-score / Chamfer against a ground-truth mesh (CityGaussian V2 protocol), and a seam metric."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from worker.losses import psnr, ssim
+
+
+def sample_mesh(mesh, n: int, seed: int = 0) -> np.ndarray:
+    V = np.asarray(mesh.vertices); F = np.asarray(mesh.triangles)
+    if len(F) == 0:
+        return np.zeros((0, 3))
+    a = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    rng = np.random.default_rng(seed)
+    t = rng.choice(len(F), n, p=a / a.sum())
+    b = rng.dirichlet([1, 1, 1], n)
+    return (V[F[t]] * b[:, :, None]).sum(1)
+
+
+def _dist_to_mesh(mesh, pts: np.ndarray) -> np.ndarray:
+    import open3d as o3d
+    if len(pts) == 0 or len(mesh.triangles) == 0:
+        return np.full(len(pts), np.inf)
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    return rs.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
+
+
+def mean_nn_spacing(pts: np.ndarray) -> float:
+    import open3d as o3d
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    return float(np.mean(np.asarray(pc.compute_nearest_neighbor_distance())))
+
+
+def visible_from(mesh, pts: np.ndarray, cams) -> np.ndarray:
+    """Which points some camera sees (in front, inside the image, first hit along its ray):
+    ground truth that no camera observed cannot be reconstructed and is not scored."""
+    import open3d as o3d
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    vis = np.zeros(len(pts), bool)
+    for K, vm, w, h in cams:
+        Xc = pts @ vm[:3, :3].T + vm[:3, 3]
+        z = Xc[:, 2]
+        uv = (Xc @ K.T)[:, :2] / np.maximum(z, 1e-9)[:, None]
+        cand = (~vis) & (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        if not cand.any():
+            continue
+        c = -vm[:3, :3].T @ vm[:3, 3]
+        d = pts[cand] - c
+        dist = np.linalg.norm(d, axis=1)
+        rays = np.concatenate([np.broadcast_to(c, d.shape), d / dist[:, None]], 1).astype(np.float32)
+        th = rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        idx = np.where(cand)[0]
+        vis[idx[np.abs(th - dist) < 2e-3 * dist + 1e-3]] = True
+    return vis
+
+
+def mesh_metrics(mesh, gt, region_lo: np.ndarray, region_hi: np.ndarray, n: int = 100000, seed: int = 0,
+                 cams=None) -> dict:
+    """Both meshes in the same frame; GT samples are cropped to the observed region (box) and,
+    given `cams` [(K, viewmat, w, h)], to what the cameras see."""
+    g = sample_mesh(gt, n * 4, seed)
+    g = g[np.all((g >= region_lo) & (g <= region_hi), 1)]
+    if cams is not None:
+        g = g[visible_from(gt, g, cams)]
+    g = g[:n]
+    p = sample_mesh(mesh, n, seed + 1)
+    p = p[np.all((p >= region_lo) & (p <= region_hi), 1)]
+    d_pg = _dist_to_mesh(gt, p)          # precision: predicted -> GT
+    d_gp = _dist_to_mesh(mesh, g)        # recall: GT -> predicted
+    extent = float(np.linalg.norm(g.max(0) - g.min(0))) if len(g) else 0.0
+    tau = 1.5 * mean_nn_spacing(g) if len(g) > 1 else 0.0
+    out = {"tau": tau, "chamfer": float((d_pg.mean() + d_gp.mean()) / 2) if len(p) and len(g) else None,
+           "n_gt": int(len(g)), "n_pred": int(len(p))}
+    for name, t in (("tau", tau), ("0.5pct", 0.005 * extent), ("1pct", 0.01 * extent)):
+        P = float((d_pg < t).mean()) if len(p) else 0.0
+        R = float((d_gp < t).mean()) if len(g) else 0.0
+        out[f"precision@{name}"], out[f"recall@{name}"] = P, R
+        out[f"fscore@{name}"] = 2 * P * R / (P + R) if P + R > 0 else 0.0
+        out[f"threshold@{name}"] = t
+    return out
+
+
+def image_metrics(render: torch.Tensor, gt: torch.Tensor) -> dict:
+    return {"psnr": psnr(render, gt), "ssim": float(ssim(render.clamp(0, 1), gt))}
+
+
+def border_distance(xy: np.ndarray, plan) -> np.ndarray:
+    """Distance of ground points to the nearest inner cell border."""
+    d = np.full(len(xy), np.inf)
+    for b in plan.blocks:
+        for ax in (0, 1):
+            for v in (b.bounds.min[ax], b.bounds.max[ax]):
+                if v is not None:
+                    d = np.minimum(d, np.abs(xy[:, ax] - v))
+    return d

@@ -1,0 +1,96 @@
+"""Prune every block to the anchors inside its cell and stitch the blocks into one model.
+Each block keeps its own decoders; rendering the merged model decodes every block's visible
+anchors with that block's MLPs and rasterizes them together."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from planner.cells import in_cell
+from worker.checkpoint import CheckpointError
+from worker.checkpoint import load as load_ckpt
+from worker.model import AnchorModel
+from worker.render import rasterize
+from worker.train import level_fn
+
+
+class MergeError(Exception):
+    pass
+
+
+@dataclass
+class Merged:
+    blocks: list[tuple[int, AnchorModel]]
+    alignment: np.ndarray
+    levels: object
+
+    @property
+    def num_anchors(self) -> int:
+        return sum(m.num_anchors for _, m in self.blocks)
+
+    def decode(self, center: torch.Tensor, viewmat=None, K=None, width=None, height=None, level_of=None,
+               direction_from=None):
+        """Decoded Gaussians of all blocks for a camera; with `viewmat=None`, every anchor of every
+        level, seen from the per-anchor points `direction_from(xyz)`."""
+        parts = []
+        for _, m in self.blocks:
+            if viewmat is not None:
+                idx = m.visible_anchors(center, viewmat, K, width, height, level_of)
+            else:
+                idx = torch.arange(m.num_anchors)          # every anchor, every level
+            dec = m.decode(idx, center if direction_from is None else direction_from(m.xyz[idx]))
+            parts.append(dec)
+        cat = lambda k: torch.cat([getattr(p, k) for p in parts]) if parts else torch.zeros(0)
+        return {k: cat(k) for k in ("means", "quats", "scales", "opacities", "colors")}
+
+    @torch.no_grad()
+    def render(self, view, **kw):
+        g = self.decode(view.center, view.viewmat, view.K, view.width, view.height, level_fn(self.levels))
+        return rasterize(g["means"], g["quats"], g["scales"], g["opacities"], g["colors"], view.viewmat, view.K,
+                         view.width, view.height, **kw)
+
+
+def prune_to_cell(model: AnchorModel, bounds) -> AnchorModel:
+    cell = (tuple(bounds.min), tuple(bounds.max))
+    keep = torch.from_numpy(in_cell(model.xyz[:, :2].numpy().astype(np.float64), cell))
+    state = {k: v for k, v in model.state_dict().items()}
+    for k in ("xyz", "level", "anchor_feat", "scaling", "offsets"):
+        state[k] = state[k][keep]
+    return AnchorModel.from_state(state, model.feat_dim, model.n_offsets)
+
+
+def merge_blocks(run_dir: Path, cfg, plan) -> Merged:
+    run_dir = Path(run_dir)
+    blocks = []
+    for b in plan.blocks:
+        folder = run_dir / "blocks" / str(b.id)
+        path = folder / "ckpt.pt"
+        if not folder.is_dir():
+            raise MergeError(f"{folder}: block folder missing (train block {b.id} first)")
+        if not (folder / "result.json").is_file():
+            raise MergeError(f"{folder}: block {b.id} has not finished training (no result.json)")
+        try:
+            ck = load_ckpt(path, plan.config_hash)
+        except CheckpointError as e:
+            raise MergeError(f"{folder}: {e}") from None
+        m = AnchorModel.from_state(ck["model"], cfg.train.feat_dim, cfg.train.n_offsets)
+        blocks.append((b.id, prune_to_cell(m, b.bounds)))
+    return Merged(blocks, plan.T, plan.lv())
+
+
+def save_merged(path: Path, merged: Merged, plan) -> None:
+    torch.save({"format": "giga-merged/1", "alignment": merged.alignment.tolist(),
+                "levels": plan.levels.model_dump(), "plan_hash": plan.config_hash,
+                "blocks": [{"id": i, "model": m.state_dict()} for i, m in merged.blocks]}, path)
+
+
+def load_merged(path: Path, cfg) -> Merged:
+    from planner.anchors import Levels
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    if ck.get("format") != "giga-merged/1":
+        raise MergeError(f"{path}: not a merged giga-orchestrate model")
+    blocks = [(b["id"], AnchorModel.from_state(b["model"], cfg.train.feat_dim, cfg.train.n_offsets)) for b in ck["blocks"]]
+    return Merged(blocks, np.asarray(ck["alignment"]), Levels(**ck["levels"]))

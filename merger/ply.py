@@ -1,0 +1,89 @@
+"""Standard 3D Gaussian Splatting PLY (x y z nx ny nz f_dc_0..2 f_rest_0..44 opacity scale_0..2
+rot_0..3), as the common splat viewers read it: opacity as a logit, scales as logs, rotation as
+a (w, x, y, z) quaternion, colour as the degree-0 SH coefficient, in the input's world frame."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+SH_C0 = 0.28209479177387814
+N_REST = 45
+FIELDS = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"] + [f"f_rest_{i}" for i in range(N_REST)]
+          + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"])
+
+
+def _rotmat_to_quat(R: np.ndarray) -> np.ndarray:
+    """[N,3,3] -> [N,4] (w,x,y,z), robust branch per element."""
+    q = np.empty((len(R), 4))
+    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
+    for i in range(len(R)):
+        m = R[i]
+        if tr[i] > 0:
+            s = np.sqrt(tr[i] + 1.0) * 2
+            q[i] = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+            s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+            q[i] = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+        elif m[1, 1] > m[2, 2]:
+            s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+            q[i] = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+        else:
+            s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+            q[i] = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def to_world(g: dict, T: np.ndarray) -> dict:
+    """Gaussians from the aligned frame into the world frame (T: world -> aligned)."""
+    from worker.render import quat_to_rotmat
+    Ti = np.linalg.inv(T)
+    means = g["means"].double().numpy() @ Ti[:3, :3].T + Ti[:3, 3]
+    R = Ti[:3, :3] @ quat_to_rotmat(g["quats"].double()).numpy()
+    return {"means": means, "quats": _rotmat_to_quat(R), "scales": g["scales"].double().numpy(),
+            "opacities": g["opacities"].double().numpy(), "colors": g["colors"].double().numpy()}
+
+
+def write_ply(path: Path, g: dict) -> int:
+    n = len(g["means"])
+    arr = np.zeros((n, len(FIELDS)), np.float32)
+    arr[:, 0:3] = g["means"]
+    arr[:, 6:9] = (g["colors"] - 0.5) / SH_C0
+    op = np.clip(g["opacities"], 1e-6, 1 - 1e-6)
+    arr[:, 9 + N_REST] = np.log(op / (1 - op))
+    arr[:, 10 + N_REST:13 + N_REST] = np.log(np.maximum(g["scales"], 1e-12))
+    arr[:, 13 + N_REST:17 + N_REST] = g["quats"]
+    header = "ply\nformat binary_little_endian 1.0\nelement vertex %d\n" % n
+    header += "".join(f"property float {f}\n" for f in FIELDS) + "end_header\n"
+    with open(path, "wb") as f:
+        f.write(header.encode())
+        f.write(arr.astype("<f4").tobytes())
+    return n
+
+
+def read_ply(path: Path) -> dict:
+    with open(path, "rb") as f:
+        head = b""
+        while not head.endswith(b"end_header\n"):
+            line = f.readline()
+            if not line:
+                raise ValueError(f"{path}: not a PLY file")
+            head += line
+        lines = head.decode().splitlines()
+        n = int(next(l for l in lines if l.startswith("element vertex")).split()[-1])
+        props = [l.split()[-1] for l in lines if l.startswith("property")]
+        arr = np.frombuffer(f.read(n * len(props) * 4), dtype="<f4").reshape(n, len(props))
+    col = {p: arr[:, i] for i, p in enumerate(props)}
+    st = lambda *k: np.stack([col[x] for x in k], -1).astype(np.float64)
+    return {"means": st("x", "y", "z"), "colors": st("f_dc_0", "f_dc_1", "f_dc_2") * SH_C0 + 0.5,
+            "opacities": 1 / (1 + np.exp(-col["opacity"].astype(np.float64))),
+            "scales": np.exp(st("scale_0", "scale_1", "scale_2")), "quats": st("rot_0", "rot_1", "rot_2", "rot_3")}
+
+
+def neutral_gaussians(merged) -> dict:
+    """Decode every anchor for export: the view direction straight down (a nadir view from above,
+    the common aerial viewpoint) and the finest LOD (all levels, as for the closest camera)."""
+    down = lambda xyz: xyz + torch.tensor([0.0, 0.0, 1.0])   # camera above: direction = -z
+    with torch.no_grad():
+        return merged.decode(None, direction_from=down)

@@ -1,0 +1,170 @@
+"""Global TSDF fusion within a memory budget (Open3D VoxelBlockGrid).
+
+The aligned ground plane is cut into tiles; each tile is fused on its own with only the frames
+that see it and only depth samples within the tile plus a margin (truncation + 2 voxels), so the
+TSDF near a tile border equals the global one. Every tile uses the same global voxel lattice,
+keeps the triangles whose centroid lies in its own tile, and shared border vertices are welded:
+the joined mesh has no gaps and no duplicated faces. Tiles are split until their estimated voxel
+block count fits the budget."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+BLOCK_RES = 8
+BYTES_PER_VOXEL = 4 * (1 + 1 + 3)       # tsdf, weight, colour (float32)
+HASH_OVERHEAD = 2.0                     # hash map + Open3D bookkeeping per block, measured roughly
+
+
+@dataclass
+class Frame:
+    depth: np.ndarray      # [H,W] float32 metric z-depth (0 = none)
+    color: np.ndarray      # [H,W,3] float32 in [0,1]
+    K: np.ndarray          # 3x3
+    viewmat: np.ndarray    # 4x4 aligned-world -> camera
+
+
+def _points(f: Frame, step: int = 2) -> np.ndarray:
+    H, W = f.depth.shape
+    v, u = np.mgrid[0:H:step, 0:W:step]
+    d = f.depth[::step, ::step]
+    m = d > 0
+    x = (u[m] + 0.5 - f.K[0, 2]) / f.K[0, 0] * d[m]
+    y = (v[m] + 0.5 - f.K[1, 2]) / f.K[1, 1] * d[m]
+    Xc = np.stack([x, y, d[m]], -1)
+    Ri = f.viewmat[:3, :3].T
+    return (Xc - f.viewmat[:3, 3]) @ Ri.T
+
+
+def block_bytes(voxel: float) -> float:
+    return BLOCK_RES ** 3 * BYTES_PER_VOXEL * HASH_OVERHEAD
+
+
+def estimate_blocks(pts: np.ndarray, voxel: float, trunc: float) -> int:
+    bs = voxel * BLOCK_RES
+    q = np.floor(pts / bs).astype(np.int64)
+    r = int(np.ceil(trunc / bs))
+    u = np.unique(q, axis=0)
+    return int(len(u) * (2 * r + 1) * 2)
+
+
+def plan_tiles(all_pts: np.ndarray, voxel: float, trunc: float, budget_mb: float):
+    """Split the xy extent recursively until each tile's block estimate fits the budget."""
+    max_blocks = int(budget_mb * 2 ** 20 / block_bytes(voxel))
+    lo, hi = all_pts[:, :2].min(0) - voxel, all_pts[:, :2].max(0) + voxel
+    bs = voxel * BLOCK_RES
+    lo = np.floor(lo / bs) * bs                       # tile borders on the block lattice
+    tiles, todo = [], [(lo, np.ceil(hi / bs) * bs)]
+    while todo:
+        a, b = todo.pop()
+        inside = np.all((all_pts[:, :2] >= a) & (all_pts[:, :2] < b), 1)
+        need = estimate_blocks(all_pts[inside], voxel, trunc) if inside.any() else 0
+        if need <= max_blocks or (b - a).max() <= 4 * bs:
+            if inside.any():
+                tiles.append((a, b, need))
+            continue
+        ax = int(np.argmax(b - a))
+        mid = a.copy(); mid[ax] = np.floor((a[ax] + b[ax]) / 2 / bs) * bs
+        b1 = b.copy(); b1[ax] = mid[ax]
+        todo += [(a, b1), (mid, b)]
+    return tiles, max_blocks
+
+
+def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max):
+    import open3d as o3d
+    import open3d.core as o3c
+    dev = o3c.Device("CPU:0")
+    vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight", "color"),
+                                        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+                                        attr_channels=((1), (1), (3)), voxel_size=voxel,
+                                        block_resolution=BLOCK_RES, block_count=int(block_count), device=dev)
+    margin = trunc + 2 * voxel
+    lo, hi = a - margin, b + margin
+    used = 0
+    for f in frames:
+        H, W = f.depth.shape
+        v, u = np.mgrid[0:H, 0:W]
+        d = f.depth
+        x = (u + 0.5 - f.K[0, 2]) / f.K[0, 0] * d
+        y = (v + 0.5 - f.K[1, 2]) / f.K[1, 1] * d
+        Xc = np.stack([x, y, d], -1)
+        Xw = (Xc - f.viewmat[:3, 3]) @ f.viewmat[:3, :3]
+        inside = (d > 0) & np.all((Xw[..., :2] >= lo) & (Xw[..., :2] < hi), -1)
+        if not inside.any():
+            continue
+        used += 1
+        depth = np.where(inside, d, 0).astype(np.float32)
+        dt = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth)))
+        ct = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.color.astype(np.float32))))
+        # Open3D samples pixel centres at integer coordinates; ours are at +0.5
+        K = f.K.copy(); K[0, 2] -= 0.5; K[1, 2] -= 0.5
+        intr = o3c.Tensor(K, o3c.float64)
+        extr = o3c.Tensor(f.viewmat, o3c.float64)
+        mult = float(trunc / voxel)   # Open3D takes the truncation in voxels
+        try:
+            coords = vbg.compute_unique_block_coordinates(dt, intr, extr, 1.0, float(depth_max), mult)
+        except RuntimeError:          # no block of this frame falls in range
+            continue
+        vbg.integrate(coords, dt, ct, intr, intr, extr, 1.0, float(depth_max), mult)
+    if used == 0:
+        return None, 0
+    mesh = vbg.extract_triangle_mesh().to_legacy()
+    V = np.asarray(mesh.vertices); F = np.asarray(mesh.triangles)
+    C = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.zeros_like(V)
+    if len(F) == 0:
+        return None, used
+    cen = V[F].mean(1)
+    keep = np.all((cen[:, :2] >= a) & (cen[:, :2] < b), 1)
+    return (V, F[keep], C), used
+
+
+def weld(parts, voxel):
+    """Join tile meshes; vertices closer than 1e-3 voxel are one vertex."""
+    import open3d as o3d
+    Vs, Fs, Cs, off = [], [], [], 0
+    for V, F, C in parts:
+        Vs.append(V); Cs.append(C); Fs.append(F + off); off += len(V)
+    V = np.concatenate(Vs); F = np.concatenate(Fs); C = np.concatenate(Cs)
+    key = np.round(V / (voxel * 1e-3)).astype(np.int64)
+    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inv = inv.reshape(-1)
+    F = inv[F]
+    F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])]
+    used = np.unique(F)
+    remap = np.full(len(first), -1); remap[used] = np.arange(len(used))
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V[first][used]),
+                                     o3d.utility.Vector3iVector(remap[F]))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(C[first][used], 0, 1))
+    return mesh
+
+
+def fuse(frames: list[Frame], voxel: float, trunc: float, budget_mb: float, depth_max: float, progress=None):
+    """-> (Open3D mesh in the aligned frame, stats)."""
+    pts = np.concatenate([_points(f) for f in frames]) if frames else np.zeros((0, 3))
+    if len(pts) == 0:
+        raise ValueError("TSDF fusion: no depth samples in any frame")
+    tiles, max_blocks = plan_tiles(pts, voxel, trunc, budget_mb)
+    parts = []
+    for k, (a, b, need) in enumerate(tiles):
+        part, used = fuse_tile(frames, a, b, voxel, trunc, max(1024, min(max_blocks, int(need * 1.5) + 1024)), depth_max)
+        if part is not None and len(part[1]):
+            parts.append(part)
+        if progress:
+            progress(k + 1, len(tiles))
+    mesh = weld(parts, voxel)
+    return mesh, {"tiles": len(tiles), "max_blocks_per_tile": max_blocks, "voxel": voxel, "trunc": trunc}
+
+
+def clean(mesh, min_fraction: float):
+    import copy
+    m = copy.deepcopy(mesh)
+    if len(m.triangles) == 0:
+        return m
+    cl, n, _ = m.cluster_connected_triangles()
+    cl, n = np.asarray(cl), np.asarray(n)
+    m.remove_triangles_by_mask(n[cl] < min_fraction * len(cl))
+    m.remove_unreferenced_vertices()
+    return m

@@ -1,0 +1,226 @@
+"""The scheduler: plan -> train blocks on Ray actors -> merge + mesh -> evaluate.
+
+It holds no state that is not on disk: a finished block is a result.json that matches the
+plan and train config, a partial one is a checkpoint; killing and rerunning resumes."""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .journal import Journal
+from .stages import block_done, stage_eval, stage_merge, stage_plan
+
+log = logging.getLogger(__name__)
+
+
+class RunFailed(Exception):
+    pass
+
+
+def connect(cluster_cfg):
+    """Start a local cluster sized to this machine ('') or join one ('auto' / address)."""
+    import ray
+    if ray.is_initialized():
+        return False
+    env = {"env_vars": {"RAY_AUTH_MODE": os.environ.get("RAY_AUTH_MODE", "token")}}
+    if cluster_cfg.address:
+        ray.init(address=cluster_cfg.address, runtime_env=env, log_to_driver=False)
+        return True
+    ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False, runtime_env=env)
+    return True
+
+
+def fresh_dir(path: Path) -> Path:
+    path = Path(path)
+    if not path.exists():
+        return path
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    k, cand = 0, path.with_name(f"{path.name}-{stamp}")
+    while cand.exists():
+        k += 1
+        cand = path.with_name(f"{path.name}-{stamp}-{k}")
+    return cand
+
+
+def _block_size(b) -> int:
+    return b.train_anchors * max(1, len(b.cameras))
+
+
+def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, on_update=None) -> dict:
+    """Train every unfinished block on Ray actors; returns {block: result or error string}."""
+    import ray
+    from ray.exceptions import RayActorError, RayTaskError
+    from .worker_actor import BlockWorker
+    todo = [b for b in plan.blocks if not block_done(run_dir, cfg, plan, b.id)]
+    for b in plan.blocks:
+        if b not in todo:
+            journal.log("skipped", stage="train", block=b.id, reason="finished in an earlier run")
+    if not todo:
+        return {}
+    res = ray.cluster_resources()
+    cc = cfg.cluster
+    if res.get("GPU", 0) >= 1:
+        slots, opts, threads = int(res["GPU"]), {"num_gpus": 1, "num_cpus": 1}, max(1, cc.cpus_per_worker)
+    else:
+        slots, opts, threads = int(res.get("CPU", 1) // cc.cpus_per_worker), {"num_cpus": cc.cpus_per_worker}, cc.cpus_per_worker
+    n = max(1, min(slots, cc.workers or slots, len(todo)))
+    Actor = ray.remote(BlockWorker)
+
+    def new_actor():
+        return Actor.options(**opts, max_restarts=cc.max_retries, max_task_retries=cc.max_retries).remote(
+            str(Path(config_path).resolve()), str(run_dir), threads)
+
+    queue = sorted(todo, key=_block_size, reverse=True)
+    for b in queue:
+        journal.log("queued", stage="train", block=b.id, cameras=len(b.cameras), anchors=b.train_anchors)
+    free = [new_actor() for _ in range(n)]
+    journal.log("actors", stage="train", count=n, resources=opts, cluster=res)
+    inflight: dict = {}
+    out: dict = {}
+    while queue or inflight:
+        while queue and free:
+            b = queue.pop(0)
+            a = free.pop()
+            inflight[a.train.remote(b.id)] = (b.id, a)
+            journal.log("submitted", stage="train", block=b.id)
+        ready, _ = ray.wait(list(inflight), num_returns=1, timeout=1.0)
+        for ref in ready:
+            bid, a = inflight.pop(ref)
+            try:
+                out[bid] = ray.get(ref)
+                free.append(a)
+            except RayTaskError as e:
+                msg = str(e.cause) if getattr(e, "cause", None) else str(e).splitlines()[-1]
+                out[bid] = f"error: {msg}"
+                journal.log("failed", stage="train", block=bid, error=msg)
+                free.append(a)
+            except RayActorError as e:
+                out[bid] = f"error: worker died and its retries ({cc.max_retries}) are spent: {str(e).splitlines()[0]}"
+                journal.log("failed", stage="train", block=bid, error=out[bid])
+                ray.kill(a)
+                free.append(new_actor())
+        if on_update:
+            on_update()
+    for a in free:
+        ray.kill(a)
+    return out
+
+
+def read_progress(run_dir: Path, plan) -> dict:
+    out = {}
+    for b in plan.blocks:
+        folder = Path(run_dir) / "blocks" / str(b.id)
+        if (folder / "result.json").is_file():
+            try:
+                r = json.loads((folder / "result.json").read_text())
+                out[b.id] = {"state": "done", "iteration": r["iterations"], "total": r["iterations"],
+                             "psnr": r.get("test_psnr")}
+                continue
+            except ValueError:
+                pass
+        p = folder / "progress.json"
+        if p.is_file():
+            try:
+                d = json.loads(p.read_text())
+                out[b.id] = {"state": "running", **d}
+            except ValueError:
+                out[b.id] = {"state": "running"}
+        else:
+            out[b.id] = {"state": "queued"}
+    return out
+
+
+def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, quiet: bool = False) -> dict:
+    from core.config import load_config
+    from core.scene import scene_from_config
+    from .dashboard import Dashboard, finalize
+    from .progress import LiveTable
+    cfg = load_config(config_path)
+    scene = scene_from_config(cfg)
+    run_dir = fresh_dir(cfg.output) if fresh else Path(cfg.output)
+    cfg.output = run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if rerun_url:
+        os.environ["GIGA_RERUN_URL"] = rerun_url
+    journal = Journal.open_new(run_dir)
+    journal.log("run_started", stage="run", config=str(Path(config_path).resolve()), run_dir=str(run_dir))
+    dash = Dashboard(run_dir, "driver", rerun_url)
+    t = {}
+    try:
+        t0 = time.time()
+        journal.log("stage_started", stage="plan")
+        plan = stage_plan(cfg, scene, run_dir, quiet=quiet)
+        t["plan"] = time.time() - t0
+        journal.log("stage_done", stage="plan", seconds=t["plan"], blocks=len(plan.blocks))
+        from planner.align import apply
+        from worker.train import aligned_views
+        pts = apply(plan.T, scene.points)
+        zr = (np.quantile(pts, 0.01, 0), np.quantile(pts, 0.99, 0))
+        dash.scene(pts, scene.colors, aligned_views(scene, plan.T, range(len(scene.cameras))),
+                   [c.name for c in scene.cameras])
+        table = LiveTable(plan, run_dir, disabled=quiet)
+        last = [0.0]
+
+        def update():
+            if time.time() - last[0] < 2:
+                return
+            last[0] = time.time()
+            prog = read_progress(run_dir, plan)
+            dash.cells(plan, {k: v["state"] for k, v in prog.items()}, zr)
+            table.update(prog)
+
+        t0 = time.time()
+        journal.log("stage_started", stage="train")
+        with table:
+            connect(cfg.cluster)
+            results = train_blocks(cfg, config_path, plan, run_dir, journal, on_update=update)
+            last[0] = 0
+            update()
+        t["train"] = time.time() - t0
+        failed = {k: v for k, v in results.items() if isinstance(v, str)}
+        dash.cells(plan, {b.id: ("failed" if b.id in failed else "done") for b in plan.blocks}, zr)
+        if failed:
+            journal.log("run_failed", stage="train", failed=failed)
+            raise RunFailed("; ".join(f"block {k}: {v}" for k, v in sorted(failed.items())) +
+                            f"\nrerun the same command to resume ({run_dir})")
+        journal.log("stage_done", stage="train", seconds=t["train"])
+        t0 = time.time()
+        journal.log("stage_started", stage="merge")
+        stage_merge(cfg, scene, plan, run_dir, quiet=quiet)
+        t["merge"] = time.time() - t0
+        journal.log("stage_done", stage="merge", seconds=t["merge"])
+        _log_outputs(dash, run_dir)
+        t0 = time.time()
+        journal.log("stage_started", stage="eval")
+        metrics = stage_eval(cfg, scene, plan, run_dir, quiet=quiet)
+        t["eval"] = time.time() - t0
+        metrics["stage_seconds"] = t
+        from core.atomic import write_json
+        write_json(run_dir / "metrics.json", metrics)
+        journal.log("stage_done", stage="eval", seconds=t["eval"], psnr=metrics.get("psnr"))
+        journal.log("run_done", stage="run", seconds=sum(t.values()))
+        return {"run_dir": str(run_dir), "metrics": metrics}
+    finally:
+        dash.close()
+        journal.close()
+        try:
+            finalize(run_dir)
+        except Exception as e:   # the per-process recordings stay in RUN_DIR/rerun
+            log.warning("could not merge rerun recordings: %s", e)
+
+
+def _log_outputs(dash, run_dir: Path):
+    import open3d as o3d
+    from merger.ply import read_ply
+    g = read_ply(run_dir / "merged" / "gaussians.ply")
+    T = np.asarray(json.loads((run_dir / "plan" / "plan.json").read_text())["alignment"])
+    sel = slice(None, None, max(1, len(g["means"]) // 200000))
+    dash.gaussians(g["means"][sel] @ T[:3, :3].T + T[:3, 3], g["colors"][sel])
+    m = o3d.io.read_triangle_mesh(str(run_dir / "merged" / "mesh_clean.ply"))
+    m.transform(T)
+    dash.mesh(np.asarray(m.vertices), np.asarray(m.triangles), np.asarray(m.vertex_colors))

@@ -1,0 +1,66 @@
+"""`status`: fold every journal event of a run into a table of blocks and stages."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .journal import read_events
+
+
+def summarize(run_dir: Path) -> dict:
+    ev = read_events(run_dir)
+    blocks: dict = {}
+    stages: dict = {}
+    for e in ev:
+        b, k = e.get("block"), e["event"]
+        if b is not None:
+            s = blocks.setdefault(int(b), {"block": int(b), "state": "queued", "attempts": 0, "iteration": None,
+                                           "total": None, "psnr": None, "host": None, "device": None,
+                                           "started": None, "finished": None, "error": None, "resumed_from": None})
+            if k in ("started", "retried"):
+                s.update(state="running", attempts=s["attempts"] + 1, host=e.get("host"), device=e.get("device"),
+                         resumed_from=e.get("resumed_from"))
+                s["started"] = s["started"] or e["time"]
+            elif k == "progress":
+                s.update(iteration=e.get("iteration"), total=e.get("total"), psnr=e.get("psnr"))
+                if s["state"] == "queued":
+                    s["state"] = "running"
+            elif k == "done":
+                s.update(state="done", finished=e["time"], psnr=e.get("test_psnr", s["psnr"]), error=None)
+            elif k == "failed":
+                s.update(state="failed", error=e.get("error"))
+            elif k == "skipped":
+                s.update(state="done")
+        st = e.get("stage")
+        if st and b is None:
+            g = stages.setdefault(st, {"stage": st, "state": "pending", "seconds": None})
+            if k == "stage_started":
+                g["state"] = "running"
+            elif k == "stage_done":
+                g.update(state="done", seconds=e.get("seconds"))
+            elif k in ("run_failed",):
+                g["state"] = "failed"
+    for s in blocks.values():
+        if s["started"] and s["finished"]:
+            s["seconds"] = s["finished"] - s["started"]
+    return {"run_dir": str(run_dir), "events": len(ev), "blocks": [blocks[k] for k in sorted(blocks)],
+            "stages": list(stages.values())}
+
+
+def render_table(s: dict):
+    from rich.console import Console
+    from rich.table import Table
+    c = Console()
+    t = Table(title=f"blocks of {s['run_dir']}")
+    for col in ("block", "state", "attempts", "iteration", "PSNR", "host", "device", "error"):
+        t.add_column(col)
+    for b in s["blocks"]:
+        it = f"{b['iteration']}/{b['total']}" if b["iteration"] is not None else ""
+        t.add_row(str(b["block"]), b["state"], str(b["attempts"]), it, f"{b['psnr']:.2f}" if b["psnr"] else "",
+                  b["host"] or "", b["device"] or "", (b["error"] or "")[:60])
+    c.print(t)
+    t2 = Table(title="stages")
+    for col in ("stage", "state", "seconds"):
+        t2.add_column(col)
+    for g in s["stages"]:
+        t2.add_row(g["stage"], g["state"], f"{g['seconds']:.1f}" if g["seconds"] else "")
+    c.print(t2)

@@ -1,0 +1,78 @@
+"""The Ray actor that trains blocks. Its state is all on disk: a restarted actor re-reads the
+config and the scene and `train_block` resumes from the block's last checkpoint."""
+from __future__ import annotations
+
+import os
+import socket
+import time
+from pathlib import Path
+
+from core.atomic import write_json
+
+
+class BlockWorker:
+    def __init__(self, config_path: str, run_dir: str, threads: int):
+        import torch
+        self.config_path, self.run_dir, self.threads = config_path, Path(run_dir), threads
+        torch.set_num_threads(max(1, threads))
+        self._cfg = self._scene = None
+
+    def _load(self):
+        if self._cfg is None:
+            from core.config import load_config
+            from core.scene import scene_from_config
+            self._cfg = load_config(self.config_path)
+            self._cfg.output = self.run_dir
+            self._scene = scene_from_config(self._cfg, check_images=False)
+        return self._cfg, self._scene
+
+    def train(self, block_id: int) -> dict:
+        import ray
+        import torch
+        from orchestrator.dashboard import Dashboard
+        from orchestrator.journal import Journal
+        from worker.train import train_block
+        cfg, scene = self._load()
+        folder = self.run_dir / "blocks" / str(block_id)
+        folder.mkdir(parents=True, exist_ok=True)
+        attempts = folder / "attempts"
+        n = int(attempts.read_text()) + 1 if attempts.exists() else 1
+        attempts.write_text(str(n))
+        ckpt_iter = None
+        if (folder / "ckpt.pt").exists():
+            from worker.checkpoint import load
+            try:
+                ckpt_iter = int(load(folder / "ckpt.pt")["iteration"])
+            except Exception:
+                ckpt_iter = None
+        journal = Journal.open_new(folder)
+        ctx = ray.get_runtime_context()
+        gpu = ray.get_gpu_ids()
+        device = f"cuda:{gpu[0]}" if gpu and torch.cuda.is_available() else ("gpu-slot " + str(gpu[0]) if gpu else "cpu")
+        where = {"block": block_id, "node_id": ctx.get_node_id(), "host": socket.gethostname(), "device": device,
+                 "attempt": n, "threads": torch.get_num_threads()}
+        journal.log("retried" if n > 1 else "started", **where, resumed_from=ckpt_iter)
+        dash = Dashboard(self.run_dir, f"block-{block_id}")
+        t0 = time.time()
+
+        def progress(ev: dict):
+            if ev["event"] == "render":
+                dash.renders(block_id, ev["iteration"], ev["color"], ev["depth"], ev["normal"])
+                return
+            if ev["event"] == "progress":
+                write_json(folder / "progress.json", {**ev, "pid": os.getpid(), "host": where["host"],
+                                                      "attempt": n, "time": time.time()})
+                dash.progress(block_id, ev)
+            journal.log(ev["event"], **{k: v for k, v in ev.items() if k != "event"}, block=block_id)
+
+        try:
+            result = train_block(self.run_dir / "plan", block_id, scene, cfg, folder, progress=progress)
+        except Exception as e:
+            journal.log("failed", block=block_id, error=f"{type(e).__name__}: {e}", attempt=n)
+            raise
+        finally:
+            dash.close()
+        journal.log("done", block=block_id, seconds=time.time() - t0, test_psnr=result.get("test_psnr"),
+                    attempt=n, host=where["host"], node_id=where["node_id"])
+        journal.close()
+        return {**result, "host": where["host"], "node_id": where["node_id"], "attempt": n}

@@ -1,0 +1,127 @@
+"""Config schema, `validate` and `inspect` on good and broken inputs."""
+import json
+import shutil
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from conftest import BRIGHTON, ROOT
+from orchestrator.cli import app
+
+runner = CliRunner()
+
+
+def cfg_for(tmp_path, colmap, images, **scene):
+    p = tmp_path / "scene.yaml"
+    p.write_text(yaml.safe_dump({"scene": {"colmap": str(colmap), "images": str(images), **scene},
+                                 "output": "out"}))
+    return p
+
+
+def test_help_lists_commands():
+    r = runner.invoke(app, ["--help"])
+    assert r.exit_code == 0
+    for c in ("run", "plan", "train-block", "validate", "inspect", "status", "eval", "view", "submit",
+              "demo", "demo-scene"):
+        assert c in r.output
+
+
+def test_no_args_shows_help():
+    r = runner.invoke(app, [])
+    assert "Usage" in r.output
+
+
+def test_validate_and_inspect_demo(demo_scene_dir, tmp_path):
+    p = cfg_for(tmp_path, demo_scene_dir / "sparse" / "0", demo_scene_dir / "images")
+    r = runner.invoke(app, ["validate", str(p)])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["inspect", str(p), "--json"])
+    info = json.loads(r.stdout)
+    n_img = len(list((demo_scene_dir / "images").glob("*.png")))
+    assert info["images"] == info["registered_images"] == n_img
+    assert info["camera_models"] == ["PINHOLE"] and info["points"] > 1000
+    assert all(lo < hi for lo, hi in zip(info["bbox"]["min"], info["bbox"]["max"]))
+
+
+def test_inspect_brighton():
+    r = runner.invoke(app, ["inspect", str(ROOT / "configs" / "brighton_beach.yaml"), "--json"])
+    assert r.exit_code == 0, r.output
+    info = json.loads(r.stdout)
+    assert info["registered_images"] == 18 and info["points"] == 3390 and info["camera_models"] == ["SIMPLE_RADIAL"]
+
+
+def test_paths_relative_to_yaml(demo_scene_dir, tmp_path):
+    sub = tmp_path / "cfgs"
+    sub.mkdir()
+    shutil.copytree(demo_scene_dir, tmp_path / "scene")
+    p = sub / "s.yaml"
+    p.write_text(yaml.safe_dump({"scene": {"colmap": "../scene/sparse/0", "images": "../scene/images"}}))
+    from core.config import load_config
+    c = load_config(p)
+    assert c.scene.colmap == (tmp_path / "scene" / "sparse" / "0").resolve()
+
+
+def test_unknown_key_and_negative_downscale(demo_scene_dir, tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text(yaml.safe_dump({"scene": {"colmap": "x", "images": "y", "downscale": -2, "tset_every": 3},
+                                 "trian": {"iterations": 5}}))
+    r = runner.invoke(app, ["validate", str(p)])
+    assert r.exit_code == 2
+    err = r.stderr
+    assert str(p) in err
+    assert "scene.downscale" in err and "-2" in err
+    assert "scene.tset_every" in err and "trian" in err
+
+
+def test_missing_image(demo_scene_dir, tmp_path):
+    scene = tmp_path / "scene"
+    shutil.copytree(demo_scene_dir, scene)
+    victim = sorted((scene / "images").glob("*.png"))[3]
+    victim.unlink()
+    p = cfg_for(tmp_path, scene / "sparse" / "0", scene / "images")
+    r = runner.invoke(app, ["validate", str(p)])
+    assert r.exit_code == 2 and victim.name in r.stderr
+
+
+def test_unreadable_image(demo_scene_dir, tmp_path):
+    scene = tmp_path / "scene"
+    shutil.copytree(demo_scene_dir, scene)
+    victim = sorted((scene / "images").glob("*.png"))[1]
+    victim.write_bytes(b"not a png")
+    p = cfg_for(tmp_path, scene / "sparse" / "0", scene / "images")
+    r = runner.invoke(app, ["validate", str(p)])
+    assert r.exit_code == 2 and victim.name in r.stderr and "unreadable" in r.stderr
+
+
+def test_corrupt_binary(demo_scene_dir, tmp_path):
+    scene = tmp_path / "scene"
+    shutil.copytree(demo_scene_dir, scene)
+    f = scene / "sparse" / "0" / "images.bin"
+    f.write_bytes(f.read_bytes()[:100])
+    p = cfg_for(tmp_path, scene / "sparse" / "0", scene / "images")
+    r = runner.invoke(app, ["validate", str(p)])
+    assert r.exit_code == 2 and "sparse/0" in r.stderr and "cannot read" in r.stderr
+
+
+def test_empty_model(tmp_path):
+    import pycolmap
+    d = tmp_path / "empty"
+    d.mkdir()
+    pycolmap.Reconstruction().write(str(d))
+    (tmp_path / "imgs").mkdir()
+    p = cfg_for(tmp_path, d, tmp_path / "imgs")
+    r = runner.invoke(app, ["validate", str(p)])
+    assert r.exit_code == 2 and str(d) in r.stderr and "no registered images" in r.stderr
+
+
+def test_missing_model_folder(tmp_path):
+    p = cfg_for(tmp_path, tmp_path / "nope", tmp_path)
+    r = runner.invoke(app, ["validate", str(p)])
+    assert r.exit_code == 2 and "nope" in r.stderr
+
+
+def test_reject_distortion_when_asked():
+    from core.scene import SceneError, load_scene
+    with pytest.raises(SceneError, match="SIMPLE_RADIAL"):
+        load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", distorted="reject")

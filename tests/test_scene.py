@@ -1,0 +1,113 @@
+"""The scene model on real data (brighton_beach, undistorted) and on the demo scene."""
+import json
+
+import numpy as np
+import pytest
+
+from conftest import BRIGHTON
+from core.scene import ImageCache, load_scene
+
+
+def reprojection_errors(scene):
+    errs = []
+    for ci, cam in enumerate(scene.cameras):
+        sel = np.where(scene.track_cams == ci)[0]
+        pidx = np.searchsorted(scene.track_offsets, sel, side="right") - 1
+        uv, z = cam.project(scene.points[pidx])
+        assert (z > 0).all()
+        errs.append(np.linalg.norm(uv - scene.track_xy[sel], axis=1))
+    return np.concatenate(errs)
+
+
+@pytest.mark.parametrize("folder", ["0", "0_txt"])
+def test_brighton_undistorted_reprojection(folder):
+    s = load_scene(BRIGHTON / "sparse" / folder, BRIGHTON / "images")
+    assert len(s.cameras) == 18 and s.cameras[0].undistort is not None
+    e = reprojection_errors(s)
+    assert np.median(e) < 1.0 and np.percentile(e, 95) < 2.0
+    img = s.image(0)
+    assert img.shape == (s.cameras[0].height, s.cameras[0].width, 3) and 0.05 < img.mean() < 0.95
+
+
+def test_brighton_undistortion_straightens_image_points():
+    """Undistorted observations fit a pinhole projection better than the raw ones do."""
+    import pycolmap
+    rec = pycolmap.Reconstruction(str(BRIGHTON / "sparse" / "0"))
+    s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images")
+    e_und = np.median(reprojection_errors(s))
+    cam = rec.cameras[1]
+    f, cx, cy = cam.params[:3]
+    K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]])
+    raw_err = []
+    for im in rec.images.values():
+        R, t = im.cam_from_world().rotation.matrix(), im.cam_from_world().translation
+        for p2 in im.points2D:
+            if p2.has_point3D():
+                X = rec.points3D[p2.point3D_id].xyz
+                x = K @ (R @ X + t)
+                raw_err.append(np.linalg.norm(x[:2] / x[2] - p2.xy))
+    assert e_und < np.median(raw_err)
+
+
+def test_downscale(tmp_path):
+    s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=4)
+    c = s.cameras[0]
+    img = s.image(0)
+    assert img.shape == (c.height, c.width, 3) and c.width == 400
+    e = reprojection_errors(s)
+    assert np.median(e) < 0.5
+
+
+def test_image_cache_is_bounded():
+    s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=2, cache_mb=8)
+    for i in range(len(s.cameras)):
+        s.image(i)
+    one = s.image(0).nbytes
+    assert s.cache.nbytes <= 8 * 2 ** 20 + one and len(s.cache) < len(s.cameras)
+    a = s.image(5)
+    assert s.image(5) is a        # a hit returns the cached array
+
+
+def test_demo_scene_colmap_exact(demo_scene_dir):
+    import pycolmap
+    rec = pycolmap.Reconstruction(str(demo_scene_dir / "sparse" / "0"))
+    assert rec.compute_mean_reprojection_error() < 1e-6
+    assert rec.num_points3D() > 5000 and rec.compute_mean_track_length() > 3
+    s = load_scene(demo_scene_dir / "sparse" / "0", demo_scene_dir / "images")
+    assert reprojection_errors(s).max() < 1e-6
+
+
+def test_demo_gt_mesh_matches_rendered_depth(demo_scene_dir):
+    """Sparse points lie on the GT mesh, and ray-cast depth of the GT mesh equals the point depths."""
+    import open3d as o3d
+    mesh = o3d.io.read_triangle_mesh(str(demo_scene_dir / "gt_mesh.ply"))
+    s = load_scene(demo_scene_dir / "sparse" / "0", demo_scene_dir / "images")
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    d = rs.compute_distance(o3d.core.Tensor(s.points.astype(np.float32))).numpy()
+    assert np.percentile(d, 99) < 1e-3
+    cam = s.cameras[0]
+    sel = np.where(s.track_cams == 0)[0]
+    pidx = np.searchsorted(s.track_offsets, sel, side="right") - 1
+    X = s.points[pidx]
+    c = cam.center
+    dirs = (X - c) / np.linalg.norm(X - c, axis=1, keepdims=True)
+    th = rs.cast_rays(o3d.core.Tensor(np.concatenate([np.broadcast_to(c, dirs.shape), dirs], 1).astype(np.float32)))["t_hit"].numpy()
+    assert np.abs(th - np.linalg.norm(X - c, axis=1)).max() < 1e-2
+
+
+def test_demo_scene_nuisances_and_determinism(demo_scene_dir, tmp_path):
+    info = json.loads((demo_scene_dir / "demo.json").read_text())
+    up = np.array(info["up"])
+    assert np.degrees(np.arccos(abs(up[2]))) > 5            # not a coordinate axis
+    g = np.array(info["gains"])
+    assert g.max() - g.min() > 0.1                          # exposure differs per image
+    from core.demo_scene import DemoSpec, write_demo_scene
+    from conftest import TINY
+    a, b = tmp_path / "a", tmp_path / "b"
+    write_demo_scene(a, DemoSpec(**TINY)); write_demo_scene(b, DemoSpec(**TINY))
+    for f in sorted((a / "images").iterdir()):
+        assert f.read_bytes() == (b / "images" / f.name).read_bytes()
+    c = tmp_path / "c"
+    write_demo_scene(c, DemoSpec(**{**TINY, "seed": 1}))
+    assert (a / "images" / "img_0000.png").read_bytes() != (c / "images" / "img_0000.png").read_bytes()

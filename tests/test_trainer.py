@@ -1,0 +1,117 @@
+"""Block trainer: LOD masking, growing / pruning, checkpoints and exact resume."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import write_config
+from planner.anchors import Levels
+from worker.densify import DensifyStats, grow_and_prune
+from worker.model import AnchorModel
+from worker.optim import make_optimizer
+from worker.train import level_fn
+
+LV = Levels(K=3, v0=1.0, fork=2, d_min=5.0, d_max=40.0)
+
+
+def model_at(xyz, level):
+    xyz = torch.tensor(xyz, dtype=torch.float32)
+    level = torch.tensor(level)
+    return AnchorModel(xyz, level, torch.from_numpy(LV.voxel(level.numpy())).float(), feat_dim=8, n_offsets=4)
+
+
+def test_level_masking_and_frustum():
+    m = model_at([[0, 0, 10], [0, 0, 10.1], [0, 0, 10.2], [0, 0, -10], [100, 0, 10]], [0, 1, 2, 0, 0])
+    vm = torch.eye(4); K = torch.tensor([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    f = level_fn(LV)
+    assert f(torch.tensor([10.0])).item() == 2 and f(torch.tensor([20.0])).item() == 1 and f(torch.tensor([40.0])).item() == 0
+    near = m.visible_anchors(torch.zeros(3), vm, K, 64, 48, f).tolist()
+    assert near == [0, 1, 2]                      # behind and off-screen anchors are culled
+    far_vm = torch.eye(4); far_vm[2, 3] = 10.0    # camera 10 m further back: d ~ 20 -> level <= 1
+    far = m.visible_anchors(torch.tensor([0, 0, -10.0]), far_vm, K, 64, 48, f).tolist()
+    assert far == [0, 1]
+
+
+def test_grow_and_prune():
+    m = model_at([[0.5, 0.5, 0.5], [5.5, 0.5, 0.5], [9.5, 9.5, 0.5]], [0, 0, 0])
+    with torch.no_grad():
+        m.offsets[0, 2] = torch.tensor([1.0, 0, 0])      # Gaussian at x=1.5: a new voxel at level 0
+    opt = make_optimizer(m, None)
+    m.anchor_feat.grad = torch.ones_like(m.anchor_feat)
+    m.scaling.grad = torch.ones_like(m.scaling)
+    m.offsets.grad = torch.ones_like(m.offsets)
+    opt.step()
+    before = opt.state[m.anchor_feat]["exp_avg"].clone()
+    st = DensifyStats(3, 4)
+    st.denom[:] = 100; st.anchor_denom[:] = 100
+    st.grad[0, 2] = 100 * 1e-3                              # mean grad 1e-3 > threshold
+    st.opacity[:] = 100 * 0.5
+    st.opacity[2] = 100 * 0.001                             # anchor 2 nearly transparent
+    info = grow_and_prune(m, opt, st, LV, every=100, grad_threshold=2e-4, prune_opacity=0.005, min_anchors=1)
+    assert info["pruned"] == 1 and info["grown"] >= 1
+    xyz = m.xyz.tolist()
+    assert [1.5, 0.5, 0.5] in xyz and [9.5, 9.5, 0.5] not in xyz
+    ea = opt.state[m.anchor_feat]["exp_avg"]
+    assert ea.shape[0] == m.num_anchors == len(m.level)
+    assert torch.equal(ea[:2], before[:2])                 # kept anchors keep their moments
+    assert (ea[2:] == 0).all()                             # new anchors start from zero
+    n = m.num_anchors
+    st2 = DensifyStats(n, 4); st2.denom[:] = 100; st2.anchor_denom[:] = 100; st2.opacity[:] = 50
+    st2.grad[0, 2] = 100 * 1e-3
+    info2 = grow_and_prune(m, opt, st2, LV, every=100, grad_threshold=2e-4, prune_opacity=0.005, min_anchors=1)
+    assert info2["grown"] == 0 or [1.5, 0.5, 0.5] not in m.xyz.tolist()[n:]   # no duplicate anchor
+
+
+@pytest.fixture()
+def tiny_run(tiny_scene, tmp_path):
+    from core.config import load_config
+    from core.scene import scene_from_config
+    from orchestrator.stages import stage_plan
+    cfgp = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run",
+                        train={"iterations": 30, "checkpoint_every": 15, "densify_every": 10,
+                               "densify_from": 0.1, "local_from": 0.3, "multiview_from": 0.5, "n_offsets": 4})
+    cfg = load_config(cfgp)
+    scene = scene_from_config(cfg)
+    stage_plan(cfg, scene, cfg.output, quiet=True)
+    return cfg, scene, cfg.output
+
+
+def test_resume_matches_uninterrupted_run(tiny_run, tmp_path):
+    from worker.checkpoint import load
+    from worker.train import train_block
+    cfg, scene, run = tiny_run
+    torch.set_num_threads(1)
+    a = tmp_path / "a"; b = tmp_path / "b"
+    events = []
+    ra = train_block(run / "plan", 0, scene, cfg, a, progress=events.append)
+    assert {"checkpoint", "progress", "render"} <= {e["event"] for e in events}
+    part = train_block(run / "plan", 0, scene, cfg, b, stop_at=15)
+    assert part == {"stopped_at": 15}
+    assert load(b / "ckpt.pt")["iteration"] == 15
+    rb = train_block(run / "plan", 0, scene, cfg, b)
+    assert rb["resumed_from"] == 15 and ra["resumed_from"] == 0
+    ca, cb = load(a / "ckpt.pt"), load(b / "ckpt.pt")
+    assert ca["iteration"] == cb["iteration"] == 30
+    for k, v in ca["model"].items():
+        assert torch.equal(v, cb["model"][k]), k
+    assert ra["test_psnr"] == rb["test_psnr"]
+    assert json.loads((b / "result.json").read_text())["iterations"] == 30
+
+
+def test_checkpoint_from_other_config_is_refused(tiny_run, tmp_path):
+    from worker.checkpoint import CheckpointError
+    from worker.train import train_block
+    cfg, scene, run = tiny_run
+    out = tmp_path / "c"
+    train_block(run / "plan", 0, scene, cfg, out, stop_at=15)
+    ck = torch.load(out / "ckpt.pt", weights_only=True)      # safe loading works
+    assert ck["format"].startswith("giga-block-ckpt")
+    cfg2 = cfg.model_copy(deep=True)
+    cfg2.train.lambda_ncc = 0.5
+    with pytest.raises(CheckpointError, match="another train config"):
+        train_block(run / "plan", 0, scene, cfg2, out)
+    (out / "ckpt.pt").write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="unreadable"):
+        train_block(run / "plan", 0, scene, cfg, out)

@@ -73,7 +73,7 @@ def mesh_metrics(mesh, gt, region_lo: np.ndarray, region_hi: np.ndarray, n: int 
     d_gp = _dist_to_mesh(mesh, g)        # recall: GT -> predicted
     extent = float(np.linalg.norm(g.max(0) - g.min(0))) if len(g) else 0.0
     tau = 1.5 * mean_nn_spacing(g) if len(g) > 1 else 0.0
-    out = {"tau": tau, "chamfer": float((d_pg.mean() + d_gp.mean()) / 2) if len(p) and len(g) else None,
+    out = {"tau": tau, "chamfer": float((d_pg.mean() + d_gp.mean()) / 2) if len(p) and len(g) and len(mesh.triangles) else None,
            "n_gt": int(len(g)), "n_pred": int(len(p))}
     for name, t in (("tau", tau), ("0.5pct", 0.005 * extent), ("1pct", 0.01 * extent)):
         P = float((d_pg < t).mean()) if len(p) else 0.0

@@ -124,6 +124,8 @@ def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max):
 def weld(parts, voxel):
     """Join tile meshes; vertices closer than 1e-3 voxel are one vertex."""
     import open3d as o3d
+    if not parts:
+        return o3d.geometry.TriangleMesh()
     Vs, Fs, Cs, off = [], [], [], 0
     for V, F, C in parts:
         Vs.append(V); Cs.append(C); Fs.append(F + off); off += len(V)
@@ -155,6 +157,8 @@ def fuse(frames: list[Frame], voxel: float, trunc: float, budget_mb: float, dept
         if progress:
             progress(k + 1, len(tiles))
     mesh = weld(parts, voxel)
+    if len(mesh.triangles) == 0:
+        log.warning("TSDF fusion produced no surface (too little opaque depth: train longer?)")
     return mesh, {"tiles": len(tiles), "max_blocks_per_tile": max_blocks, "voxel": voxel, "trunc": trunc}
 
 

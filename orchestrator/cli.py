@@ -114,8 +114,9 @@ def _summary(out: dict):
                    f"({len(m['views'])} views, renders in {rd / 'eval' / 'renders'})")
     if "mesh" in m:
         mm = m["mesh"]
+        ch = f"{mm['chamfer']:.3f}" if mm.get("chamfer") is not None else "n/a"
         typer.echo(f"mesh vs GT      F-score {mm['fscore@tau']:.3f} at tau={mm['tau']:.3f} "
-                   f"(P {mm['precision@tau']:.3f}, R {mm['recall@tau']:.3f}), Chamfer {mm['chamfer']:.3f}")
+                   f"(P {mm['precision@tau']:.3f}, R {mm['recall@tau']:.3f}), Chamfer {ch}")
     typer.echo(f"metrics         {rd / 'metrics.json'}")
 
 

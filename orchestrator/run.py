@@ -28,8 +28,9 @@ def connect(cluster_cfg):
     if ray.is_initialized():
         return False
     env = {"env_vars": {"RAY_AUTH_MODE": os.environ.get("RAY_AUTH_MODE", "token")}}
-    if cluster_cfg.address:
-        ray.init(address=cluster_cfg.address, runtime_env=env, log_to_driver=False)
+    address = cluster_cfg.address or os.environ.get("RAY_ADDRESS", "")   # inside a Ray job: its cluster
+    if address:
+        ray.init(address=address, runtime_env=env, log_to_driver=False)
         return True
     ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False, runtime_env=env)
     return True
@@ -222,5 +223,7 @@ def _log_outputs(dash, run_dir: Path):
     sel = slice(None, None, max(1, len(g["means"]) // 200000))
     dash.gaussians(g["means"][sel] @ T[:3, :3].T + T[:3, 3], g["colors"][sel])
     m = o3d.io.read_triangle_mesh(str(run_dir / "merged" / "mesh_clean.ply"))
+    if len(m.triangles) == 0:
+        return
     m.transform(T)
     dash.mesh(np.asarray(m.vertices), np.asarray(m.triangles), np.asarray(m.vertex_colors))

@@ -33,11 +33,11 @@ def summarize(run_dir: Path) -> dict:
         st = e.get("stage")
         if st and b is None:
             g = stages.setdefault(st, {"stage": st, "state": "pending", "seconds": None})
-            if k == "stage_started":
+            if k in ("stage_started", "run_started"):
                 g["state"] = "running"
-            elif k == "stage_done":
+            elif k in ("stage_done", "run_done"):
                 g.update(state="done", seconds=e.get("seconds"))
-            elif k in ("run_failed",):
+            elif k == "run_failed":
                 g["state"] = "failed"
     for s in blocks.values():
         if s["started"] and s["finished"]:

@@ -28,9 +28,11 @@ def connect(cluster_cfg):
     if ray.is_initialized():
         return False
     env = {"env_vars": {"RAY_AUTH_MODE": os.environ.get("RAY_AUTH_MODE", "token")}}
-    address = cluster_cfg.address or os.environ.get("RAY_ADDRESS", "")   # inside a Ray job: its cluster
-    if address:
-        ray.init(address=address, runtime_env=env, log_to_driver=False)
+    if cluster_cfg.address:
+        ray.init(address=cluster_cfg.address, runtime_env=env, log_to_driver=False)
+        return True
+    if os.environ.get("RAY_ADDRESS"):       # inside a Ray job: its cluster and its runtime env
+        ray.init(address=os.environ["RAY_ADDRESS"], log_to_driver=False)
         return True
     ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False, runtime_env=env)
     return True
@@ -94,17 +96,24 @@ def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, 
             bid, a = inflight.pop(ref)
             try:
                 out[bid] = ray.get(ref)
-                free.append(a)
+                idle = a
             except RayTaskError as e:
                 msg = str(e.cause) if getattr(e, "cause", None) else str(e).splitlines()[-1]
                 out[bid] = f"error: {msg}"
                 journal.log("failed", stage="train", block=bid, error=msg)
-                free.append(a)
+                idle = a
             except RayActorError as e:
                 out[bid] = f"error: worker died and its retries ({cc.max_retries}) are spent: {str(e).splitlines()[0]}"
                 journal.log("failed", stage="train", block=bid, error=out[bid])
                 ray.kill(a)
-                free.append(new_actor())
+                idle = new_actor() if queue else None
+            # an idle actor keeps its CPUs / GPU: release it once nothing is left to hand out, so
+            # that a restarting actor elsewhere can be placed
+            if idle is not None:
+                if queue:
+                    free.append(idle)
+                else:
+                    ray.kill(idle)
         if on_update:
             on_update()
     for a in free:

@@ -18,8 +18,15 @@ def submit_job(config: Path, address: str, wait: bool = True, python: str | None
     client = JobSubmissionClient(address)
     py = python or sys.executable
     entry = f"{py} -m orchestrator.cli run {Path(config).resolve()} --quiet"
-    job = client.submit_job(entrypoint=entry, runtime_env={
-        "env_vars": {"RAY_AUTH_MODE": "token", "PYTHONPATH": str(REPO)}})
+    for attempt in range(60):     # a freshly started head needs a few seconds for its job agent
+        try:
+            job = client.submit_job(entrypoint=entry, runtime_env={
+                "env_vars": {"RAY_AUTH_MODE": "token", "PYTHONPATH": str(REPO)}})
+            break
+        except RuntimeError as e:
+            if "No available agent" not in str(e) or attempt == 59:
+                raise
+            time.sleep(1.0)
     print(job, flush=True)
     if not wait:
         return 0

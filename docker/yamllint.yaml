@@ -1,0 +1,5 @@
+extends: default
+rules:
+  line-length: {max: 160}
+  document-start: disable
+  comments: {min-spaces-from-content: 1}

@@ -1,0 +1,142 @@
+"""Merger: exact union of core anchors, PLY export that renders like the model, tiled TSDF equal
+to the single-grid result, and bad inputs that leave the old merge intact."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import write_config
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_scene, tmp_path_factory):
+    from core.config import load_config
+    from core.scene import scene_from_config
+    from orchestrator.stages import stage_plan
+    from worker.train import train_block
+    tmp = tmp_path_factory.mktemp("merge")
+    cfgp = write_config(tmp / "s.yaml", tiny_scene, tmp / "run",
+                        train={"iterations": 120, "densify_every": 20, "densify_from": 0.2, "multiview_from": 0.9})
+    cfg = load_config(cfgp)
+    scene = scene_from_config(cfg)
+    plan = stage_plan(cfg, scene, cfg.output, quiet=True)
+    for b in plan.blocks:
+        train_block(cfg.output / "plan", b.id, scene, cfg, cfg.output / "blocks" / str(b.id))
+    return cfg, scene, plan
+
+
+def test_merge_is_exact_union_of_core_anchors(trained):
+    from merger.merge import merge_blocks
+    from planner.cells import in_cell
+    from worker.checkpoint import load
+    cfg, scene, plan = trained
+    run = cfg.output
+    expanded = []
+    for b in plan.blocks:
+        z = np.load(run / "plan" / b.anchor_file)
+        expanded.append({tuple(np.round(x, 4)) for x in z["xyz"]})
+    assert expanded[0] & expanded[1], "blocks must share expanded anchors for this test to mean anything"
+    want = set()
+    for b in plan.blocks:       # every trained anchor (grown ones too) that lies in its own cell
+        xyz = load(run / "blocks" / str(b.id) / "ckpt.pt")["model"]["xyz"].numpy()
+        keep = in_cell(xyz[:, :2].astype(np.float64), (tuple(b.bounds.min), tuple(b.bounds.max)))
+        want |= {(b.id, tuple(np.round(x, 4))) for x in xyz[keep]}
+    merged = merge_blocks(run, cfg, plan)
+    got = [(i, tuple(np.round(x, 4))) for i, m in merged.blocks for x in m.xyz.numpy()]
+    assert len(got) == len(set(got)) == len(want) and set(got) == want
+    allxyz = [x for _, x in got]
+    assert len(allxyz) == len(set(allxyz))                  # no anchor kept by two blocks
+
+
+def test_ply_export_renders_like_the_model(trained, tmp_path):
+    from merger.merge import merge_blocks
+    from merger.ply import neutral_gaussians, read_ply, to_world, write_ply
+    from worker.render import rasterize
+    cfg, scene, plan = trained
+    merged = merge_blocks(cfg.output, cfg, plan)
+    g = neutral_gaussians(merged)
+    write_ply(tmp_path / "g.ply", to_world(g, plan.T))
+    head = (tmp_path / "g.ply").read_bytes()[:2000].decode(errors="ignore")
+    for f in ("f_dc_0", "f_rest_44", "opacity", "scale_2", "rot_3", "nx"):
+        assert f"property float {f}" in head
+    back = read_ply(tmp_path / "g.ply")
+    cam = scene.cameras[2]
+    vm_w = torch.tensor(cam.viewmat, dtype=torch.float32)
+    K = torch.tensor(cam.K, dtype=torch.float32)
+    t = lambda a: torch.tensor(a, dtype=torch.float32)
+    ply_img = rasterize(t(back["means"]), t(back["quats"]), t(back["scales"]), t(back["opacities"]), t(back["colors"]),
+                        vm_w, K, cam.width, cam.height).image
+    vm_al = torch.tensor(cam.viewmat @ np.linalg.inv(plan.T), dtype=torch.float32)
+    model_img = rasterize(g["means"], g["quats"], g["scales"], g["opacities"], g["colors"], vm_al, K,
+                          cam.width, cam.height).image
+    assert model_img.abs().sum() > 0
+    rel = ((ply_img - model_img).norm() / model_img.norm()).item()
+    assert rel < 1e-3
+
+
+def gt_frames(scene_dir, stride=1):
+    import open3d as o3d
+    from core.scene import load_scene
+    from merger.tsdf import Frame
+    s = load_scene(scene_dir / "sparse" / "0", scene_dir / "images")
+    mesh = o3d.io.read_triangle_mesh(str(scene_dir / "gt_mesh.ply"))
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    frames = []
+    for i, c in enumerate(s.cameras[::stride]):
+        u, v = np.meshgrid(np.arange(c.width) + 0.5, np.arange(c.height) + 0.5)
+        d = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(c.K).T   # z = 1 rays
+        dw = d @ c.R
+        n = np.linalg.norm(dw, axis=1)
+        rays = np.concatenate([np.broadcast_to(c.center, dw.shape), dw / n[:, None]], 1).astype(np.float32)
+        th = rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        z = np.where(np.isfinite(th), th / n, 0).reshape(c.height, c.width).astype(np.float32)
+        frames.append(Frame(z, s.image(i * stride), c.K, c.viewmat))
+    return frames, mesh
+
+
+def test_tiled_tsdf_equals_single_grid(tiny_scene):
+    from merger.evaluate import _dist_to_mesh, sample_mesh
+    from merger.tsdf import fuse
+    frames, gt = gt_frames(tiny_scene)
+    voxel, trunc = 0.25, 1.0
+    one, s1 = fuse(frames, voxel, trunc, budget_mb=4000, depth_max=80)
+    tiled, s2 = fuse(frames, voxel, trunc, budget_mb=40, depth_max=80)
+    assert s1["tiles"] == 1 and s2["tiles"] >= 4
+    F = np.sort(np.asarray(tiled.triangles), axis=1)
+    assert len(np.unique(F, axis=0)) == len(F)               # no duplicated faces
+    a, b = sample_mesh(one, 50000), sample_mesh(tiled, 50000)
+    tau = 0.05 * voxel
+    p = (_dist_to_mesh(one, b) < tau).mean(); r = (_dist_to_mesh(tiled, a) < tau).mean()
+    assert 2 * p * r / (p + r) > 0.99
+    # and the fused surface is the true one
+    assert np.median(_dist_to_mesh(gt, b)) < 0.5 * voxel
+    # welded: tile borders leave no open seam beyond what the single grid has
+    e1 = len(one.get_non_manifold_edges(allow_boundary_edges=False))
+    e2 = len(tiled.get_non_manifold_edges(allow_boundary_edges=False))
+    assert abs(e1 - e2) <= 0.01 * max(1, len(np.asarray(one.triangles)))
+
+
+def test_bad_block_inputs_keep_the_old_merge(trained, tmp_path):
+    from merger.merge import MergeError, merge_blocks
+    from orchestrator.stages import stage_merge
+    cfg, scene, plan = trained
+    run = tmp_path / "run"
+    shutil.copytree(cfg.output, run)
+    c = cfg.model_copy(deep=True); c.output = run
+    stage_merge(c, scene, plan, run, quiet=True)
+    before = (run / "merged" / "model.pt").read_bytes()
+    shutil.move(run / "blocks" / "1", tmp_path / "b1")
+    with pytest.raises(MergeError, match="blocks/1"):
+        stage_merge(c, scene, plan, run, force=True, quiet=True)
+    assert (run / "merged" / "model.pt").read_bytes() == before
+    shutil.move(tmp_path / "b1", run / "blocks" / "1")
+    (run / "blocks" / "0" / "ckpt.pt").write_bytes(b"\0" * 100)
+    with pytest.raises(MergeError, match="blocks/0"):
+        merge_blocks(run, c, plan)
+    with pytest.raises(MergeError):
+        stage_merge(c, scene, plan, run, force=True, quiet=True)
+    assert (run / "merged" / "model.pt").read_bytes() == before
+    assert not list(run.glob(".merged*"))                    # no temp folders left behind

@@ -1,8 +1,9 @@
 """Global TSDF fusion within a memory budget (Open3D VoxelBlockGrid).
 
-The aligned ground plane is cut into tiles; each tile is fused on its own with only the frames
-that see it and only depth samples within the tile plus a margin (truncation + 2 voxels), so the
-TSDF near a tile border equals the global one. Every tile uses the same global voxel lattice,
+The aligned ground plane is cut into tiles on the voxel-block lattice. A tile allocates only the
+voxel blocks near depth samples inside the tile plus a margin (truncation + two blocks), then
+integrates the full depth frames that see it into those blocks, so every voxel of the tile, and of
+its margin, receives exactly the updates (surface and free space) it gets in one global grid. Every tile uses the same global voxel lattice,
 keeps the triangles whose centroid lies in its own tile, and shared border vertices are welded:
 the joined mesh has no gaps and no duplicated faces. Tiles are split until their estimated voxel
 block count fits the budget."""
@@ -81,7 +82,7 @@ def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max):
                                         attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
                                         attr_channels=((1), (1), (3)), voxel_size=voxel,
                                         block_resolution=BLOCK_RES, block_count=int(block_count), device=dev)
-    margin = trunc + 2 * voxel
+    margin = trunc + 2 * voxel * BLOCK_RES
     lo, hi = a - margin, b + margin
     used = 0
     for f in frames:
@@ -96,8 +97,8 @@ def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max):
         if not inside.any():
             continue
         used += 1
-        depth = np.where(inside, d, 0).astype(np.float32)
-        dt = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth)))
+        alloc = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(np.where(inside, d, 0).astype(np.float32))))
+        dt = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d.astype(np.float32))))
         ct = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.color.astype(np.float32))))
         # Open3D samples pixel centres at integer coordinates; ours are at +0.5
         K = f.K.copy(); K[0, 2] -= 0.5; K[1, 2] -= 0.5
@@ -105,7 +106,7 @@ def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max):
         extr = o3c.Tensor(f.viewmat, o3c.float64)
         mult = float(trunc / voxel)   # Open3D takes the truncation in voxels
         try:
-            coords = vbg.compute_unique_block_coordinates(dt, intr, extr, 1.0, float(depth_max), mult)
+            coords = vbg.compute_unique_block_coordinates(alloc, intr, extr, 1.0, float(depth_max), mult)
         except RuntimeError:          # no block of this frame falls in range
             continue
         vbg.integrate(coords, dt, ct, intr, intr, extr, 1.0, float(depth_max), mult)

@@ -144,12 +144,19 @@ def weld(parts, voxel):
     return mesh
 
 
+def _rss_mb() -> float:
+    import psutil
+    return psutil.Process().memory_info().rss / 2 ** 20
+
+
 def fuse(frames: list[Frame], voxel: float, trunc: float, budget_mb: float, depth_max: float, progress=None):
-    """-> (Open3D mesh in the aligned frame, stats)."""
+    """-> (Open3D mesh in the aligned frame, stats). `budget_mb` bounds the whole process: the
+    grid of a tile gets what the process does not already use (plus room for the tile's mesh)."""
     pts = np.concatenate([_points(f) for f in frames]) if frames else np.zeros((0, 3))
     if len(pts) == 0:
         raise ValueError("TSDF fusion: no depth samples in any frame")
-    tiles, max_blocks = plan_tiles(pts, voxel, trunc, budget_mb)
+    grid_mb = max(16.0, (budget_mb - _rss_mb()) * 0.6)
+    tiles, max_blocks = plan_tiles(pts, voxel, trunc, grid_mb)
     parts = []
     for k, (a, b, need) in enumerate(tiles):
         part, used = fuse_tile(frames, a, b, voxel, trunc, max(1024, min(max_blocks, int(need * 1.5) + 1024)), depth_max)
@@ -160,10 +167,45 @@ def fuse(frames: list[Frame], voxel: float, trunc: float, budget_mb: float, dept
     mesh = weld(parts, voxel)
     if len(mesh.triangles) == 0:
         log.warning("TSDF fusion produced no surface (too little opaque depth: train longer?)")
-    return mesh, {"tiles": len(tiles), "max_blocks_per_tile": max_blocks, "voxel": voxel, "trunc": trunc}
+    return mesh, {"tiles": len(tiles), "max_blocks_per_tile": max_blocks, "voxel": voxel, "trunc": trunc,
+                  "grid_budget_mb": grid_mb}
+
+
+def raycast_depth(rs, K: np.ndarray, viewmat: np.ndarray, width: int, height: int):
+    """z-depth [H,W] (0 = no hit) and camera-space normals facing the camera [H,W,3] of the
+    meshes in an Open3D RaycastingScene, pixel centres at +0.5."""
+    import open3d as o3d
+    R, t = viewmat[:3, :3], viewmat[:3, 3]
+    c = -R.T @ t
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    d = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(K).T     # z = 1 rays
+    dw = d @ R
+    n = np.linalg.norm(dw, axis=1)
+    rays = np.concatenate([np.broadcast_to(c, dw.shape), dw / n[:, None]], 1).astype(np.float32)
+    hit = rs.cast_rays(o3d.core.Tensor(rays))
+    th = hit["t_hit"].numpy()
+    z = np.where(np.isfinite(th), th / n, 0).reshape(height, width).astype(np.float32)
+    nc = hit["primitive_normals"].numpy() @ R.T
+    nc = np.where((nc * d).sum(-1, keepdims=True) > 0, -nc, nc).reshape(height, width, 3)
+    return z, nc
+
+
+def frames_from_mesh(mesh, cameras, images=None) -> list[Frame]:
+    """Exact depth frames of a mesh by ray casting (cameras in the mesh's frame): fusing them is
+    the reference for what the TSDF should reproduce."""
+    import open3d as o3d
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    frames = []
+    for i, c in enumerate(cameras):
+        z, _ = raycast_depth(rs, c.K, c.viewmat, c.width, c.height)
+        col = images[i] if images is not None else np.full((c.height, c.width, 3), 0.5, np.float32)
+        frames.append(Frame(z, col, c.K, c.viewmat))
+    return frames
 
 
 def clean(mesh, min_fraction: float):
+    """Drop connected components with fewer than `min_fraction` of the triangles (floaters)."""
     import copy
     m = copy.deepcopy(mesh)
     if len(m.triangles) == 0:

@@ -34,7 +34,7 @@ def connect(cluster_cfg):
     if os.environ.get("RAY_ADDRESS"):       # inside a Ray job: its cluster and its runtime env
         ray.init(address=os.environ["RAY_ADDRESS"], log_to_driver=False)
         return True
-    ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False, runtime_env=env)
+    ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False, runtime_env=env)
     return True
 
 

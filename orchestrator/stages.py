@@ -177,10 +177,13 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
         if len(gt.triangles) == 0:
             raise ValueError(f"{cfg.scene.gt_mesh}: ground-truth mesh has no triangles")
         mesh = o3d.io.read_triangle_mesh(str(run_dir / "merged" / "mesh_clean.ply"))
-        # compare in the aligned frame, cropped to the observed region of the SfM points
+        # compare in the aligned frame, inside the survey area: the 1-99 % box of the SfM points
+        # cut to the ground box of the camera centres (the edges are seen only at grazing angles)
         gt.transform(plan.T); mesh.transform(plan.T)
         pts = apply(plan.T, scene.points)
-        lo, hi = np.quantile(pts, 0.01, 0), np.quantile(pts, 0.99, 0)
+        cc = apply(plan.T, np.stack([c.center for c in scene.cameras]))
+        lo = np.maximum(np.quantile(pts, 0.01, 0), cc.min(0))
+        hi = np.minimum(np.quantile(pts, 0.99, 0), cc.max(0))
         lo[2], hi[2] = -np.inf, np.inf
         cams = [(v.K.numpy().astype(np.float64), v.viewmat.numpy().astype(np.float64), v.width, v.height)
                 for v in aligned_views(scene, plan.T, range(len(scene.cameras)))]

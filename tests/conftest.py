@@ -49,7 +49,7 @@ def demo_scene_dir(tmp_path_factory) -> Path:
 def ray_session():
     """One real local Ray cluster for the whole session (2 CPUs)."""
     import ray
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
              runtime_env={"env_vars": {"RAY_AUTH_MODE": "token"}})
     yield ray
     ray.shutdown()

@@ -76,25 +76,13 @@ def test_ply_export_renders_like_the_model(trained, tmp_path):
     assert rel < 1e-3
 
 
-def gt_frames(scene_dir, stride=1):
+def gt_frames(scene_dir):
     import open3d as o3d
     from core.scene import load_scene
-    from merger.tsdf import Frame
+    from merger.tsdf import frames_from_mesh
     s = load_scene(scene_dir / "sparse" / "0", scene_dir / "images")
     mesh = o3d.io.read_triangle_mesh(str(scene_dir / "gt_mesh.ply"))
-    rs = o3d.t.geometry.RaycastingScene()
-    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-    frames = []
-    for i, c in enumerate(s.cameras[::stride]):
-        u, v = np.meshgrid(np.arange(c.width) + 0.5, np.arange(c.height) + 0.5)
-        d = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(c.K).T   # z = 1 rays
-        dw = d @ c.R
-        n = np.linalg.norm(dw, axis=1)
-        rays = np.concatenate([np.broadcast_to(c.center, dw.shape), dw / n[:, None]], 1).astype(np.float32)
-        th = rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        z = np.where(np.isfinite(th), th / n, 0).reshape(c.height, c.width).astype(np.float32)
-        frames.append(Frame(z, s.image(i * stride), c.K, c.viewmat))
-    return frames, mesh
+    return frames_from_mesh(mesh, s.cameras, [s.image(i) for i in range(len(s.cameras))]), mesh
 
 
 def test_tiled_tsdf_equals_single_grid(tiny_scene):

@@ -252,3 +252,6 @@ def test_submit_job_two_nodes(tiny_scene, tmp_path):
     finally:
         _kill_started(temp)
         shutil.rmtree(temp, ignore_errors=True)
+        cur = Path("/tmp/ray/ray_current_cluster")      # `ray start` records itself here; undo ours
+        if cur.exists() and f":{port}" in cur.read_text():
+            cur.unlink()

@@ -4,7 +4,7 @@ scene:
   images: ../.demo/scene/images
   gt_mesh: ../.demo/scene/gt_mesh.ply
   downscale: 1
-  test_every: 8
+  test_every: 6
 partition:
   cells: [2, 2]
 train:

@@ -92,8 +92,8 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
         return out
     t0 = time.perf_counter()
     merged = merge_blocks(run_dir, cfg, plan)
-    test = set(scene.test_indices(cfg.scene.test_every))
-    train_idx = [i for i in range(len(scene.cameras)) if i not in test]
+    # depth for the mesh is rendered from the model, so every camera pose may be used (no image is)
+    train_idx = list(range(len(scene.cameras)))
     with atomic_dir(out) as tmp:
         save_merged(tmp / "model.pt", merged, plan)
         n_ply = write_ply(tmp / "gaussians.ply", to_world(neutral_gaussians(merged), plan.T))
@@ -132,7 +132,7 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
     from merger.evaluate import border_distance, image_metrics, mesh_metrics
     from merger.merge import load_merged
     from planner.align import apply
-    from worker.train import aligned_views
+    from worker.train import aligned_views, level_fn, load_block_model, render_view
     run_dir = Path(run_dir)
     merged = load_merged(run_dir / "merged" / "model.pt", cfg)
     test = scene.test_indices(cfg.scene.test_every)
@@ -169,6 +169,20 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
         if r.is_file():
             blocks[str(b.id)] = json.loads(r.read_text())
     m["blocks"] = {k: {"test_psnr": v.get("test_psnr"), "train_seconds": v.get("train_seconds")} for k, v in blocks.items()}
+    # the same test views rendered by the block that owns them (its core camera), before pruning
+    own = []
+    for b in plan.blocks:
+        vs = [v for v in views if scene.cameras[v.index].name in set(b.core_cameras)]
+        if not vs or not (run_dir / "blocks" / str(b.id) / "ckpt.pt").is_file():
+            continue
+        bm, _ = load_block_model(run_dir / "blocks" / str(b.id), cfg)
+        with torch.no_grad():
+            for v in vs:
+                _, o = render_view(bm, v, level_fn(plan.lv()))
+                own.append((scene.cameras[v.index].name, image_metrics(o.image, torch.from_numpy(scene.image(v.index)))["psnr"]))
+    if own:
+        m["block_own_psnr"] = float(np.mean([p for _, p in own]))
+        m["merged_minus_block_psnr"] = float(np.mean([per[n]["psnr"] - p for n, p in own]))
     m["timings"] = {"plan_s": sum(plan.timings.values()), "merge_s": merge_info["merge_seconds"],
                     "mesh_s": merge_info["mesh_seconds"],
                     "train_s": {k: v.get("train_seconds") for k, v in blocks.items()}}

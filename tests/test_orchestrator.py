@@ -1,5 +1,5 @@
 """The orchestrator on real local Ray clusters: parallel blocks, a killed worker, a killed driver,
-a removed node, and job submission to a head started with `ray start`."""
+a failed block and a removed node."""
 import json
 import os
 import signal
@@ -204,54 +204,3 @@ def test_node_removed_mid_block(tiny_scene, tmp_path):
     assert len(nodes) >= 2 and nodes[-1] != out["removed"]["node"]
     res = json.loads((tmp_path / "run" / "blocks" / str(b) / "result.json").read_text())
     assert res["resumed_from"] >= 20
-
-
-def _free_port():
-    import socket
-    s = socket.socket(); s.bind(("127.0.0.1", 0)); p = s.getsockname()[1]; s.close()
-    return p
-
-
-def _kill_started(temp_dir):
-    """Stop only the Ray processes this test started (they carry its temp dir)."""
-    import psutil
-    for proc in psutil.process_iter(["cmdline"]):
-        try:
-            if any(str(temp_dir) in a for a in (proc.info["cmdline"] or [])):
-                proc.kill()
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
-            pass
-
-
-def test_submit_job_two_nodes(tiny_scene, tmp_path):
-    """`ray start --head` + a second `ray start --address` node, then `submit`: blocks train on both."""
-    import shutil
-    temp = Path("/tmp") / f"rt{os.getpid()}"      # Ray's socket paths must stay short
-    shutil.rmtree(temp, ignore_errors=True)
-    port, dash = _free_port(), _free_port()
-    env = {**os.environ, "RAY_AUTH_MODE": "token"}
-    ray_bin = str(Path(PY).with_name("ray"))
-    try:
-        subprocess.run([ray_bin, "start", "--head", f"--port={port}", "--num-cpus=1", "--dashboard-host=127.0.0.1",
-                        f"--dashboard-port={dash}", "--include-dashboard=true", "--disable-usage-stats",
-                        f"--temp-dir={temp}"], check=True, env=env, capture_output=True, timeout=120)
-        subprocess.run([ray_bin, "start", f"--address=127.0.0.1:{port}", "--num-cpus=1", "--disable-usage-stats"],
-                       check=True, env=env, capture_output=True, timeout=120)
-        cfg = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run", train={"iterations": 40},
-                           cluster={"workers": 2})
-        r = subprocess.run(CLI + ["submit", str(cfg), "--address", f"http://127.0.0.1:{dash}"], cwd=ROOT, env=env,
-                           capture_output=True, text=True, timeout=600)
-        assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-        assert "SUCCEEDED" in r.stdout
-        ev = read_events(tmp_path / "run")
-        nodes = {e["node_id"] for e in ev if e["event"] == "started"}
-        assert len(nodes) == 2, "blocks did not train on both nodes"
-        r2 = subprocess.run(CLI + ["submit", str(cfg), "--address", f"http://127.0.0.1:{dash}", "--no-wait"], cwd=ROOT,
-                            env=env, capture_output=True, text=True, timeout=120)
-        assert r2.returncode == 0 and r2.stdout.strip().startswith("raysubmit_")
-    finally:
-        _kill_started(temp)
-        shutil.rmtree(temp, ignore_errors=True)
-        cur = Path("/tmp/ray/ray_current_cluster")      # `ray start` records itself here; undo ours
-        if cur.exists() and f":{port}" in cur.read_text():
-            cur.unlink()

@@ -49,11 +49,13 @@ def quat_to_rotmat(q: Tensor) -> Tensor:
 def project(means, quats, scales, viewmat, K, width, height, eps2d=EPS2D, near=0.01, far=1e10):
     """gsplat's pinhole EWA projection: -> means2d, conics, depths, radii [N,2], cam points, cam rotations."""
     R, t = viewmat[:3, :3], viewmat[:3, 3]
+    N = means.shape[0]
     pc = means @ R.T + t
     Rq = quat_to_rotmat(quats)
-    M = Rq * scales[:, None, :]
-    Rc = R @ Rq                                   # Gaussian axes in camera space
-    covc = R @ (M @ M.transpose(1, 2)) @ R.T
+    # R @ X for a batch of 3x3 X as one matrix product (batched 3x3 matmuls are slow on the CPU)
+    rot = lambda X: (X.transpose(1, 2).reshape(-1, 3) @ R.T).reshape(N, 3, 3).transpose(1, 2)
+    Rc = rot(Rq)                                  # Gaussian axes in camera space
+    Mc = Rc * scales[:, None, :]                  # camera-space covariance = Mc Mc^T
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     tx, ty, tz = pc.unbind(-1)
     tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
@@ -62,10 +64,13 @@ def project(means, quats, scales, viewmat, K, width, height, eps2d=EPS2D, near=0
     tzs = torch.where(tz.abs() < 1e-12, torch.full_like(tz, 1e-12), tz)
     txc = tzs * torch.clamp(tx / tzs, min=-lim_xn, max=lim_xp)
     tyc = tzs * torch.clamp(ty / tzs, min=-lim_yn, max=lim_yp)
-    O = torch.zeros_like(tz)
-    J = torch.stack([fx / tzs, O, -fx * txc / tzs ** 2, O, fy / tzs, -fy * tyc / tzs ** 2], -1).reshape(-1, 2, 3)
-    cov2 = J @ covc @ J.transpose(1, 2)
-    cov2 = cov2 + torch.eye(2, dtype=means.dtype, device=means.device) * eps2d
+    # rows of J @ Mc with the perspective Jacobian J = [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]]
+    r0 = (fx / tzs)[:, None] * Mc[:, 0] - (fx * txc / tzs ** 2)[:, None] * Mc[:, 2]
+    r1 = (fy / tzs)[:, None] * Mc[:, 1] - (fy * tyc / tzs ** 2)[:, None] * Mc[:, 2]
+    c00 = (r0 * r0).sum(-1) + eps2d
+    c01 = (r0 * r1).sum(-1)
+    c11 = (r1 * r1).sum(-1) + eps2d
+    cov2 = torch.stack([c00, c01, c01, c11], -1).reshape(N, 2, 2)
     det = (cov2[:, 0, 0] * cov2[:, 1, 1] - cov2[:, 0, 1] * cov2[:, 1, 0])
     detc = det.clamp(min=1e-10)
     conics = torch.stack([cov2[:, 1, 1] / detc, -(cov2[:, 0, 1] + cov2[:, 1, 0]) / 2 / detc, cov2[:, 0, 0] / detc], -1)

@@ -52,6 +52,7 @@ class TrainCfg(Strict):
     lambda_dssim: float = 0.2
     lambda_app_ssim: float = 0.25
     lambda_flatten: float = 100.0
+    flatten_from: float = Field(0.1, description="fraction of iterations where the flatten loss starts (then ramps over as long again)")
     lambda_local: float = 0.015
     local_from: float = Field(0.25, description="fraction of iterations where the local loss starts")
     lambda_ncc: float = 0.15

@@ -171,6 +171,7 @@ def train_block(plan_dir: Path, block_id: int, scene, cfg, out_dir: Path,
     total = tc.iterations
     d_from, d_until = int(tc.densify_from * total), int(tc.densify_until * total)
     local_from, mv_from = int(tc.local_from * total), int(tc.multiview_from * total)
+    flat_from = int(tc.flatten_from * total)
     t0 = time.perf_counter()
     last_log = (start, t0)
     info = {}
@@ -206,7 +207,10 @@ def train_block(plan_dir: Path, block_id: int, scene, cfg, out_dir: Path,
         l_ssim = 1 - ssim(img, gt)
         loss = l1 + tc.lambda_app_ssim * l_ssim
         lf = flatten_loss(dec.scales) / d_ref
-        loss = loss + tc.lambda_flatten * lf
+        # the decoders are shared by all anchors: flattening from the first iteration can push
+        # every anchor's opacity below zero before colours fit, so it starts late and ramps in
+        ramp = min(1.0, max(0.0, (it - flat_from) / max(1, flat_from)))
+        loss = loss + tc.lambda_flatten * ramp * lf
         terms = {"l1": l1.item(), "ssim": l_ssim.item(), "flatten": lf.item()}
         if it >= local_from and tc.lambda_local > 0:
             ll = local_consistency_loss(out.normal, out.depth, v.K, gt, out.alpha)

@@ -139,6 +139,7 @@ def train_block(plan_dir: Path, block_id: int, scene, cfg, out_dir: Path,
     test_idx = [names[n] for n in block.core_cameras if names[n] in test]
     T = plan.T
     views = aligned_views(scene, T, train_idx)
+    preview = (aligned_views(scene, T, test_idx[:1]) or views[:1])[0]   # dashboard renders: a test view
     nbrs = neighbours(views)
     level_of = level_fn(levels)
     d_ref = float(np.median(levels.d_min * levels.d_max) ** 0.5)   # scene-normalised flatten loss
@@ -185,7 +186,7 @@ def train_block(plan_dir: Path, block_id: int, scene, cfg, out_dir: Path,
         if progress:
             progress({"event": "checkpoint", "iteration": it, "path": str(path)})
             with torch.no_grad():
-                _, o = render_view(model, views[0], level_of)
+                _, o = render_view(model, preview, level_of)
             n = o.normal / o.normal.norm(dim=-1, keepdim=True).clamp_min(1e-9)
             progress({"event": "render", "iteration": it, "color": o.image.numpy(), "depth": o.depth[..., 0].numpy(),
                       "normal": n.numpy()})

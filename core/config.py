@@ -111,6 +111,20 @@ class Config(Strict):
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def plan_hash(cfg: Config) -> str:
+    """Identity of a plan: the plan is reused only while this matches."""
+    return cfg.stage_hash("scene", "partition") + f"-{cfg.seed}"
+
+
+def train_hash(cfg: Config) -> str:
+    """Identity of a block's training (checkpoints and results carry it)."""
+    return cfg.stage_hash("train") + f"-{cfg.seed}"
+
+
+def merge_hash(cfg: Config) -> str:
+    return cfg.stage_hash("scene", "partition", "train", "merge") + f"-{cfg.seed}"
+
+
 class ConfigError(Exception):
     """A config that cannot be used; the message names the file, the key path and the value."""
 

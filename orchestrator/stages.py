@@ -11,23 +11,9 @@ import numpy as np
 from rich.progress import Progress
 
 from core.atomic import atomic_dir, write_json
+from core.config import merge_hash, plan_hash, train_hash  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
-
-PLAN_SECTIONS = ("scene", "partition")
-
-
-def plan_hash(cfg) -> str:
-    return cfg.stage_hash(*PLAN_SECTIONS) + f"-{cfg.seed}"
-
-
-def train_hash(cfg) -> str:
-    return cfg.stage_hash("train") + f"-{cfg.seed}"
-
-
-def merge_hash(cfg) -> str:
-    return cfg.stage_hash("scene", "partition", "train", "merge") + f"-{cfg.seed}"
-
 
 def stage_plan(cfg, scene, run_dir: Path, force: bool = False, quiet: bool = False):
     from planner.plan import load_plan, make_plan, write_plan

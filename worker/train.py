@@ -117,15 +117,15 @@ def _rng_state(gen):
 def train_block(plan_dir: Path, block_id: int, scene, cfg, out_dir: Path,
                 progress: Optional[Callable[[dict], None]] = None, stop_at: Optional[int] = None) -> dict:
     """Train (or resume) one block. Returns the result dict also written to out_dir/result.json."""
+    from core.config import train_hash
     from planner.plan import Plan
-    from orchestrator.stages import plan_hash
     plan_dir, out_dir = Path(plan_dir), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     plan = Plan.model_validate_json((plan_dir / "plan.json").read_text())
     block = plan.blocks[block_id]
     levels = plan.lv()
     tc = cfg.train
-    chash = cfg.stage_hash("train") + f"-{cfg.seed}"
+    chash = train_hash(cfg)
     phash = plan.config_hash
     dev = torch.device("cpu")
     if tc.device == "cuda" or (tc.device == "auto" and torch.cuda.is_available()):
@@ -142,7 +142,7 @@ def train_block(plan_dir: Path, block_id: int, scene, cfg, out_dir: Path,
     preview = (aligned_views(scene, T, test_idx[:1]) or views[:1])[0]   # dashboard renders: a test view
     nbrs = neighbours(views)
     level_of = level_fn(levels)
-    d_ref = float(np.median(levels.d_min * levels.d_max) ** 0.5)   # scene-normalised flatten loss
+    d_ref = math.sqrt(levels.d_min * levels.d_max)   # scene distance that normalises the flatten loss
     path = out_dir / "ckpt.pt"
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + block_id)
     torch.manual_seed(cfg.seed * 1000 + block_id)

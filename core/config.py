@@ -45,7 +45,9 @@ class PartitionCfg(Strict):
 
 class TrainCfg(Strict):
     iterations: PosInt = 3000
-    device: Literal["auto", "cpu", "cuda"] = "auto"
+    device: Literal["auto", "cpu", "cuda"] = Field(
+        "auto", description="auto = a GPU per block actor when the cluster has GPUs, else CPU; "
+                            "cuda = GPUs or a clear error before any work starts")
     feat_dim: PosInt = 32
     n_offsets: PosInt = 10
     appearance_dim: NonNegInt = 32
@@ -79,7 +81,15 @@ class MergeCfg(Strict):
 class ClusterCfg(Strict):
     address: str = Field("", description="'' = start a local Ray cluster; 'auto' or host:port = join one")
     workers: Optional[PosInt] = Field(None, description="cap on the number of block actors")
-    cpus_per_worker: PosInt = 1
+    cpus_per_worker: PosInt = Field(1, description="CPUs each block actor reserves (on a single node with "
+                                    "fewer blocks than slots, actors share all its CPUs)")
+    gpus_per_worker: Annotated[float, Field(gt=0, le=8)] = Field(
+        1.0, description="GPUs each block actor reserves on a GPU cluster; 0.5 = two small blocks per GPU")
+    expect_gpus: NonNegInt = Field(0, description="GPUs the cluster should have (a KubeRay cluster whose GPU "
+                                   "workers are still joining); 0 = use what is there at start")
+    wait_for_gpus_s: Annotated[float, Field(ge=0)] = Field(
+        600.0, description="how long to wait for `expect_gpus` (or, with train.device: cuda, for any GPU) "
+                           "on a joined cluster before sizing the run")
     max_retries: NonNegInt = 3
 
 
@@ -106,9 +116,20 @@ class Config(Strict):
         return c
 
     def stage_hash(self, *sections: str) -> str:
-        """A short hash of the named config sections: a stage's outputs are reused only while it matches."""
-        data = {s: json.loads(getattr(self, s).model_dump_json()) for s in sections}
+        """A short hash of the named config sections: a stage's outputs are reused only while it
+        matches. Settings in NO_RESULT_KEYS (where and how fast, not what) are left out."""
+        data = {}
+        for s in sections:
+            d = json.loads(getattr(self, s).model_dump_json())
+            for k in NO_RESULT_KEYS.get(s, ()):
+                d.pop(k, None)
+            data[s] = d
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# settings that change how a stage runs but not what it produces: a checkpoint written on the
+# CPU resumes on CUDA, with other threads or logging, without "made with another config"
+NO_RESULT_KEYS = {"train": ("device", "threads", "log_every", "checkpoint_every")}
 
 
 def plan_hash(cfg: Config) -> str:

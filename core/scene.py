@@ -115,9 +115,14 @@ class Scene:
             self._n2i = {c.name: i for i, c in enumerate(self.cameras)}
         return self._n2i
 
-    def image(self, i: int) -> np.ndarray:
-        """RGB float32 [H,W,3] in [0,1] of camera i (undistorted, downscaled), via the cache."""
+    def image_u8(self, i: int) -> np.ndarray:
+        """RGB uint8 [H,W,3] of camera i (undistorted, downscaled), via the cache. Training moves
+        this to its device and converts it there (`worker.device.image_to`)."""
         return self.cache.get(self.cameras[i])
+
+    def image(self, i: int) -> np.ndarray:
+        """RGB float32 [H,W,3] in [0,1] of camera i: a new array (the cache keeps uint8)."""
+        return self.image_u8(i).astype(np.float32) / 255.0
 
     def test_indices(self, every: int) -> list[int]:
         if every <= 0:
@@ -141,13 +146,15 @@ class Scene:
 
 
 class ImageCache:
-    """Decoded images, least recently used evicted beyond a byte budget. Thread-safe."""
+    """Decoded uint8 images, least recently used evicted beyond a byte budget (the arrays' own
+    bytes, 1 per channel). Thread-safe. Counts hits and misses for benchmarks."""
 
     def __init__(self, budget_mb: int = 512):
         self.budget = budget_mb * 2**20
         self._d: "OrderedDict[str, np.ndarray]" = OrderedDict()
         self._bytes = 0
         self._lock = threading.Lock()
+        self.hits = self.misses = 0
 
     def __len__(self) -> int:
         return len(self._d)
@@ -160,21 +167,28 @@ class ImageCache:
         key = str(cam.image_path)
         with self._lock:
             if key in self._d:
+                self.hits += 1
                 self._d.move_to_end(key)
                 return self._d[key]
+            self.misses += 1
         img = load_image(cam)
+        if img.nbytes > self.budget:          # larger than the whole budget: used, not kept
+            return img
         with self._lock:
-            self._d[key] = img
-            self._bytes += img.nbytes
-            while self._bytes > self.budget and len(self._d) > 1:
+            if key not in self._d:
+                self._d[key] = img
+                self._bytes += img.nbytes
+            while self._bytes > self.budget:
                 _, old = self._d.popitem(last=False)
                 self._bytes -= old.nbytes
         return img
 
 
 def load_image(cam: Camera) -> np.ndarray:
+    """RGB uint8 [H,W,3]: undistorted, downscaled. Pixels are read as stored, EXIF orientation
+    ignored, as COLMAP and every SfM tool read them."""
     import cv2
-    raw = cv2.imread(str(cam.image_path), cv2.IMREAD_COLOR)
+    raw = cv2.imread(str(cam.image_path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if raw is None:
         raise SceneError(f"{cam.image_path}: image missing or unreadable")
     if cam.undistort is not None:
@@ -189,7 +203,7 @@ def load_image(cam: Camera) -> np.ndarray:
             raise SceneError(f"{cam.image_path}: image is {raw.shape[1]}x{raw.shape[0]}, expected "
                              f"{cam.width * cam.downscale}x{cam.height * cam.downscale}")
         raw = cv2.resize(raw, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-    return np.ascontiguousarray(raw[:, :, ::-1], dtype=np.float32) / 255.0
+    return np.ascontiguousarray(raw[:, :, ::-1])
 
 
 def _read_reconstruction(folder: Path):
@@ -226,7 +240,7 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
     for im in reg:
         c = rec.cameras[im.camera_id]
         model = c.model_name
-        if model not in undist:
+        if (model, c.camera_id) not in undist:     # one undistortion (and its maps) per camera
             fx, fy, cx, cy, dist = _colmap_to_opencv(model, np.asarray(c.params, float))
             K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
             if dist is not None and np.any(dist != 0):

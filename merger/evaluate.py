@@ -102,10 +102,10 @@ def border_distance(xy: np.ndarray, plan) -> np.ndarray:
 def geometry_errors(out, gt_depth: np.ndarray, gt_normal: np.ndarray) -> dict:
     """Median absolute depth error and median normal angle (degrees) of a render against
     ray-cast ground truth, over pixels that both cover."""
-    d = out.depth[..., 0].detach().numpy()
-    n = out.normal.detach().numpy()
+    d = out.depth[..., 0].detach().cpu().numpy()
+    n = out.normal.detach().cpu().numpy()
     n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    m = (gt_depth > 0) & (out.alpha[..., 0].detach().numpy() > 0.5) & (d > 0)
+    m = (gt_depth > 0) & (out.alpha[..., 0].detach().cpu().numpy() > 0.5) & (d > 0)
     if not m.any():
         return {"depth_abs": None, "normal_deg": None, "coverage": 0.0}
     ang = np.degrees(np.arccos(np.clip((n[m] * gt_normal[m]).sum(-1), -1, 1)))

@@ -31,6 +31,14 @@ class Merged:
     def num_anchors(self) -> int:
         return sum(m.num_anchors for _, m in self.blocks)
 
+    @property
+    def device(self) -> torch.device:
+        return self.blocks[0][1].xyz.device if self.blocks else torch.device("cpu")
+
+    def to(self, device) -> "Merged":
+        self.blocks = [(i, m.to(device)) for i, m in self.blocks]
+        return self
+
     def decode(self, center: torch.Tensor, viewmat=None, K=None, width=None, height=None, level_of=None,
                direction_from=None):
         """Decoded Gaussians of all blocks for a camera; with `viewmat=None`, every anchor of every
@@ -40,7 +48,7 @@ class Merged:
             if viewmat is not None:
                 idx = m.visible_anchors(center, viewmat, K, width, height, level_of)
             else:
-                idx = torch.arange(m.num_anchors)          # every anchor, every level
+                idx = torch.arange(m.num_anchors, device=m.xyz.device)   # every anchor, every level
             dec = m.decode(idx, center if direction_from is None else direction_from(m.xyz[idx]))
             parts.append(dec)
         cat = lambda k: torch.cat([getattr(p, k) for p in parts]) if parts else torch.zeros(0)
@@ -55,7 +63,7 @@ class Merged:
 
 def prune_to_cell(model: AnchorModel, bounds) -> AnchorModel:
     cell = (tuple(bounds.min), tuple(bounds.max))
-    keep = torch.from_numpy(in_cell(model.xyz[:, :2].numpy().astype(np.float64), cell))
+    keep = torch.from_numpy(in_cell(model.xyz[:, :2].cpu().numpy().astype(np.float64), cell)).to(model.xyz.device)
     state = {k: v for k, v in model.state_dict().items()}
     for k in ("xyz", "level", "anchor_feat", "scaling", "offsets"):
         state[k] = state[k][keep]
@@ -82,9 +90,10 @@ def merge_blocks(run_dir: Path, cfg, plan) -> Merged:
 
 
 def save_merged(path: Path, merged: Merged, plan) -> None:
+    from worker.device import to_cpu
     torch.save({"format": "giga-merged/1", "alignment": merged.alignment.tolist(),
                 "levels": plan.levels.model_dump(), "plan_hash": plan.config_hash,
-                "blocks": [{"id": i, "model": m.state_dict()} for i, m in merged.blocks]}, path)
+                "blocks": [{"id": i, "model": to_cpu(m.state_dict())} for i, m in merged.blocks]}, path)
 
 
 def load_merged(path: Path, cfg) -> Merged:

@@ -15,34 +15,32 @@ FIELDS = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"] + [f"f
 
 
 def _rotmat_to_quat(R: np.ndarray) -> np.ndarray:
-    """[N,3,3] -> [N,4] (w,x,y,z), robust branch per element."""
-    q = np.empty((len(R), 4))
-    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
-    for i in range(len(R)):
-        m = R[i]
-        if tr[i] > 0:
-            s = np.sqrt(tr[i] + 1.0) * 2
-            q[i] = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-            s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-            q[i] = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-        elif m[1, 1] > m[2, 2]:
-            s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-            q[i] = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-        else:
-            s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-            q[i] = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
+    """[N,3,3] -> [N,4] (w,x,y,z). Vectorised Shepperd: each row takes the branch whose pivot
+    (trace or largest diagonal element) is largest, so no division is ill-conditioned."""
+    R = np.asarray(R, float).reshape(-1, 3, 3)
+    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
+    tr = m00 + m11 + m22
+    cand = np.stack([
+        [1 + tr, R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]],
+        [R[:, 2, 1] - R[:, 1, 2], 1 + m00 - m11 - m22, R[:, 0, 1] + R[:, 1, 0], R[:, 0, 2] + R[:, 2, 0]],
+        [R[:, 0, 2] - R[:, 2, 0], R[:, 0, 1] + R[:, 1, 0], 1 + m11 - m00 - m22, R[:, 1, 2] + R[:, 2, 1]],
+        [R[:, 1, 0] - R[:, 0, 1], R[:, 0, 2] + R[:, 2, 0], R[:, 1, 2] + R[:, 2, 1], 1 + m22 - m00 - m11],
+    ])                                                   # [4 branches, 4 components, N]
+    pick = np.argmax(np.stack([tr, m00, m11, m22]), 0)
+    q = cand[pick, :, np.arange(len(R))]                 # [N,4], proportional to the quaternion
+    q = q / np.linalg.norm(q, axis=1, keepdims=True).clip(1e-300)
+    return q * np.where(q[:, :1] < 0, -1.0, 1.0)        # w >= 0 (q and -q are the same rotation)
 
 
 def to_world(g: dict, T: np.ndarray) -> dict:
     """Gaussians from the aligned frame into the world frame (T: world -> aligned)."""
     from worker.render import quat_to_rotmat
     Ti = np.linalg.inv(T)
-    means = g["means"].double().numpy() @ Ti[:3, :3].T + Ti[:3, 3]
-    R = Ti[:3, :3] @ quat_to_rotmat(g["quats"].double()).numpy()
-    return {"means": means, "quats": _rotmat_to_quat(R), "scales": g["scales"].double().numpy(),
-            "opacities": g["opacities"].double().numpy(), "colors": g["colors"].double().numpy()}
+    host = lambda x: x.detach().cpu().double()
+    means = host(g["means"]).numpy() @ Ti[:3, :3].T + Ti[:3, 3]
+    R = Ti[:3, :3] @ quat_to_rotmat(host(g["quats"])).numpy()
+    return {"means": means, "quats": _rotmat_to_quat(R), "scales": host(g["scales"]).numpy(),
+            "opacities": host(g["opacities"]).numpy(), "colors": host(g["colors"]).numpy()}
 
 
 def write_ply(path: Path, g: dict) -> int:
@@ -84,6 +82,6 @@ def read_ply(path: Path) -> dict:
 def neutral_gaussians(merged) -> dict:
     """Decode every anchor for export: the view direction straight down (a nadir view from above,
     the common aerial viewpoint) and the finest LOD (all levels, as for the closest camera)."""
-    down = lambda xyz: xyz + torch.tensor([0.0, 0.0, 1.0])   # camera above: direction = -z
+    down = lambda xyz: xyz + xyz.new_tensor([0.0, 0.0, 1.0])   # camera above: direction = -z
     with torch.no_grad():
         return merged.decode(None, direction_from=down)

@@ -127,8 +127,10 @@ def run(config: Path = typer.Argument(..., help="scene YAML"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no live table or progress bars"),
         verbose: bool = typer.Option(False, "--verbose", "-v")):
     """Run everything: plan, train all blocks in parallel on Ray, merge, mesh, evaluate. Rerunning resumes."""
+    from orchestrator.placement import PlacementError
     from orchestrator.run import RunFailed
     from orchestrator.run import run as run_all
+    from worker.device import DeviceError
     _setup_logging(verbose)
     _load(config, check_images=True)
     server = None
@@ -140,6 +142,8 @@ def run(config: Path = typer.Argument(..., help="scene YAML"),
         out = run_all(config, fresh=fresh, rerun_url=url, quiet=quiet)
     except RunFailed as e:
         _fail(f"run failed: {e}", 1)
+    except (PlacementError, DeviceError) as e:
+        _fail(f"{config}: {e}")
     finally:
         if server is not None:
             typer.echo("rerun viewer still serving; press Ctrl-C to stop", err=True)
@@ -172,6 +176,7 @@ def train_block_cmd(run_dir: Path = typer.Argument(..., help="run folder with a 
     from core.scene import SceneError, scene_from_config
     from orchestrator.journal import read_events
     from worker.checkpoint import CheckpointError
+    from worker.device import DeviceError, describe, resolve_device
     from worker.train import train_block
     if config is None:
         started = [e for e in read_events(run_dir) if e.get("event") == "run_started"]
@@ -186,6 +191,11 @@ def train_block_cmd(run_dir: Path = typer.Argument(..., help="run folder with a 
         _fail(str(e))
     if not (run_dir / "plan" / "plan.json").is_file():
         _fail(f"{run_dir / 'plan' / 'plan.json'}: no plan; run `giga-orchestrate plan {config} --out {run_dir}`")
+    try:
+        device = resolve_device(cfg.train.device)
+    except DeviceError as e:
+        _fail(f"{config}: {e}")
+    typer.echo(f"block {block_id}: training on {describe(device)}", err=True)
     with Progress(TextColumn("block {task.fields[b]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TextColumn("{task.fields[info]}"), TimeRemainingColumn()) as prog:
         task = prog.add_task("train", total=cfg.train.iterations, b=block_id, info="")
@@ -195,7 +205,8 @@ def train_block_cmd(run_dir: Path = typer.Argument(..., help="run folder with a 
                 prog.update(task, completed=ev["iteration"],
                             info=f"loss {ev['loss']:.4f} PSNR {ev['psnr']:.2f} {ev['gaussians']} G {ev['it_per_s']:.1f} it/s")
         try:
-            r = train_block(run_dir / "plan", block_id, scene, cfg, run_dir / "blocks" / str(block_id), progress=cb)
+            r = train_block(run_dir / "plan", block_id, scene, cfg, run_dir / "blocks" / str(block_id), progress=cb,
+                            device=device)
         except CheckpointError as e:
             _fail(str(e))
     typer.echo(json.dumps(r, indent=2))

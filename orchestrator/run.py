@@ -34,8 +34,24 @@ def connect(cluster_cfg):
     if os.environ.get("RAY_ADDRESS"):       # inside a Ray job: its cluster and its runtime env
         ray.init(address=os.environ["RAY_ADDRESS"], log_to_driver=False)
         return True
-    ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False, runtime_env=env)
+    # Ray's own count honours cgroup limits (an 8-CPU container on a 128-core host is 8 CPUs)
+    ray.init(address="local", include_dashboard=False, log_to_driver=False, runtime_env=env)
     return True
+
+
+def placement_for(cfg, n_blocks: int, journal: Journal | None = None):
+    """Wait for expected GPUs (joined clusters only), then size the block actors."""
+    import ray
+    from .placement import plan_placement, wait_for_gpus
+
+    def say(msg):
+        log.warning(msg)
+        if journal is not None:
+            journal.log("waiting", stage="train", message=msg)
+    joined = bool(cfg.cluster.address or os.environ.get("RAY_ADDRESS"))
+    res = wait_for_gpus(cfg, ray.cluster_resources, say, joined)
+    node_cpus = [n["Resources"].get("CPU", 0) for n in ray.nodes() if n.get("Alive")]
+    return plan_placement(cfg, res, n_blocks, node_cpus), res
 
 
 def fresh_dir(path: Path) -> Path:
@@ -65,24 +81,21 @@ def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, 
             journal.log("skipped", stage="train", block=b.id, reason="finished in an earlier run")
     if not todo:
         return {}
-    res = ray.cluster_resources()
     cc = cfg.cluster
-    if res.get("GPU", 0) >= 1:
-        slots, opts, threads = int(res["GPU"]), {"num_gpus": 1, "num_cpus": 1}, max(1, cc.cpus_per_worker)
-    else:
-        slots, opts, threads = int(res.get("CPU", 1) // cc.cpus_per_worker), {"num_cpus": cc.cpus_per_worker}, cc.cpus_per_worker
-    n = max(1, min(slots, cc.workers or slots, len(todo)))
+    pl, res = placement_for(cfg, len(todo), journal)
+    n, opts = pl.actors, pl.options
     Actor = ray.remote(BlockWorker)
 
     def new_actor():
         return Actor.options(**opts, max_restarts=cc.max_retries, max_task_retries=cc.max_retries).remote(
-            str(Path(config_path).resolve()), str(run_dir), threads)
+            str(Path(config_path).resolve()), str(run_dir), pl.threads)
 
     queue = sorted(todo, key=_block_size, reverse=True)
     for b in queue:
         journal.log("queued", stage="train", block=b.id, cameras=len(b.cameras), anchors=b.train_anchors)
     free = [new_actor() for _ in range(n)]
-    journal.log("actors", stage="train", count=n, resources=opts, cluster=res)
+    journal.log("actors", stage="train", count=n, resources=opts, kind=pl.kind, threads=pl.threads, cluster=res)
+    log.info("training on %s", pl.describe())
     inflight: dict = {}
     out: dict = {}
     while queue or inflight:
@@ -162,6 +175,11 @@ def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, qu
     dash = Dashboard(run_dir, "driver", rerun_url)
     t = {}
     try:
+        # the cluster first: a run that cannot be placed (train.device: cuda, no GPU) fails
+        # before any planning or training
+        connect(cfg.cluster)
+        pl, _ = placement_for(cfg, cfg.partition.cells[0] * cfg.partition.cells[1], journal)
+        journal.log("placement", stage="run", placement=pl.describe())
         t0 = time.time()
         journal.log("stage_started", stage="plan")
         plan = stage_plan(cfg, scene, run_dir, quiet=quiet)
@@ -187,7 +205,6 @@ def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, qu
         t0 = time.time()
         journal.log("stage_started", stage="train")
         with table:
-            connect(cfg.cluster)
             results = train_blocks(cfg, config_path, plan, run_dir, journal, on_update=update)
             last[0] = 0
             update()

@@ -50,16 +50,24 @@ def default_voxel(plan, cfg) -> float:
     return cfg.merge.voxel or float(plan.levels.v0 / plan.levels.fork ** max(0, plan.levels.K - 1)) * 0.5
 
 
+def driver_device(cfg):
+    """The device of the driver's own renders (TSDF frames, evaluation): its GPU when it has
+    one, unless `train.device: cpu`. A driver without a GPU (a KubeRay head) renders on the CPU
+    even with `train.device: cuda`, which is about the block actors."""
+    from worker.device import resolve_device
+    return resolve_device("cpu" if cfg.train.device == "cpu" else "auto")
+
+
 def render_frames(merged, scene, plan, indices):
     from merger.tsdf import Frame
     from worker.train import aligned_views
     frames = []
-    for v in aligned_views(scene, plan.T, indices):
+    for v in aligned_views(scene, plan.T, indices, merged.device):
         out = merged.render(v)
-        depth = out.depth[..., 0].numpy().astype(np.float32)
-        depth[out.alpha[..., 0].numpy() < 0.5] = 0
-        frames.append(Frame(depth, out.image.clamp(0, 1).numpy(), v.K.numpy().astype(np.float64),
-                            v.viewmat.numpy().astype(np.float64)))
+        depth = out.depth[..., 0].cpu().numpy().astype(np.float32)
+        depth[out.alpha[..., 0].cpu().numpy() < 0.5] = 0
+        frames.append(Frame(depth, out.image.clamp(0, 1).cpu().numpy(), v.K.cpu().numpy().astype(np.float64),
+                            v.viewmat.cpu().numpy().astype(np.float64)))
     return frames
 
 
@@ -83,6 +91,7 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
     with atomic_dir(out) as tmp:
         save_merged(tmp / "model.pt", merged, plan)
         n_ply = write_ply(tmp / "gaussians.ply", to_world(neutral_gaussians(merged), plan.T))
+        merged.to(driver_device(cfg))
         t1 = time.perf_counter()
         with Progress(transient=True, disable=quiet) as prog:
             task = prog.add_task("meshing: rendering depth", total=len(train_idx))
@@ -120,24 +129,26 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
     from planner.align import apply
     from worker.train import aligned_views, level_fn, load_block_model, render_view
     run_dir = Path(run_dir)
-    merged = load_merged(run_dir / "merged" / "model.pt", cfg)
+    from worker.device import image_to
+    dev = driver_device(cfg)
+    merged = load_merged(run_dir / "merged" / "model.pt", cfg).to(dev)
     test = scene.test_indices(cfg.scene.test_every)
-    views = aligned_views(scene, plan.T, test)
+    views = aligned_views(scene, plan.T, test, dev)
     per = {}
     with atomic_dir(run_dir / "eval") as tmp:
         (tmp / "renders").mkdir()
         for v in views:
             out = merged.render(v)
-            gt = torch.from_numpy(scene.image(v.index))
+            gt = image_to(scene.image_u8(v.index), dev)
             name = scene.cameras[v.index].name
             per[name] = image_metrics(out.image, gt)
-            img = (out.image.clamp(0, 1).numpy()[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
+            img = (out.image.clamp(0, 1).cpu().numpy()[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
             cv2.imwrite(str(tmp / "renders" / f"{Path(name).stem}.png"), img)
     m = {"views": per}
     if per:
         m["psnr"] = float(np.mean([x["psnr"] for x in per.values()]))
         m["ssim"] = float(np.mean([x["ssim"] for x in per.values()]))
-        xy = np.stack([v.center[:2].numpy() for v in views])
+        xy = np.stack([v.center[:2].cpu().numpy() for v in views])
         bd = border_distance(xy, plan)
         cell = np.median([abs(b.bounds.max[0] - b.bounds.min[0]) for b in plan.blocks
                           if b.bounds.max[0] is not None and b.bounds.min[0] is not None] or [np.inf])
@@ -161,11 +172,11 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
         vs = [v for v in views if scene.cameras[v.index].name in set(b.core_cameras)]
         if not vs or not (run_dir / "blocks" / str(b.id) / "ckpt.pt").is_file():
             continue
-        bm, _ = load_block_model(run_dir / "blocks" / str(b.id), cfg)
+        bm, _ = load_block_model(run_dir / "blocks" / str(b.id), cfg, dev)
         with torch.no_grad():
             for v in vs:
                 _, o = render_view(bm, v, level_fn(plan.lv()))
-                own.append((scene.cameras[v.index].name, image_metrics(o.image, torch.from_numpy(scene.image(v.index)))["psnr"]))
+                own.append((scene.cameras[v.index].name, image_metrics(o.image, image_to(scene.image_u8(v.index), dev))["psnr"]))
     if own:
         m["block_own_psnr"] = float(np.mean([p for _, p in own]))
         m["merged_minus_block_psnr"] = float(np.mean([per[n]["psnr"] - p for n, p in own]))

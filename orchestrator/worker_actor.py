@@ -8,6 +8,21 @@ import time
 from pathlib import Path
 
 from core.atomic import write_json
+from worker.device import DeviceError, describe
+
+
+def actor_device(setting: str, gpu_ids: list[str], cuda_available: bool):
+    """The device an actor trains on. Ray sets CUDA_VISIBLE_DEVICES to the actor's GPUs, so a
+    GPU actor's device is cuda:0. A GPU slot without CUDA in torch (Ray's logical GPUs, a CPU
+    build of torch) trains on the CPU under `auto` and is an error under `cuda`; the journal
+    records the device actually used."""
+    import torch
+    if setting != "cpu" and gpu_ids and cuda_available:
+        return torch.device("cuda", 0)
+    if setting == "cuda":
+        raise DeviceError(f"train.device: 'cuda' but this actor (GPU ids {gpu_ids or 'none'}) has no usable "
+                          "CUDA device in torch")
+    return torch.device("cpu")
 
 
 class BlockWorker:
@@ -47,9 +62,16 @@ class BlockWorker:
                 ckpt_iter = None
         journal = Journal.open_new(folder)
         ctx = ray.get_runtime_context()
-        gpu = ray.get_gpu_ids()
-        device = f"cuda:{gpu[0]}" if gpu and torch.cuda.is_available() else ("gpu-slot " + str(gpu[0]) if gpu else "cpu")
-        where = {"block": block_id, "node_id": ctx.get_node_id(), "host": socket.gethostname(), "device": device,
+        gpu_ids = [str(g) for g in ray.get_gpu_ids()]
+        try:
+            dev = actor_device(cfg.train.device, gpu_ids, torch.cuda.is_available())
+        except DeviceError as e:
+            journal.log("failed", block=block_id, error=str(e), attempt=n)
+            journal.close()
+            raise
+        where = {"block": block_id, "node_id": ctx.get_node_id(), "host": socket.gethostname(),
+                 "device": describe(dev), "gpu_ids": gpu_ids,
+                 "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
                  "attempt": n, "threads": torch.get_num_threads()}
         journal.log("retried" if n > 1 else "started", **where, resumed_from=ckpt_iter)
         dash = Dashboard(self.run_dir, f"block-{block_id}")
@@ -66,7 +88,7 @@ class BlockWorker:
             journal.log(ev["event"], **{k: v for k, v in ev.items() if k != "event"}, block=block_id)
 
         try:
-            result = train_block(self.run_dir / "plan", block_id, scene, cfg, folder, progress=progress)
+            result = train_block(self.run_dir / "plan", block_id, scene, cfg, folder, progress=progress, device=dev)
         except Exception as e:
             journal.log("failed", block=block_id, error=f"{type(e).__name__}: {e}", attempt=n)
             raise

@@ -58,14 +58,19 @@ def test_downscale(tmp_path):
     assert np.median(e) < 0.5
 
 
-def test_image_cache_is_bounded():
-    s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=2, cache_mb=8)
+def test_image_cache_is_bounded_and_holds_uint8():
+    s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=2, cache_mb=2)
     for i in range(len(s.cameras)):
-        s.image(i)
-    one = s.image(0).nbytes
-    assert s.cache.nbytes <= 8 * 2 ** 20 + one and len(s.cache) < len(s.cameras)
-    a = s.image(5)
-    assert s.image(5) is a        # a hit returns the cached array
+        s.image_u8(i)
+    one = s.image_u8(0)
+    assert one.dtype == np.uint8 and one.nbytes == one.shape[0] * one.shape[1] * 3
+    held = sum(a.nbytes for a in s.cache._d.values())
+    assert s.cache.nbytes == held <= 2 * 2 ** 20 and len(s.cache) < len(s.cameras)
+    a = s.image_u8(5)
+    hits = s.cache.hits
+    assert s.image_u8(5) is a and s.cache.hits == hits + 1     # a hit returns the cached array
+    f = s.image(5)
+    assert f.dtype == np.float32 and np.allclose(f * 255, a, atol=1e-3)
 
 
 def test_demo_scene_colmap_exact(demo_scene_dir):

@@ -1,5 +1,6 @@
-"""The one block checkpoint format: a dict of tensors and plain values, written atomically and
-loadable with `torch.load(weights_only=True)`. It is refused when its plan or config differ."""
+"""The one block checkpoint format: a dict of CPU tensors and plain values, written atomically
+and loadable with `torch.load(weights_only=True)` on any device (a checkpoint written on CUDA
+resumes on the CPU and the other way round). It is refused when its plan or config differ."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -16,7 +17,8 @@ class CheckpointError(Exception):
 
 
 def save(path: Path, payload: dict) -> None:
-    payload = {"format": FORMAT, **payload}
+    from .device import to_cpu
+    payload = {"format": FORMAT, **to_cpu(payload)}
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
 

@@ -10,12 +10,18 @@ from .optim import replace_rows
 
 
 class DensifyStats:
-    def __init__(self, n_anchors: int, n_offsets: int):
-        self.n = n_offsets
-        self.grad = torch.zeros(n_anchors, n_offsets)
-        self.denom = torch.zeros(n_anchors, n_offsets)
-        self.opacity = torch.zeros(n_anchors)
-        self.anchor_denom = torch.zeros(n_anchors)
+    def __init__(self, n_anchors: int, n_offsets: int, device=None):
+        self.n, self.device = n_offsets, torch.device(device or "cpu")
+        self.grad = torch.zeros(n_anchors, n_offsets, device=self.device)
+        self.denom = torch.zeros(n_anchors, n_offsets, device=self.device)
+        self.opacity = torch.zeros(n_anchors, device=self.device)
+        self.anchor_denom = torch.zeros(n_anchors, device=self.device)
+
+    def to(self, device) -> "DensifyStats":
+        self.device = torch.device(device)
+        for k in ("grad", "denom", "opacity", "anchor_denom"):
+            setattr(self, k, getattr(self, k).to(self.device))
+        return self
 
     def state(self) -> dict:
         return {"grad": self.grad, "denom": self.denom, "opacity": self.opacity, "anchor_denom": self.anchor_denom}
@@ -31,17 +37,26 @@ class DensifyStats:
         idx = dec.anchor_vis
         self.opacity[idx] += dec.opacity_all.clamp_min(0).sum(1)
         self.anchor_denom[idx] += 1
-        g = torch.zeros(len(idx), self.n)
-        v = torch.zeros(len(idx), self.n)
+        g = torch.zeros(len(idx), self.n, device=self.device)
+        v = torch.zeros(len(idx), self.n, device=self.device)
         # gradient in NDC-like units as 3DGS: scale pixel gradients by half the image size
-        gn = (means2d_grad * torch.tensor([width / 2, height / 2])).norm(dim=-1)
+        half = means2d_grad.new_tensor([width / 2, height / 2])
+        gn = (means2d_grad * half).norm(dim=-1)
         g[dec.offset_mask] = gn * visible
         v[dec.offset_mask] = visible.float()
         self.grad[idx] += g
         self.denom[idx] += v
 
     def reset(self, n_anchors: int):
-        self.__init__(n_anchors, self.n)
+        self.__init__(n_anchors, self.n, self.device)
+
+
+def _not_in(keys: torch.Tensor, existing: torch.Tensor) -> torch.Tensor:
+    """Rows of `keys` [U,3] (unique) that are not rows of `existing` [E,3]; vectorised, any device."""
+    if len(existing) == 0:
+        return torch.ones(len(keys), dtype=torch.bool, device=keys.device)
+    _, inv = torch.unique(torch.cat([existing, keys]), dim=0, return_inverse=True)
+    return ~torch.isin(inv[len(existing):], inv[:len(existing)])
 
 
 @torch.no_grad()
@@ -56,11 +71,7 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
     sc = torch.exp(model.scaling.data)
     pos = model.xyz[:, None] + model.offsets.data * sc[:, None, :3]          # [A,n,3]
     new_xyz, new_lev, new_feat = [], [], []
-    existing = {}
-    for l in range(K):
-        v = v0 / fork ** l
-        keys = torch.floor(model.xyz[lev == l] / v).long()
-        existing[l] = set(map(tuple, keys.tolist()))
+    existing = {l: torch.floor(model.xyz[lev == l] / (v0 / fork ** l)).long() for l in range(K)}
     for dl, mult in ((0, 1.0), (1, 2.0)):
         thr = grad_threshold * mult * (fork ** (0.2 * lev.float()))
         cand = mean_grad > thr[:, None]
@@ -74,16 +85,14 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
             p = pos[a_idx[sel], o_idx[sel]]
             keys = torch.floor(p / v).long()
             uk, inv = torch.unique(keys, dim=0, return_inverse=True)
-            first = torch.full((len(uk),), len(inv), dtype=torch.long).scatter_reduce(
-                0, inv, torch.arange(len(inv)), "amin")
-            fresh = [i for i, k in enumerate(map(tuple, uk.tolist())) if k not in existing[l]]
-            if not fresh:
+            first = torch.full((len(uk),), len(inv), dtype=torch.long, device=inv.device).scatter_reduce(
+                0, inv, torch.arange(len(inv), device=inv.device), "amin")
+            fresh = _not_in(uk, existing[l])
+            if not fresh.any():
                 continue
-            fresh = torch.tensor(fresh)
-            for k in map(tuple, uk[fresh].tolist()):
-                existing[l].add(k)
+            existing[l] = torch.cat([existing[l], uk[fresh]])
             new_xyz.append((uk[fresh].float() + 0.5) * v)
-            new_lev.append(torch.full((len(fresh),), l, dtype=torch.long))
+            new_lev.append(torch.full((int(fresh.sum()),), l, dtype=torch.long, device=uk.device))
             new_feat.append(model.anchor_feat.data[a_idx[sel][first[fresh]]])
     grown = 0
     if new_xyz:
@@ -93,7 +102,7 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
         grown = len(xyz)
     # prune: anchors seen often enough whose mean opacity stayed low
     n_total = model.num_anchors
-    seen = torch.zeros(n_total); op = torch.zeros(n_total)
+    seen = torch.zeros(n_total, device=stats.device); op = torch.zeros(n_total, device=stats.device)
     seen[:A] = stats.anchor_denom; op[:A] = stats.opacity
     low = (seen > every * 0.4) & (op / seen.clamp_min(1) < prune_opacity)
     if (n_total - low.sum()) < min_anchors:

@@ -29,6 +29,7 @@ def ssim(a: Tensor, b: Tensor) -> Tensor:
 
 
 def psnr(a: Tensor, b: Tensor) -> float:
+    """PSNR in dB of two images in [0,1]; a host read-back, so only at log and evaluation points."""
     mse = F.mse_loss(a.clamp(0, 1), b).item()
     return float(10 * torch.log10(torch.tensor(1.0 / max(mse, 1e-12))))
 
@@ -43,7 +44,7 @@ def flatten_loss(scales: Tensor) -> Tensor:
 def pixel_rays(K: Tensor, H: int, W: int) -> Tensor:
     u = (torch.arange(W, dtype=K.dtype, device=K.device) + 0.5 - K[0, 2]) / K[0, 0]
     v = (torch.arange(H, dtype=K.dtype, device=K.device) + 0.5 - K[1, 2]) / K[1, 1]
-    return torch.stack([u[None].expand(H, W), v[:, None].expand(H, W), torch.ones(H, W, dtype=K.dtype)], -1)
+    return torch.stack([u[None].expand(H, W), v[:, None].expand(H, W), torch.ones(H, W, dtype=K.dtype, device=K.device)], -1)
 
 
 def depth_to_normal(depth: Tensor, K: Tensor) -> Tensor:
@@ -105,7 +106,7 @@ def ncc_errors(gray_r: Tensor, gray_n: Tensor, pix: Tensor, Hm: Tensor, patch: i
     """1 - NCC of patch x patch windows around reference pixels `pix` [P,2] (integer pixel
     indices) and their homography warps; also returns whether the warp lands inside."""
     h = patch // 2
-    o = torch.arange(-h, h + 1, dtype=Hm.dtype)
+    o = torch.arange(-h, h + 1, dtype=Hm.dtype, device=Hm.device)
     oy, ox = torch.meshgrid(o, o, indexing="ij")
     offs = torch.stack([ox.reshape(-1), oy.reshape(-1)], -1)          # [S,2]
     pts = pix[:, None, :].to(Hm.dtype) + 0.5 + offs[None]            # [P,S,2]

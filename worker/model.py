@@ -86,9 +86,9 @@ class AnchorModel(nn.Module):
         """Append anchors; returns the new rows of each anchor parameter (for the optimizer)."""
         A = len(xyz)
         new = {"anchor_feat": feat.clone(), "scaling": torch.log(voxel)[:, None].repeat(1, 6),
-               "offsets": torch.zeros(A, self.n_offsets, 3)}
-        self.xyz = torch.cat([self.xyz, xyz])
-        self.level = torch.cat([self.level, level])
+               "offsets": torch.zeros(A, self.n_offsets, 3, device=self.xyz.device)}
+        self.xyz = torch.cat([self.xyz, xyz.to(self.xyz)])
+        self.level = torch.cat([self.level, level.to(self.level)])
         return new
 
     @classmethod

@@ -29,13 +29,14 @@ def connect(cluster_cfg):
         return False
     env = {"env_vars": {"RAY_AUTH_MODE": os.environ.get("RAY_AUTH_MODE", "token")}}
     if cluster_cfg.address:
-        ray.init(address=cluster_cfg.address, runtime_env=env, log_to_driver=False)
+        ray.init(address=cluster_cfg.address, runtime_env=env, log_to_driver=False, logging_level=logging.WARNING)
         return True
     if os.environ.get("RAY_ADDRESS"):       # inside a Ray job: its cluster and its runtime env
-        ray.init(address=os.environ["RAY_ADDRESS"], log_to_driver=False)
+        ray.init(address=os.environ["RAY_ADDRESS"], log_to_driver=False, logging_level=logging.WARNING)
         return True
     # Ray's own count honours cgroup limits (an 8-CPU container on a 128-core host is 8 CPUs)
-    ray.init(address="local", include_dashboard=False, log_to_driver=False, runtime_env=env)
+    ray.init(address="local", include_dashboard=False, log_to_driver=False, runtime_env=env,
+             logging_level=logging.WARNING)
     return True
 
 

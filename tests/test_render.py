@@ -166,10 +166,26 @@ def test_border_straddling_gaussians_match_reference():
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: the gsplat backend is checked by bench/gpu_check.sh")
 def test_gsplat_backend_matches_cpu():
+    """Native CPU kernel and gsplat on identical inputs: colour, alpha, the planar channels,
+    unbiased depth, and every input gradient incl. the 2D-mean gradient densification reads."""
     means, quats, scales, opac, feats = random_scene(2000, seed=8, dtype=torch.float32)
     V, K = cam(128, 96, f=120.0, dtype=torch.float32)
-    cpu = rasterize(means, quats, scales, opac, feats, V, K, 128, 96, backend="cpu")
-    dev = torch.device("cuda")
-    gpu = rasterize(*(x.to(dev) for x in (means, quats, scales, opac, feats, V, K)), 128, 96, backend="gsplat")
-    assert rel(gpu.image.cpu(), cpu.image) < 1e-4
-    assert rel(gpu.depth.cpu(), cpu.depth) < 1e-3
+    g = torch.Generator().manual_seed(3)
+    w_img, w_n, w_d, w_dep = (torch.rand(96, 128, c, generator=g) for c in (5, 3, 1, 1))
+
+    def run(dev, backend):
+        leaves = [x.to(dev).clone().requires_grad_(True) for x in (means, quats, scales, opac, feats)]
+        o = rasterize(*leaves, V.to(dev), K.to(dev), 128, 96, backend=backend)
+        o.means2d.retain_grad()
+        loss = ((o.image * w_img.to(dev)).sum() + (o.normal * w_n.to(dev)).sum()
+                + (o.plane_dist * w_d.to(dev)).sum() + (o.depth * w_dep.to(dev)).sum() + o.alpha.sum())
+        loss.backward()
+        return o, [x.grad.cpu() for x in leaves] + [o.means2d.grad.cpu()]
+
+    cpu, gc = run(torch.device("cpu"), "cpu")
+    gpu, gg = run(torch.device("cuda"), "auto")          # auto picks gsplat for CUDA tensors
+    for k in ("image", "alpha", "normal", "plane_dist", "depth"):
+        assert rel(getattr(gpu, k).detach().cpu(), getattr(cpu, k).detach()) < 1e-3, k
+    assert torch.equal(gpu.radii.cpu(), cpu.radii)
+    for name, a, b in zip(("means", "quats", "scales", "opacities", "features", "means2d"), gg, gc):
+        assert rel(a, b) < 1e-2, name

@@ -1,8 +1,10 @@
-# Real drone flight shipped in ../shared/data (18 nadir images, SIMPLE_RADIAL camera).
+# Real drone flight (18 nadir photos, SIMPLE_RADIAL camera), the 800x450 copy in the repository.
+# For the full 1600x900 photos, point colmap/images at ../../shared/data/brighton_beach and use
+# downscale: 4 (the same training size).
 scene:
-  colmap: ../../shared/data/brighton_beach/sparse/0
-  images: ../../shared/data/brighton_beach/images
-  downscale: 8
+  colmap: ../tests/data/brighton_beach/sparse/0
+  images: ../tests/data/brighton_beach/images
+  downscale: 2
   test_every: 6
 partition:
   cells: [2, 1]

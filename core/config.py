@@ -154,16 +154,48 @@ def _loc(loc) -> str:
     return ".".join(str(p) for p in loc) or "<root>"
 
 
-def load_config(path: str | Path) -> Config:
+def parse_overrides(items) -> list[tuple[list[str], object]]:
+    """`key.path=value` strings (nerfstudio-style `--set`); values are YAML (`4`, `[2, 2]`, `cuda`)."""
+    out = []
+    for it in items or ():
+        key, eq, raw = it.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(f"--set {it}: expected key.path=value")
+        try:
+            val = yaml.safe_load(raw) if raw.strip() else None
+        except yaml.YAMLError as e:
+            raise ConfigError(f"--set {it}: value is not valid YAML: {e}") from None
+        out.append((key.strip().split("."), val))
+    return out
+
+
+def _apply(data: dict, overrides) -> None:
+    for keys, val in overrides:
+        d = data
+        for i, k in enumerate(keys[:-1]):
+            nxt = d.setdefault(k, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"--set {'.'.join(keys)}: {'.'.join(keys[:i + 1])} is not a section")
+            d = nxt
+        d[keys[-1]] = val
+
+
+def load_config(path: str | Path, overrides=()) -> Config:
+    """Read, override (`--set` strings) and validate a scene YAML; paths resolved against it."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: config file not found")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not a UTF-8 text file ({e.reason} at byte {e.start})") from None
     except yaml.YAMLError as e:
         raise ConfigError(f"{path}: not valid YAML: {e}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    ov = parse_overrides(overrides)
+    _apply(data, ov)
+    set_keys = {".".join(k) for k, _ in ov}
     try:
         cfg = Config.model_validate(data)
     except ValidationError as e:
@@ -171,6 +203,19 @@ def load_config(path: str | Path) -> Config:
         for err in e.errors():
             val = err.get("input")
             shown = "" if err["type"] == "missing" else f" (got {val!r})"
-            lines.append(f"{path}: {_loc(err['loc'])}: {err['msg']}{shown}")
+            loc = _loc(err["loc"])
+            where = f"--set {loc}" if any(loc == k or loc.startswith(k + ".") for k in set_keys) else f"{path}: {loc}"
+            lines.append(f"{where}: {err['msg']}{shown}")
         raise ConfigError("\n".join(lines)) from None
     return cfg.resolved(path.resolve().parent)
+
+
+def save_config(cfg: Config, path: str | Path) -> Path:
+    """The resolved config (absolute paths) as YAML, written atomically: RUN_DIR/config.yaml is
+    what a run ran with, and what its actors, `train-block`, `eval` and `status` read."""
+    from .atomic import atomic_path
+    data = json.loads(cfg.model_dump_json())
+    with atomic_path(Path(path)) as tmp:
+        Path(tmp).write_text("# resolved config this run ran with (written by giga-orchestrate)\n"
+                             + yaml.safe_dump(data, sort_keys=False))
+    return Path(path)

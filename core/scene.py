@@ -73,6 +73,7 @@ class Camera:
     image_path: Path
     undistort: Optional[Undistortion] = None
     downscale: int = 1
+    source_size: Optional[tuple[int, int]] = None   # (w, h) of the stored photo, as COLMAP says
 
     @property
     def center(self) -> np.ndarray:
@@ -191,17 +192,15 @@ def load_image(cam: Camera) -> np.ndarray:
     raw = cv2.imread(str(cam.image_path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if raw is None:
         raise SceneError(f"{cam.image_path}: image missing or unreadable")
+    w0, h0 = cam.source_size or (cam.width * cam.downscale, cam.height * cam.downscale)
+    if raw.shape[1] != w0 or raw.shape[0] != h0:
+        hint = " (rotated: is an EXIF orientation applied by another tool?)" if (raw.shape[1], raw.shape[0]) == (h0, w0) else ""
+        raise SceneError(f"{cam.image_path}: image is {raw.shape[1]}x{raw.shape[0]}, the COLMAP "
+                         f"camera says {w0}x{h0}{hint}")
     if cam.undistort is not None:
-        w0, h0 = cam.undistort.size
-        if raw.shape[1] != w0 or raw.shape[0] != h0:
-            raise SceneError(f"{cam.image_path}: image is {raw.shape[1]}x{raw.shape[0]}, the COLMAP "
-                             f"camera says {w0}x{h0}")
         m1, m2 = cam.undistort.maps()
         raw = cv2.remap(raw, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     if raw.shape[1] != cam.width or raw.shape[0] != cam.height:
-        if raw.shape[1] != cam.width * cam.downscale or raw.shape[0] != cam.height * cam.downscale:
-            raise SceneError(f"{cam.image_path}: image is {raw.shape[1]}x{raw.shape[0]}, expected "
-                             f"{cam.width * cam.downscale}x{cam.height * cam.downscale}")
         raw = cv2.resize(raw, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(raw[:, :, ::-1])
 
@@ -254,16 +253,18 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
             else:
                 undist[model, c.camera_id] = (None, K)
         ud, K = undist[model, c.camera_id]
-        s = 1.0 / downscale
+        # a downscale that does not divide the size rounds it, and the intrinsics follow the
+        # actual ratio per axis (as the 3DGS tools do)
+        w, h = max(1, round(c.width / downscale)), max(1, round(c.height / downscale))
         Ks = K.copy()
-        Ks[:2] *= s
-        w, h = int(c.width // downscale), int(c.height // downscale)
+        Ks[0] *= w / c.width
+        Ks[1] *= h / c.height
         cfw = im.cam_from_world()
         path = images / im.name
         if check_images and not path.is_file():
             missing.append(str(path))
         cams.append(Camera(im.name, Ks, np.asarray(cfw.rotation.matrix(), float),
-                           np.asarray(cfw.translation, float), w, h, path, ud, downscale))
+                           np.asarray(cfw.translation, float), w, h, path, ud, downscale, (c.width, c.height)))
         models.append(model)
     if missing:
         more = f" (and {len(missing) - 5} more)" if len(missing) > 5 else ""
@@ -292,7 +293,7 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
         xy = txy[sel]
         if cam.undistort is not None:
             xy = cam.undistort.points(xy)
-        txy[sel] = xy / downscale
+        txy[sel] = xy * (np.array([cam.width, cam.height]) / np.array(cam.source_size))
     scene = Scene(cams, np.asarray(pts, float).reshape(-1, 3), np.asarray(cols, np.uint8).reshape(-1, 3),
                   np.asarray(offs, np.int64), tcams, txy, models, ImageCache(cache_mb))
     scene._num_images = rec.num_images()

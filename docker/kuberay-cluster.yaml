@@ -1,6 +1,13 @@
 # KubeRay RayCluster for giga-orchestrate: one CPU head, GPU workers (one GPU per pod).
 # Every pod mounts the same ReadWriteMany volume at /data: put the scene (COLMAP model +
 # images) and the run folder there, and point the scene YAML at /data paths.
+#
+# Token auth (KubeRay >= 1.5.1, Ray >= 2.52): create the token Secret first, then apply:
+#   kubectl create secret generic giga-ray-token --from-literal=auth_token="$(openssl rand -hex 32)"
+# KubeRay sets RAY_AUTH_MODE=token and RAY_AUTH_TOKEN from it on every Ray container. The
+# dashboard listens on 127.0.0.1 only; reach it with
+#   kubectl port-forward pod/<head pod> 8265:8265
+# and RAY_AUTH_TOKEN set to the same token where you run `giga-orchestrate submit`.
 ---
 apiVersion: v1
 kind: PersistentVolumeClaim
@@ -18,9 +25,12 @@ metadata:
   name: giga-orchestrate
 spec:
   rayVersion: "2.60.0"
+  authOptions:
+    mode: token
+    secretName: giga-ray-token      # data key auth_token
   headGroupSpec:
     rayStartParams:
-      dashboard-host: "0.0.0.0"
+      dashboard-host: "127.0.0.1"
       num-cpus: "0"
       num-gpus: "0"
     template:
@@ -39,6 +49,8 @@ spec:
               limits: {cpu: "4", memory: 16Gi}
             env:
               - {name: RAY_AUTH_MODE, value: token}
+              - name: RAY_AUTH_TOKEN
+                valueFrom: {secretKeyRef: {name: giga-ray-token, key: auth_token}}
             volumeMounts:
               - {name: data, mountPath: /data}
         volumes:
@@ -62,6 +74,8 @@ spec:
                 limits: {cpu: "8", memory: 48Gi, nvidia.com/gpu: 1}
               env:
                 - {name: RAY_AUTH_MODE, value: token}
+                - name: RAY_AUTH_TOKEN
+                  valueFrom: {secretKeyRef: {name: giga-ray-token, key: auth_token}}
               volumeMounts:
                 - {name: data, mountPath: /data}
                 - {name: dshm, mountPath: /dev/shm}

@@ -1,5 +1,9 @@
 # `ray up docker/ray-cluster.yaml` on plain VMs (on-premise provider): every VM runs the same
 # image; /shared must be the same shared filesystem (NFS, Lustre, ...) on every VM.
+# Token auth: put one token in /etc/giga/ray_token on every VM (readable by uid 1000 only), e.g.
+#   openssl rand -hex 32 | sudo install -m 0400 -o 1000 /dev/stdin /etc/giga/ray_token
+# Containers read it through RAY_AUTH_TOKEN_PATH. The dashboard listens on 127.0.0.1 only:
+#   ssh -L 8265:127.0.0.1:8265 ubuntu@10.0.0.10   then   giga-orchestrate submit ... --address http://127.0.0.1:8265
 cluster_name: giga-orchestrate
 max_workers: 8
 upscaling_speed: 1.0
@@ -19,10 +23,12 @@ docker:
     - --ulimit nofile=65536:65536
     - -v /shared:/shared
     - -e RAY_AUTH_MODE=token
+    - -v /etc/giga/ray_token:/run/secrets/ray_token:ro
+    - -e RAY_AUTH_TOKEN_PATH=/run/secrets/ray_token
     - --shm-size=16g
 head_start_ray_commands:
   - ray stop
-  - ray start --head --port=6379 --dashboard-host=0.0.0.0 --dashboard-port=8265 --num-gpus=0 --autoscaling-config=~/ray_bootstrap_config.yaml
+  - ray start --head --port=6379 --dashboard-host=127.0.0.1 --dashboard-port=8265 --num-gpus=0 --autoscaling-config=~/ray_bootstrap_config.yaml
 worker_start_ray_commands:
   - ray stop
   - ray start --address=$RAY_HEAD_IP:6379 --num-gpus=1

@@ -20,11 +20,15 @@ def _fail(msg: str, code: int = 2):
     raise typer.Exit(code)
 
 
-def _load(config: Path, check_images: bool = True):
+SET_HELP = ("override one config key, validated like the YAML: --set train.iterations=500 "
+            "--set partition.cells=[4,2] (repeatable)")
+
+
+def _load(config: Path, check_images: bool = True, overrides=()):
     from core.config import ConfigError, load_config
     from core.scene import SceneError, scene_from_config
     try:
-        cfg = load_config(config)
+        cfg = load_config(config, overrides)
         scene = scene_from_config(cfg, check_images=check_images)
     except (ConfigError, SceneError) as e:
         _fail(str(e))
@@ -83,16 +87,28 @@ def demo_scene(out_dir: Path = typer.Argument(..., help="folder to write (replac
 
 @app.command()
 def plan(config: Path = typer.Argument(..., help="scene YAML"),
-         out: Optional[Path] = typer.Option(None, "--out", help="run folder (default: the config's output)")):
+         out: Optional[Path] = typer.Option(None, "--out", help="run folder (default: the config's output)"),
+         set_: list[str] = typer.Option([], "--set", help=SET_HELP)):
     """Plan the partition: align, build LOD anchors, split cells, assign cameras, write RUN_DIR/plan."""
     from orchestrator.stages import stage_plan
-    cfg, scene = _load(config)
+    cfg, scene = _load(config, overrides=set_)
     run_dir = out or cfg.output
     p = stage_plan(cfg, scene, run_dir, force=True)
     for b in p.blocks:
         typer.echo(f"block {b.id}: {len(b.core_cameras)} core cameras, {len(b.cameras)} cameras, "
                    f"{b.core_anchors} core / {b.train_anchors} train anchors")
     typer.echo(f"wrote {run_dir / 'plan' / 'plan.json'} and {run_dir / 'plan' / 'partition.png'}")
+
+
+def run_config(run_dir: Path) -> Path:
+    """The config a run ran with: its RUN_DIR/config.yaml, else the one its journal names."""
+    from orchestrator.journal import read_events
+    if (run_dir / "config.yaml").is_file():
+        return run_dir / "config.yaml"
+    started = [e for e in read_events(run_dir) if e.get("event") == "run_started"]
+    if not started:
+        _fail(f"{run_dir}: no config.yaml and no journal says which config made this run; pass --config")
+    return Path(started[-1]["config"])
 
 
 def _setup_logging(verbose: bool):
@@ -122,37 +138,47 @@ def _summary(out: dict):
 
 @app.command()
 def run(config: Path = typer.Argument(..., help="scene YAML"),
+        out: Optional[Path] = typer.Option(None, "--out", help="run folder (default: the config's `output`)"),
+        set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+        log_every_s: float = typer.Option(30.0, "--log-every-s", min=1,
+                                          help="without a terminal (a Ray job, CI, nohup): one progress line per "
+                                               "block every this many seconds"),
         fresh: bool = typer.Option(False, "--fresh", help="start over in a new run folder (the old one is kept)"),
         rerun_serve: bool = typer.Option(False, "--rerun-serve", help="also serve a live rerun web viewer on 127.0.0.1"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no live table or progress bars"),
         verbose: bool = typer.Option(False, "--verbose", "-v")):
-    """Run everything: plan, train all blocks in parallel on Ray, merge, mesh, evaluate. Rerunning resumes."""
+    """Run everything: plan, train all blocks in parallel on Ray, merge, mesh, evaluate. Rerunning resumes.
+
+    The resolved config (after --set) is saved as RUN_DIR/config.yaml; blocks train with it."""
     from orchestrator.placement import PlacementError
     from orchestrator.run import RunFailed
     from orchestrator.run import run as run_all
     from worker.device import DeviceError
     _setup_logging(verbose)
-    _load(config, check_images=True)
+    _load(config, check_images=True, overrides=set_)
     server = None
     url = None
     if rerun_serve:
         from orchestrator.viewer import serve
         server, url = serve(None)
     try:
-        out = run_all(config, fresh=fresh, rerun_url=url, quiet=quiet)
-    except RunFailed as e:
-        _fail(f"run failed: {e}", 1)
-    except (PlacementError, DeviceError) as e:
-        _fail(f"{config}: {e}")
-    finally:
-        if server is not None:
-            typer.echo("rerun viewer still serving; press Ctrl-C to stop", err=True)
-    _summary(out)
+        res = run_all(config, fresh=fresh, rerun_url=url, quiet=quiet, overrides=set_, out=out,
+                      log_every_s=log_every_s)
+    except BaseException as e:
+        if server is not None:                       # the viewer never outlives a failed run
+            from orchestrator.viewer import stop
+            stop(server)
+        if isinstance(e, RunFailed):
+            _fail(f"run failed: {e}", 1)
+        if isinstance(e, (PlacementError, DeviceError)):
+            _fail(f"{config}: {e}")
+        raise
     if server is not None:
-        try:
-            server.wait()
-        except KeyboardInterrupt:
-            server.terminate()
+        typer.echo("rerun viewer still serving; press Ctrl-C to stop", err=True)
+    _summary(res)
+    if server is not None:
+        from orchestrator.viewer import wait_then_stop
+        wait_then_stop(server)
 
 
 @app.command()
@@ -163,26 +189,22 @@ def demo(fresh: bool = typer.Option(False, "--fresh", help="start the demo run o
     scene_dir = REPO / ".demo" / "scene"
     if not (scene_dir / "demo.json").exists():
         demo_scene(scene_dir, seed=0)
-    run(cfgp, fresh=fresh, rerun_serve=False, quiet=quiet, verbose=False)
+    run(cfgp, out=None, set_=[], log_every_s=30.0, fresh=fresh, rerun_serve=False, quiet=quiet, verbose=False)
 
 
 @app.command("train-block")
 def train_block_cmd(run_dir: Path = typer.Argument(..., help="run folder with a plan"),
                     block_id: int = typer.Argument(..., help="block id from the plan"),
                     config: Optional[Path] = typer.Option(None, help="scene YAML (default: the one the run used)")):
-    """Train (or resume) one block by hand, with a progress bar."""
+    """Train (or resume) one block by hand, with a progress bar (config: RUN_DIR/config.yaml)."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
     from core.config import ConfigError, load_config
     from core.scene import SceneError, scene_from_config
-    from orchestrator.journal import read_events
     from worker.checkpoint import CheckpointError
     from worker.device import DeviceError, describe, resolve_device
     from worker.train import train_block
     if config is None:
-        started = [e for e in read_events(run_dir) if e.get("event") == "run_started"]
-        if not started:
-            _fail(f"{run_dir}: no journal says which config made this run; pass --config")
-        config = Path(started[-1]["config"])
+        config = run_config(run_dir)
     try:
         cfg = load_config(config)
         cfg.output = run_dir
@@ -232,14 +254,10 @@ def eval_cmd(run_dir: Path = typer.Argument(..., help="run folder with a merged 
              as_json: bool = typer.Option(False, "--json", help="print metrics.json")):
     """Render the test views of the merged model and score them (and the mesh, given scene.gt_mesh)."""
     from core.config import load_config
-    from orchestrator.journal import read_events
     from orchestrator.stages import stage_eval
     from planner.plan import load_plan
     if config is None:
-        started = [e for e in read_events(run_dir) if e.get("event") == "run_started"]
-        if not started:
-            _fail(f"{run_dir}: no journal says which config made this run; pass --config")
-        config = Path(started[-1]["config"])
+        config = run_config(run_dir)
     cfg, scene = _load(config)
     if not (run_dir / "merged" / "model.pt").is_file():
         _fail(f"{run_dir / 'merged' / 'model.pt'}: no merged model; run `giga-orchestrate run` first")
@@ -265,11 +283,13 @@ def view(run_dir: Path = typer.Argument(..., help="run folder"),
 def submit(config: Path = typer.Argument(..., help="scene YAML (its paths must be visible to every node)"),
            address: str = typer.Option(..., "--address", help="Ray dashboard address, e.g. http://HEAD:8265"),
            wait: bool = typer.Option(True, "--wait/--no-wait", help="follow the job's logs until it ends"),
-           python: Optional[str] = typer.Option(None, help="interpreter on the cluster (default: this one)")):
-    """Submit `run` as a Ray job to an existing cluster; prints the job id."""
+           python: Optional[str] = typer.Option(None, help="interpreter on the cluster (default: this one)"),
+           set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+           log_every_s: float = typer.Option(30.0, "--log-every-s", min=1, help="progress line interval in the job log")):
+    """Submit `run` as a Ray job to an existing cluster; prints the job id, then follows its log."""
     from orchestrator.submit import submit_job
-    _load(config, check_images=False)
-    code = submit_job(config, address, wait=wait, python=python)
+    _load(config, check_images=False, overrides=set_)
+    code = submit_job(config, address, wait=wait, python=python, log_every_s=log_every_s, overrides=set_)
     raise typer.Exit(code)
 
 

@@ -76,11 +76,39 @@ class Dashboard:
         self.rec.log("world/cells", rr.Boxes3D(centers=centers, half_sizes=halves, colors=cols, labels=labels))
 
     def progress(self, block: int, ev: dict):
+        """One series per block under metrics/<name>/, so one plot compares all blocks."""
         rr = self.rr
         self.rec.set_time("iteration", sequence=int(ev["iteration"]))
         for k in ("loss", "psnr", "gaussians", "anchors"):
             if k in ev:
-                self.rec.log(f"blocks/{block}/{k}", rr.Scalars(float(ev[k])))
+                self.rec.log(f"metrics/{k}/block_{block}", rr.Scalars(float(ev[k])))
+
+    def blueprint(self, plan):
+        """The layout a viewer opens with: the 3D scene, PSNR and loss plots with a series per
+        block, the latest render of every block, the block table and the event log."""
+        import rerun.blueprint as rrb
+        renders = [rrb.Spatial2DView(name=f"block {b.id}", origin=f"blocks/{b.id}/render/color") for b in plan.blocks]
+        bp = rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Vertical(rrb.Spatial3DView(name="scene: SfM points, cameras, cells, merged model", origin="world"),
+                             rrb.Grid(*renders, name="latest render per block"), row_shares=[3, 2]),
+                rrb.Vertical(rrb.TimeSeriesView(name="training PSNR per block", origin="metrics/psnr"),
+                             rrb.TimeSeriesView(name="loss per block", origin="metrics/loss"),
+                             rrb.TextDocumentView(name="blocks", origin="status"),
+                             rrb.TextLogView(name="events", origin="log")),
+                column_shares=[3, 2]),
+            collapse_panels=True)
+        self.rec.send_blueprint(bp, make_active=True)
+
+    def status(self, plan, prog: dict):
+        """The terminal's block table, as a markdown document."""
+        from .progress import _fmt
+        cols = ("state", "iteration", "PSNR", "Gaussians", "it/s", "ETA")
+        rows = ["| block | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 1)]
+        for b in plan.blocks:
+            f = _fmt(prog.get(b.id, {"state": "queued"}))
+            rows.append(f"| {b.id} | " + " | ".join(f[c] or "-" for c in cols) + " |")
+        self.rec.log("status", self.rr.TextDocument("\n".join(rows), media_type=self.rr.MediaType.MARKDOWN))
 
     def renders(self, block: int, iteration: int, color, depth, normal):
         rr = self.rr

@@ -1,6 +1,9 @@
-"""A live terminal table of blocks (state, iteration, PSNR, speed, ETA) for people watching a run."""
+"""Progress of the training blocks for people watching a run: a live table on a terminal, and
+one plain line per block every `log_every_s` seconds when stdout is not one (a Ray job's log,
+CI, nohup), so that a job log says what is happening."""
 from __future__ import annotations
 
+import sys
 import time
 
 from rich.console import Console
@@ -8,31 +11,61 @@ from rich.live import Live
 from rich.table import Table
 
 
+def _fmt(p: dict) -> dict:
+    it, tot, ips = p.get("iteration"), p.get("total"), p.get("it_per_s")
+    eta = f"{(tot - it) / ips:.0f} s" if ips and it is not None and tot and p["state"] == "running" else ""
+    return {"state": p["state"], "iteration": f"{it}/{tot}" if it is not None else "",
+            "PSNR": f"{p['psnr']:.2f}" if p.get("psnr") is not None else "",
+            "Gaussians": str(p["gaussians"]) if p.get("gaussians") is not None else "",
+            "it/s": f"{ips:.1f}" if ips and p["state"] == "running" else "", "ETA": eta}
+
+
+def plain_line(block_id: int, p: dict) -> str:
+    f = _fmt(p)
+    parts = [f"block {block_id}", f["state"]]
+    parts += [f"it {f['iteration']}"] if f["iteration"] else []
+    parts += [f"PSNR {f['PSNR']}"] if f["PSNR"] else []
+    parts += [f"{f['Gaussians']} Gaussians"] if f["Gaussians"] else []
+    parts += [f"{f['it/s']} it/s"] if f["it/s"] else []
+    parts += [f"ETA {f['ETA']}"] if f["ETA"] else []
+    return "  ".join(parts)
+
+
 class LiveTable:
-    def __init__(self, plan, run_dir, disabled: bool = False):
-        self.plan, self.disabled = plan, disabled
+    def __init__(self, plan, run_dir, disabled: bool = False, log_every_s: float = 30.0, stream=None):
+        self.plan, self.disabled, self.log_every_s = plan, disabled, log_every_s
+        self.stream = stream or sys.stdout
         self.console = Console(stderr=True)
-        self.live = None if disabled else Live(self._table({}), console=self.console, refresh_per_second=2,
-                                               transient=False)
+        self.plain = not disabled and not self.stream.isatty()
+        self.live = None if disabled or self.plain else Live(self._table({}), console=self.console,
+                                                             refresh_per_second=2, transient=False)
         self.t0 = time.time()
+        self._last_plain = -float("inf")
+        self._prog: dict = {}
 
     def _table(self, prog: dict) -> Table:
         t = Table(title=f"training blocks ({time.time() - getattr(self, 't0', time.time()):.0f} s)")
-        for c in ("block", "state", "iteration", "PSNR", "Gaussians", "it/s", "ETA"):
+        cols = ("state", "iteration", "PSNR", "Gaussians", "it/s", "ETA")
+        t.add_column("block", justify="right")
+        for c in cols:
             t.add_column(c, justify="right")
         for b in self.plan.blocks:
-            p = prog.get(b.id, {"state": "queued"})
-            it, tot = p.get("iteration"), p.get("total")
-            ips = p.get("it_per_s")
-            eta = f"{(tot - it) / ips:.0f} s" if ips and it is not None and tot and p["state"] == "running" else ""
-            t.add_row(str(b.id), p["state"], f"{it}/{tot}" if it is not None else "",
-                      f"{p['psnr']:.2f}" if p.get("psnr") else "", str(p.get("gaussians", "")),
-                      f"{ips:.1f}" if ips else "", eta)
+            f = _fmt(prog.get(b.id, {"state": "queued"}))
+            t.add_row(str(b.id), *(f[c] for c in cols))
         return t
 
+    def _print_plain(self, prog: dict):
+        stamp = f"[{time.time() - self.t0:6.0f} s]"
+        for b in self.plan.blocks:
+            print(f"{stamp} {plain_line(b.id, prog.get(b.id, {'state': 'queued'}))}", file=self.stream, flush=True)
+
     def update(self, prog: dict):
+        self._prog = prog
         if self.live:
             self.live.update(self._table(prog))
+        elif self.plain and time.time() - self._last_plain >= self.log_every_s:
+            self._last_plain = time.time()
+            self._print_plain(prog)
 
     def __enter__(self):
         if self.live:
@@ -42,3 +75,5 @@ class LiveTable:
     def __exit__(self, *a):
         if self.live:
             self.live.__exit__(*a)
+        elif self.plain:
+            self._print_plain(self._prog)       # the final state, whatever the interval

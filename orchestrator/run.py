@@ -143,7 +143,7 @@ def read_progress(run_dir: Path, plan) -> dict:
             try:
                 r = json.loads((folder / "result.json").read_text())
                 out[b.id] = {"state": "done", "iteration": r["iterations"], "total": r["iterations"],
-                             "psnr": r.get("test_psnr")}
+                             "psnr": r.get("test_psnr"), "gaussians": r.get("gaussians")}
                 continue
             except ValueError:
                 pass
@@ -159,20 +159,28 @@ def read_progress(run_dir: Path, plan) -> dict:
     return out
 
 
-def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, quiet: bool = False) -> dict:
-    from core.config import load_config
+def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, quiet: bool = False,
+        overrides=(), out: Path | None = None, log_every_s: float = 30.0) -> dict:
+    """The whole pipeline. `overrides` are `--set key.path=value` strings; `out` replaces the
+    config's output folder. The resolved config is saved as RUN_DIR/config.yaml, and the block
+    actors read that file, so what they train with is what the run folder says."""
+    from core.config import load_config, save_config
     from core.scene import scene_from_config
     from .dashboard import Dashboard, finalize
     from .progress import LiveTable
-    cfg = load_config(config_path)
+    cfg = load_config(config_path, overrides)
+    if out is not None:
+        cfg.output = Path(out).resolve()
     scene = scene_from_config(cfg)
     run_dir = fresh_dir(cfg.output) if fresh else Path(cfg.output)
     cfg.output = run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
+    snapshot = save_config(cfg, run_dir / "config.yaml")
     if rerun_url:
         os.environ["GIGA_RERUN_URL"] = rerun_url
     journal = Journal.open_new(run_dir)
-    journal.log("run_started", stage="run", config=str(Path(config_path).resolve()), run_dir=str(run_dir))
+    journal.log("run_started", stage="run", config=str(Path(config_path).resolve()), overrides=list(overrides),
+                snapshot=str(snapshot), run_dir=str(run_dir))
     dash = Dashboard(run_dir, "driver", rerun_url)
     t = {}
     try:
@@ -192,21 +200,28 @@ def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, qu
         zr = (np.quantile(pts, 0.01, 0), np.quantile(pts, 0.99, 0))
         dash.scene(pts, scene.colors, aligned_views(scene, plan.T, range(len(scene.cameras))),
                    [c.name for c in scene.cameras])
-        table = LiveTable(plan, run_dir, disabled=quiet)
+        dash.blueprint(plan)
+        table = LiveTable(plan, run_dir, disabled=quiet, log_every_s=log_every_s)
         last = [0.0]
+        last_states: dict = {}
 
         def update():
             if time.time() - last[0] < 2:
                 return
             last[0] = time.time()
             prog = read_progress(run_dir, plan)
-            dash.cells(plan, {k: v["state"] for k, v in prog.items()}, zr)
+            states = {k: v["state"] for k, v in prog.items()}
+            if states != last_states:
+                dash.text("; ".join(f"block {k}: {v}" for k, v in sorted(states.items())))
+                last_states.clear(); last_states.update(states)
+            dash.cells(plan, states, zr)
+            dash.status(plan, prog)
             table.update(prog)
 
         t0 = time.time()
         journal.log("stage_started", stage="train")
         with table:
-            results = train_blocks(cfg, config_path, plan, run_dir, journal, on_update=update)
+            results = train_blocks(cfg, snapshot, plan, run_dir, journal, on_update=update)
             last[0] = 0
             update()
         t["train"] = time.time() - t0

@@ -42,8 +42,17 @@ def summarize(run_dir: Path) -> dict:
     for s in blocks.values():
         if s["started"] and s["finished"]:
             s["seconds"] = s["finished"] - s["started"]
+    cfg_p = Path(run_dir) / "config.yaml"
+    config = None
+    if cfg_p.is_file():
+        import yaml
+        try:
+            config = yaml.safe_load(cfg_p.read_text())
+        except yaml.YAMLError:
+            config = None
     return {"run_dir": str(run_dir), "events": len(ev), "blocks": [blocks[k] for k in sorted(blocks)],
-            "stages": list(stages.values())}
+            "stages": list(stages.values()), "config_file": str(cfg_p) if cfg_p.is_file() else None,
+            "config": config}
 
 
 def render_table(s: dict):
@@ -64,3 +73,7 @@ def render_table(s: dict):
     for g in s["stages"]:
         t2.add_row(g["stage"], g["state"], f"{g['seconds']:.1f}" if g["seconds"] else "")
     c.print(t2)
+    if s.get("config"):
+        import yaml
+        c.print(f"[bold]config[/bold] ({s['config_file']}):")
+        c.print(yaml.safe_dump(s["config"], sort_keys=False).rstrip(), markup=False, highlight=False)

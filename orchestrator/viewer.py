@@ -32,15 +32,47 @@ def stop(p: subprocess.Popen):
         os.killpg(p.pid, signal.SIGTERM)
     except ProcessLookupError:
         pass
-    p.wait(timeout=10)
+    try:
+        p.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+
+
+class _Stopped(Exception):
+    pass
+
+
+def _raise(signum, frame):
+    raise _Stopped(signum)
+
+
+def wait_then_stop(p: subprocess.Popen) -> None:
+    """Wait for the server; on Ctrl-C, SIGTERM, SIGHUP or any error stop its whole process group
+    (it runs in a session of its own, so nothing else would)."""
+    old = {s: signal.signal(s, _raise) for s in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        p.wait()
+    except (KeyboardInterrupt, _Stopped):
+        pass
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if p.poll() is None or _group_alive(p.pid):
+            stop(p)
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+        return True
+    except (ProcessLookupError, PermissionError):
+        return False
 
 
 def view_recording(rrd: Path, web: bool = True):
     if web:
         p, _ = serve(rrd)
-        try:
-            p.wait()
-        except KeyboardInterrupt:
-            stop(p)
+        wait_then_stop(p)
     else:
         subprocess.run([rerun_bin(), str(rrd)])

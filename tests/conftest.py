@@ -7,8 +7,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).parent))
 os.environ.setdefault("RAY_AUTH_MODE", "token")
-SHARED = ROOT.parent / "shared"
-BRIGHTON = SHARED / "data" / "brighton_beach"
+BRIGHTON = ROOT / "tests" / "data" / "brighton_beach"     # 800x450 copy of the real flight (README there)
 
 
 TINY = dict(width=64, height=48, focal=50.0, grid=3, n_oblique=4, n_points=8000, supersample=1)

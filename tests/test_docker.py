@@ -54,7 +54,9 @@ def test_kuberay_manifest():
     rc = next(d for d in docs if d["kind"] == "RayCluster")
     assert rc["apiVersion"].startswith("ray.io/")
     head = rc["spec"]["headGroupSpec"]
-    assert head["rayStartParams"]["dashboard-host"] == "0.0.0.0"
+    assert head["rayStartParams"]["dashboard-host"] == "127.0.0.1"
+    assert rc["spec"]["authOptions"]["mode"] == "token"
+    secret = rc["spec"]["authOptions"]["secretName"]
     groups = rc["spec"]["workerGroupSpecs"]
     assert groups
     for spec in [head["template"]["spec"]] + [g["template"]["spec"] for g in groups]:
@@ -66,6 +68,8 @@ def test_kuberay_manifest():
         vols = {v["name"]: v for v in spec["volumes"]}
         assert vols["data"]["persistentVolumeClaim"]["claimName"] == pvc["metadata"]["name"]
         assert {"name": "RAY_AUTH_MODE", "value": "token"} in c["env"]
+        tok = next(e for e in c["env"] if e["name"] == "RAY_AUTH_TOKEN")
+        assert tok["valueFrom"]["secretKeyRef"] == {"name": secret, "key": "auth_token"}
     for g in groups:
         c = g["template"]["spec"]["containers"][0]
         assert c["resources"]["limits"]["nvidia.com/gpu"] == 1 and g["rayStartParams"]["num-gpus"] == "1"
@@ -76,6 +80,10 @@ def test_ray_up_config():
     assert c["provider"]["type"] and c["docker"]["image"].endswith(":cuda")
     opts = " ".join(c["docker"]["run_options"])
     assert "--gpus all" in opts and "/shared:/shared" in opts and "RAY_AUTH_MODE=token" in opts
+    mount = next(o for o in c["docker"]["run_options"] if "/run/secrets/ray_token" in o and o.startswith("-v"))
+    assert mount.endswith(":ro") and "RAY_AUTH_TOKEN_PATH=/run/secrets/ray_token" in opts
+    starts = " ".join(c["head_start_ray_commands"] + c["worker_start_ray_commands"])
+    assert "0.0.0.0" not in starts and "--dashboard-host=127.0.0.1" in starts
     assert any("ray start --head" in x for x in c["head_start_ray_commands"])
     assert any("ray start --address" in x for x in c["worker_start_ray_commands"])
 

@@ -50,12 +50,23 @@ def test_brighton_undistortion_straightens_image_points():
 
 
 def test_downscale(tmp_path):
-    s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=4)
+    s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=2)
     c = s.cameras[0]
     img = s.image(0)
     assert img.shape == (c.height, c.width, 3) and c.width == 400
     e = reprojection_errors(s)
     assert np.median(e) < 0.5
+
+
+def test_downscale_that_does_not_divide_rounds_and_scales_intrinsics():
+    """450 / 4 = 112.5: the image is resized to 200x112 (rounded) and K follows the actual ratio."""
+    full = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images")
+    s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=4)
+    c, f = s.cameras[0], full.cameras[0]
+    assert (c.width, c.height) == (200, 112)
+    assert np.isclose(c.K[0, 0], f.K[0, 0] * 200 / 800) and np.isclose(c.K[1, 1], f.K[1, 1] * 112 / 450)
+    assert s.image_u8(0).shape == (112, 200, 3)
+    assert np.median(reprojection_errors(s)) < 0.3
 
 
 def test_image_cache_is_bounded_and_holds_uint8():
@@ -116,3 +127,25 @@ def test_demo_scene_nuisances_and_determinism(demo_scene_dir, tmp_path):
     c = tmp_path / "c"
     write_demo_scene(c, DemoSpec(**{**TINY, "seed": 1}))
     assert (a / "images" / "img_0000.png").read_bytes() != (c / "images" / "img_0000.png").read_bytes()
+
+
+@pytest.mark.parametrize("orientation", [6, 8])
+def test_exif_orientation_is_ignored_as_colmap_does(tmp_path, orientation):
+    """A JPEG tagged 'rotate 90' is read as stored (COLMAP's pixels), not rotated by OpenCV."""
+    from PIL import Image
+    from core.scene import Camera, SceneError, load_image
+    rgb = np.zeros((40, 60, 3), np.uint8)
+    rgb[:, :30] = (250, 20, 20)                 # left half red, right half blue (as stored)
+    rgb[:, 30:] = (20, 20, 250)
+    p = tmp_path / "tagged.jpg"
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    Image.fromarray(rgb).save(p, quality=95, exif=exif)
+    assert Image.open(p).getexif()[0x0112] == orientation
+    cam = Camera("tagged.jpg", np.eye(3), np.eye(3), np.zeros(3), 60, 40, p)
+    img = load_image(cam)
+    assert img.shape == (40, 60, 3)
+    assert img[20, 5, 0] > 200 and img[20, 55, 2] > 200
+    # a camera that expects the rotated size gets a message that says what happened
+    with pytest.raises(SceneError, match="EXIF"):
+        load_image(Camera("tagged.jpg", np.eye(3), np.eye(3), np.zeros(3), 40, 60, p))

@@ -149,7 +149,11 @@ class BlockTrainer:
         names = scene._name_to_idx()
         cam_idx = [names[n] for n in self.block.cameras]
         train_idx = [i for i in cam_idx if i not in test] or cam_idx
-        self.test_idx = [names[n] for n in self.block.core_cameras if names[n] in test]
+        # every held-out view among the block's cameras (core ones first): a block whose cell
+        # holds no test view is still scored on the test views it sees
+        core = [names[n] for n in self.block.core_cameras if names[n] in test]
+        self.test_idx = core + [i for i in cam_idx if i in test and i not in core]
+        self.n_core_test = len(core)
         views = aligned_views(scene, self.plan.T, train_idx)
         self.nbrs = neighbours(views)
         self.views = [v.to(self.device) for v in views]
@@ -296,6 +300,8 @@ class BlockTrainer:
                   "train_seconds": time.perf_counter() - t0, "anchors": self.model.num_anchors,
                   "gaussians": int(self._last[2]) if hasattr(self, "_last") else None,
                   "train_cameras": len(self.views), "test_views": ev["views"], "test_psnr": ev["psnr"],
+                  "core_test_psnr": (float(np.mean(ev["psnr_per_view"][:self.n_core_test]))
+                                     if self.n_core_test else None),
                   "device": describe(self.device),
                   "plan_hash": self.phash, "config_hash": self.chash, "checkpoint": str(self.path)}
         write_json(self.out_dir / "result.json", result)

@@ -149,3 +149,12 @@ def test_exif_orientation_is_ignored_as_colmap_does(tmp_path, orientation):
     # a camera that expects the rotated size gets a message that says what happened
     with pytest.raises(SceneError, match="EXIF"):
         load_image(Camera("tagged.jpg", np.eye(3), np.eye(3), np.zeros(3), 40, 60, p))
+
+
+def test_one_undistortion_per_camera():
+    """18 photos of one distorted camera share one Undistortion (and so one pair of remap maps)."""
+    s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=2, cache_mb=64)
+    assert len(s.cameras) == 18 and len({id(c.undistort) for c in s.cameras}) == 1
+    for i in range(len(s.cameras)):
+        s.image_u8(i)
+    assert s.cameras[0].undistort._maps is s.cameras[17].undistort._maps is not None

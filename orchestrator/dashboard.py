@@ -75,6 +75,14 @@ class Dashboard:
             labels.append(f"block {b.id}: {st}")
         self.rec.log("world/cells", rr.Boxes3D(centers=centers, half_sizes=halves, colors=cols, labels=labels))
 
+    def camera_states(self, plan, centers_al, names, states: dict):
+        """Camera centres coloured by the state of the block whose cell holds them."""
+        owner = {n: b.id for b in plan.blocks for n in b.core_cameras}
+        st = [states.get(owner.get(n), "queued") for n in names]
+        self.rec.log("world/camera_states", self.rr.Points3D(
+            centers_al, colors=[STATE_COLORS.get(x, [150, 150, 150]) for x in st], radii=0.4,
+            labels=[f"{Path(n).stem}: block {owner.get(n)} {x}" for n, x in zip(names, st)]))
+
     def progress(self, block: int, ev: dict):
         """One series per block under metrics/<name>/, so one plot compares all blocks."""
         rr = self.rr

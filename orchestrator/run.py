@@ -201,6 +201,8 @@ def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, qu
         dash.scene(pts, scene.colors, aligned_views(scene, plan.T, range(len(scene.cameras))),
                    [c.name for c in scene.cameras])
         dash.blueprint(plan)
+        cam_names = [c.name for c in scene.cameras]
+        cam_centers = apply(plan.T, np.stack([c.center for c in scene.cameras]))
         table = LiveTable(plan, run_dir, disabled=quiet, log_every_s=log_every_s)
         last = [0.0]
         last_states: dict = {}
@@ -215,6 +217,7 @@ def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, qu
                 dash.text("; ".join(f"block {k}: {v}" for k, v in sorted(states.items())))
                 last_states.clear(); last_states.update(states)
             dash.cells(plan, states, zr)
+            dash.camera_states(plan, cam_centers, cam_names, states)
             dash.status(plan, prog)
             table.update(prog)
 
@@ -226,7 +229,9 @@ def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, qu
             update()
         t["train"] = time.time() - t0
         failed = {k: v for k, v in results.items() if isinstance(v, str)}
-        dash.cells(plan, {b.id: ("failed" if b.id in failed else "done") for b in plan.blocks}, zr)
+        final = {b.id: ("failed" if b.id in failed else "done") for b in plan.blocks}
+        dash.cells(plan, final, zr)
+        dash.camera_states(plan, cam_centers, cam_names, final)
         if failed:
             journal.log("run_failed", stage="train", failed=failed)
             raise RunFailed("; ".join(f"block {k}: {v}" for k, v in sorted(failed.items())) +

@@ -76,7 +76,7 @@ def test_recording_carries_the_blueprint_and_one_series_per_block(brighton_run):
     for b in (0, 1):
         assert f"/metrics/psnr/block_{b}" in paths and f"/metrics/loss/block_{b}" in paths
         assert f"/blocks/{b}/render/color" in paths
-    assert "/status" in paths and "/log" in paths
+    assert "/status" in paths and "/log" in paths and "/world/camera_states" in paths
 
 
 def test_set_errors_name_the_key(tmp_path):

@@ -59,7 +59,7 @@ def main(src: Path, dst: Path):
     (dst / "README.md").write_text(
         "# Brighton Beach drone flight, reduced copy for the tests\n\n"
         "18 nadir photos from a DJI Phantom 3 (FC300S) over a park and parking lot, at 800x450 (half of\n"
-        "the 1600x900 copy in ../shared/data/brighton_beach), with its COLMAP model scaled to match\n"
+        "the 1600x900 copy in the shared data folder beside the repository), with its COLMAP model scaled to match\n"
         "(`sparse/0` binary, `sparse/0_txt` text: 1 SIMPLE_RADIAL camera, 18 images, 3,390 points).\n"
         "Made by `scripts/make_test_data.py`.\n\n"
         "Images: OpenDroneMap sample dataset \"drone_dataset_brighton_beach\" by Piero Toffanin,\n"

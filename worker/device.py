@@ -38,12 +38,9 @@ def resolve_device(setting: str = "auto") -> torch.device:
 
 def image_to(img: np.ndarray, device: torch.device) -> torch.Tensor:
     """An RGB image [H,W,3] (uint8 or float in [0,1]) as float32 in [0,1] on `device`; uint8 is
-    copied first and converted there."""
-    t = torch.from_numpy(np.ascontiguousarray(img))
-    if device.type == "cuda":
-        t = t.pin_memory().to(device, non_blocking=True)
-    else:
-        t = t.to(device)
+    copied first (a quarter of the bytes) and converted there."""
+    # a plain copy: pinning a fresh buffer every iteration costs more than it saves
+    t = torch.from_numpy(np.ascontiguousarray(img)).to(device)
     if t.dtype == torch.uint8:
         return t.float().div_(255.0)
     return t.float()

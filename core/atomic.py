@@ -12,29 +12,80 @@ from pathlib import Path
 from typing import Iterator
 
 
+TMP_SUFFIX = ".tmp"
+
+
+def fsync_path(path: str | os.PathLike) -> None:
+    """Flush a file's (or a folder's) data to the disk: a rename after it cannot expose a file
+    whose blocks were never written (the classic zero-length file after a power cut)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 @contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temp path in the same folder; rename it onto `path` only if the block succeeds."""
+def atomic_path(path: str | os.PathLike, durable: bool = True, keep_previous: str | None = None) -> Iterator[Path]:
+    """Yield a temp path in the same folder; rename it onto `path` only if the block succeeds.
+    `durable`: fsync the file before and the folder after the rename. `keep_previous`: the
+    file it replaces is renamed to this name first (a checkpoint keeps its predecessor)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TMP_SUFFIX, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        if durable:
+            fsync_path(tmp_path)
+        if keep_previous is not None and path.exists():
+            os.replace(path, path.with_name(keep_previous))
         os.replace(tmp_path, path)
+        if durable:
+            fsync_path(path.parent)
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
 
 
-def write_text(path: str | os.PathLike, text: str) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
+def write_bytes(path: str | os.PathLike, data: bytes, durable: bool = True, keep_previous: str | None = None) -> None:
+    """Write `data` atomically with plain os.write calls (a full disk raises OSError here, and
+    the file it would replace is untouched)."""
+    with atomic_path(path, durable, keep_previous) as tmp:
+        fd = os.open(tmp, os.O_WRONLY | os.O_TRUNC)
+        try:
+            view = memoryview(data)
+            while view:
+                n = os.write(fd, view)
+                view = view[n:]
+        finally:
+            os.close(fd)
 
 
-def write_json(path: str | os.PathLike, obj) -> None:
-    write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+def sweep_temp(root: str | os.PathLike) -> list[Path]:
+    """Remove what interrupted atomic writes left under `root` (`.NAME.*.tmp` files and folders,
+    `.NAME.old` folders of a swap). Only safe while nothing else writes there (the run lock)."""
+    removed = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        for n in list(dirnames):
+            if n.startswith(".") and (n.endswith(TMP_SUFFIX) or n.endswith(".old")):
+                shutil.rmtree(Path(dirpath) / n, ignore_errors=True)
+                removed.append(Path(dirpath) / n)
+                dirnames.remove(n)
+        for n in filenames:
+            if n.startswith(".") and n.endswith(TMP_SUFFIX):
+                (Path(dirpath) / n).unlink(missing_ok=True)
+                removed.append(Path(dirpath) / n)
+    return removed
+
+
+def write_text(path: str | os.PathLike, text: str, durable: bool = True) -> None:
+    write_bytes(path, text.encode(), durable)
+
+
+def write_json(path: str | os.PathLike, obj, durable: bool = True) -> None:
+    write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n", durable)
 
 
 @contextmanager
@@ -46,6 +97,9 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield tmp
+        for dirpath, _, filenames in os.walk(tmp):      # durable before it becomes visible
+            for n in filenames:
+                fsync_path(Path(dirpath) / n)
         old = None
         if path.exists():
             old = path.with_name(f".{path.name}.old")
@@ -53,6 +107,7 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
                 shutil.rmtree(old)
             os.replace(path, old)
         os.replace(tmp, path)
+        fsync_path(path.parent)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
     finally:

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from core.errors import InputError
 
 
 class Strict(BaseModel):
@@ -24,11 +26,19 @@ class SceneCfg(Strict):
     colmap: Path = Field(description="COLMAP sparse model folder (cameras/images/points3D .bin or .txt)")
     images: Path = Field(description="folder with the images named in the COLMAP model")
     downscale: PosInt = Field(1, description="integer image downscale factor")
-    test_every: NonNegInt = Field(8, description="every k-th image (sorted by name) is held out; 0 = none")
+    test_every: NonNegInt = Field(8, description="every k-th image (sorted by name) is held out; 0 = none; "
+                                                  "1 is refused (it would hold out every image)")
     gt_mesh: Optional[Path] = Field(None, description="optional ground-truth mesh for evaluation")
     distorted: Literal["undistort", "reject"] = Field(
         "undistort", description="what to do with cameras that have lens distortion")
     image_cache_mb: PosInt = Field(512, description="RAM budget for decoded images, per process")
+
+    @field_validator("test_every")
+    @classmethod
+    def _not_all_test(cls, v: int) -> int:
+        if v == 1:
+            raise ValueError("1 holds out every image and leaves nothing to train on; use 0 (none) or k >= 2")
+        return v
 
 
 class PartitionCfg(Strict):
@@ -41,6 +51,13 @@ class PartitionCfg(Strict):
     base_layer: Annotated[int, Field(ge=0)] = 7
     min_voxel: Optional[PosFloat] = Field(None, description="finest voxel size allowed (caps K)")
     depth_buffer: tuple[PosInt, PosInt] = Field((160, 120), description="visibility buffer size (w, h)")
+
+    @field_validator("up")
+    @classmethod
+    def _up_is_a_direction(cls, v):
+        if v is not None and not (all(math.isfinite(x) for x in v) and math.hypot(*v) > 1e-9):
+            raise ValueError("must be a finite non-zero direction such as [0, 0, 1]")
+        return v
 
 
 class TrainCfg(Strict):
@@ -115,38 +132,92 @@ class Config(Strict):
         c.output = fix(c.output)
         return c
 
-    def stage_hash(self, *sections: str) -> str:
-        """A short hash of the named config sections: a stage's outputs are reused only while it
-        matches. Settings in NO_RESULT_KEYS (where and how fast, not what) are left out."""
-        data = {}
-        for s in sections:
-            d = json.loads(getattr(self, s).model_dump_json())
-            for k in NO_RESULT_KEYS.get(s, ()):
-                d.pop(k, None)
-            data[s] = d
-        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+    def flat(self) -> dict:
+        """Every setting as {"section.key": value} (JSON values), for identities and diffs."""
+        out = {}
+        for k, v in json.loads(self.model_dump_json()).items():
+            if isinstance(v, dict):
+                out.update({f"{k}.{kk}": vv for kk, vv in v.items()})
+            else:
+                out[k] = v
+        return out
 
 
-# settings that change how a stage runs but not what it produces: a checkpoint written on the
-# CPU resumes on CUDA, with other threads or logging, without "made with another config"
-NO_RESULT_KEYS = {"train": ("device", "threads", "log_every", "checkpoint_every")}
+# What each stage's output depends on. A stage's identity hashes exactly these settings (and,
+# for the plan, the content of its inputs), so a setting that changes no result never redoes
+# work. Everything not listed changes no result: where and how fast it runs (train.device,
+# threads, log and checkpoint intervals, the cluster, merge.memory_budget_mb, image_cache_mb),
+# what it is compared with (scene.gt_mesh), where files are (scene.colmap and scene.images
+# enter by content, output). `train.iterations` is handled apart: raising it continues.
+STAGE_KEYS = {
+    "plan": ("scene.downscale", "scene.distorted", "partition.", "seed"),
+    "train": ("train.", "scene.test_every", "scene.downscale", "scene.distorted", "seed"),
+    "merge": ("merge.",),
+}
+NO_RESULT_KEYS = frozenset({"train.device", "train.threads", "train.log_every", "train.checkpoint_every",
+                            "train.iterations", "merge.memory_budget_mb"})
 
 
-def plan_hash(cfg: Config) -> str:
-    """Identity of a plan: the plan is reused only while this matches."""
-    return cfg.stage_hash("scene", "partition") + f"-{cfg.seed}"
+def stage_settings(cfg: Config, stage: str) -> dict:
+    """The settings that stage `stage` ('plan', 'train', 'merge') depends on."""
+    pre = STAGE_KEYS[stage]
+    return {k: v for k, v in cfg.flat().items()
+            if k not in NO_RESULT_KEYS and any(k == p or (p.endswith(".") and k.startswith(p)) for p in pre)}
+
+
+def stage_of(key: str) -> Optional[str]:
+    """The earliest stage whose result a setting changes (None: it changes no result)."""
+    if key == "train.iterations":
+        return "iterations"
+    for st in ("plan", "train", "merge"):
+        if key not in NO_RESULT_KEYS and any(key == p or (p.endswith(".") and key.startswith(p))
+                                             for p in STAGE_KEYS[st]):
+            return st
+    return None
+
+
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def plan_hash(cfg: Config, inputs: str) -> str:
+    """Identity of a plan: its settings and the content identity of its inputs (`input_identity`)."""
+    return _digest({"settings": stage_settings(cfg, "plan"), "inputs": inputs})
 
 
 def train_hash(cfg: Config) -> str:
-    """Identity of a block's training (checkpoints and results carry it)."""
-    return cfg.stage_hash("train") + f"-{cfg.seed}"
+    """Identity of a block's training, without `train.iterations`: a checkpoint at iteration k
+    continues under any iterations >= k (checkpoints and results carry it)."""
+    return _digest(stage_settings(cfg, "train"))
 
 
 def merge_hash(cfg: Config) -> str:
-    return cfg.stage_hash("scene", "partition", "train", "merge") + f"-{cfg.seed}"
+    """Identity of the merge settings; merge.json also records the plan and block results used."""
+    return _digest(stage_settings(cfg, "merge"))
 
 
-class ConfigError(Exception):
+def input_identity(cfg: Config, image_names) -> str:
+    """Content identity of the scene inputs: the bytes of the COLMAP model files and the image
+    list (names and file sizes). Moving or copying the data folder keeps it; editing the model
+    or adding, removing or replacing (by size) an image changes it."""
+    h = hashlib.sha256()
+    folder = Path(cfg.scene.colmap)
+    for name in ("cameras", "images", "points3D", "rigs", "frames"):
+        for ext in (".bin", ".txt"):
+            p = folder / f"{name}{ext}"
+            if p.is_file():
+                h.update(p.name.encode())
+                with open(p, "rb") as f:
+                    for chunk in iter(lambda: f.read(1 << 22), b""):
+                        h.update(chunk)
+    images = Path(cfg.scene.images)
+    for n in sorted(image_names):
+        p = images / n
+        h.update(f"{n}:{p.stat().st_size if p.is_file() else -1}\n".encode())
+    return h.hexdigest()[:16]
+
+
+class ConfigError(InputError):
     """A config that cannot be used; the message names the file, the key path and the value."""
 
 

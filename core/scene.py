@@ -11,9 +11,10 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+from core.errors import InputError
 
 
-class SceneError(Exception):
+class SceneError(InputError):
     """Unusable scene input; the message names the file and the problem."""
 
 
@@ -232,6 +233,12 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
     if len(reg) == 0:
         raise SceneError(f"{colmap}: the model has no registered images")
     reg.sort(key=lambda im: im.name)
+    root = images.resolve()
+    for im in reg:      # a model's image name must stay inside the image folder (no ../, no /abs)
+        p = Path(im.name)
+        if p.is_absolute() or ".." in p.parts or not (root / p).resolve().is_relative_to(root):
+            raise SceneError(f"{colmap}: image {im.image_id} is named {im.name!r}, which points outside "
+                             f"scene.images ({images}); names must be paths inside that folder")
     undist: dict[int, tuple] = {}
     cams: list[Camera] = []
     models = []

@@ -15,9 +15,10 @@ from worker.checkpoint import load as load_ckpt
 from worker.model import AnchorModel
 from worker.render import rasterize
 from worker.train import level_fn
+from core.errors import InputError, StageError
 
 
-class MergeError(Exception):
+class MergeError(StageError):
     pass
 
 
@@ -90,16 +91,34 @@ def merge_blocks(run_dir: Path, cfg, plan) -> Merged:
 
 
 def save_merged(path: Path, merged: Merged, plan) -> None:
+    import io
+    from core.atomic import write_bytes
     from worker.device import to_cpu
+    buf = io.BytesIO()
     torch.save({"format": "giga-merged/1", "alignment": merged.alignment.tolist(),
                 "levels": plan.levels.model_dump(), "plan_hash": plan.config_hash,
-                "blocks": [{"id": i, "model": to_cpu(m.state_dict())} for i, m in merged.blocks]}, path)
+                "blocks": [{"id": i, "model": to_cpu(m.state_dict())} for i, m in merged.blocks]}, buf)
+    write_bytes(path, buf.getbuffer(), durable=False)      # fsynced with its folder (atomic_dir)
+
+
+class MergedModelError(InputError):
+    """merged/model.pt is missing, truncated or not ours."""
+
+
+def load_merged_state(path: Path) -> dict:
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:      # torch raises RuntimeError / UnpicklingError / EOFError on a bad file
+        raise MergedModelError(f"{path}: unreadable merged model ({type(e).__name__}: "
+                               f"{str(e).strip().splitlines()[0] if str(e).strip() else 'truncated'}); "
+                               "rerun `giga-orchestrate run` to merge again") from None
+    if not isinstance(ck, dict) or ck.get("format") != "giga-merged/1":
+        raise MergedModelError(f"{path}: not a merged giga-orchestrate model")
+    return ck
 
 
 def load_merged(path: Path, cfg) -> Merged:
     from planner.anchors import Levels
-    ck = torch.load(path, map_location="cpu", weights_only=True)
-    if ck.get("format") != "giga-merged/1":
-        raise MergeError(f"{path}: not a merged giga-orchestrate model")
+    ck = load_merged_state(path)
     blocks = [(b["id"], AnchorModel.from_state(b["model"], cfg.train.feat_dim, cfg.train.n_offsets)) for b in ck["blocks"]]
     return Merged(blocks, np.asarray(ck["alignment"]), Levels(**ck["levels"]))

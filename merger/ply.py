@@ -54,9 +54,8 @@ def write_ply(path: Path, g: dict) -> int:
     arr[:, 13 + N_REST:17 + N_REST] = g["quats"]
     header = "ply\nformat binary_little_endian 1.0\nelement vertex %d\n" % n
     header += "".join(f"property float {f}\n" for f in FIELDS) + "end_header\n"
-    with open(path, "wb") as f:
-        f.write(header.encode())
-        f.write(arr.astype("<f4").tobytes())
+    from core.atomic import write_bytes
+    write_bytes(path, header.encode() + arr.astype("<f4").tobytes(), durable=False)   # inside an atomic_dir
     return n
 
 

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import os
+import shlex
 import sys
 from pathlib import Path
 from typing import Optional
@@ -10,7 +12,14 @@ import typer
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
                   help="GigaGS for large aerial scenes: plan blocks, train them in parallel on Ray, "
-                       "merge one Gaussian model and fuse a mesh. Start with `giga-orchestrate demo`.")
+                       "merge one Gaussian model and fuse a mesh. Start with `giga-orchestrate demo`. "
+                       "Exit codes: 0 done, 1 a failed run, 2 bad input (the message names the file, key "
+                       "or block), 130 / 143 interrupted (Ctrl-C / SIGTERM; the same command resumes).")
+
+
+@app.callback()
+def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="tracebacks for unexpected errors")):
+    VERBOSE["on"] = VERBOSE["on"] or verbose
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -18,6 +27,62 @@ REPO = Path(__file__).resolve().parent.parent
 def _fail(msg: str, code: int = 2):
     typer.echo(msg, err=True)
     raise typer.Exit(code)
+
+
+VERBOSE = {"on": bool(os.environ.get("GIGA_DEBUG"))}
+
+
+def _one_line(e: BaseException) -> str:
+    return str(e).strip() or type(e).__name__
+
+
+def failure(e: BaseException) -> tuple[str, int]:
+    """The message and exit code for an exception escaping a command: 2 bad input, 1 a failed
+    run or stage, 128 + signal for an interrupt. Unexpected errors are one line too (-v or
+    GIGA_DEBUG=1 for the traceback)."""
+    import errno
+    from core.errors import InputError, StageError
+    from orchestrator.signals import Interrupted
+    if isinstance(e, Interrupted):
+        return f"interrupted by {e}", e.exit_code
+    if isinstance(e, KeyboardInterrupt):
+        return "interrupted by SIGINT", 130
+    if isinstance(e, InputError):
+        return _one_line(e), 2
+    if isinstance(e, StageError):
+        return _one_line(e), 1
+    if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        where = f" writing {e.filename}" if e.filename else ""
+        return f"no space left on the device{where} ({e.strerror}); free some space and rerun the same command", 1
+    if isinstance(e, OSError):
+        return f"{e.filename + ': ' if e.filename else ''}{e.strerror or _one_line(e)}", 1
+    return f"internal error: {type(e).__name__}: {_one_line(e).splitlines()[0]} (rerun with -v for the traceback)", 1
+
+
+def _guard(fn):
+    """Every command: expected failures become one line and an exit code, never a traceback."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*a, **kw):
+        try:
+            return fn(*a, **kw)
+        except (typer.Exit, typer.Abort, SystemExit):
+            raise
+        except BaseException as e:
+            if VERBOSE["on"]:
+                import traceback
+                traceback.print_exc()
+            msg, code = failure(e)
+            hint = RESUME.get("line")
+            if code >= 128 and hint:
+                msg += f"; resume with: {hint}"
+            typer.echo(msg, err=True)
+            raise typer.Exit(code)
+    return wrapper
+
+
+RESUME: dict = {}
 
 
 SET_HELP = ("override one config key, validated like the YAML: --set train.iterations=500 "
@@ -91,9 +156,11 @@ def plan(config: Path = typer.Argument(..., help="scene YAML"),
          set_: list[str] = typer.Option([], "--set", help=SET_HELP)):
     """Plan the partition: align, build LOD anchors, split cells, assign cameras, write RUN_DIR/plan."""
     from orchestrator.stages import stage_plan
+    from core.lock import RunLock
     cfg, scene = _load(config, overrides=set_)
     run_dir = out or cfg.output
-    p = stage_plan(cfg, scene, run_dir, force=True)
+    with RunLock(run_dir, "plan"):
+        p = stage_plan(cfg, scene, run_dir, force=True)
     for b in p.blocks:
         typer.echo(f"block {b.id}: {len(b.core_cameras)} core cameras, {len(b.cameras)} cameras, "
                    f"{b.core_anchors} core / {b.train_anchors} train anchors")
@@ -113,6 +180,7 @@ def run_config(run_dir: Path) -> Path:
 
 def _setup_logging(verbose: bool):
     import logging
+    VERBOSE["on"] = VERBOSE["on"] or verbose
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
 
@@ -144,18 +212,25 @@ def run(config: Path = typer.Argument(..., help="scene YAML"),
                                           help="without a terminal (a Ray job, CI, nohup): one progress line per "
                                                "block every this many seconds"),
         fresh: bool = typer.Option(False, "--fresh", help="start over in a new run folder (the old one is kept)"),
+        replan: bool = typer.Option(False, "--replan", help="accept a config change that redoes finished work in "
+                                    "this folder (the plan, blocks trained with other settings); the old outputs "
+                                    "move to RUN_DIR/superseded/"),
         rerun_serve: bool = typer.Option(False, "--rerun-serve", help="also serve a live rerun web viewer on 127.0.0.1"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no live table or progress bars"),
         verbose: bool = typer.Option(False, "--verbose", "-v")):
     """Run everything: plan, train all blocks in parallel on Ray, merge, mesh, evaluate. Rerunning resumes.
 
-    The resolved config (after --set) is saved as RUN_DIR/config.yaml; blocks train with it."""
-    from orchestrator.placement import PlacementError
-    from orchestrator.run import RunFailed
+    The resolved config (after --set) is saved as RUN_DIR/config.yaml; blocks train with it.
+    Settings that change no result (device, threads, logging, gt_mesh, paths to the same data) keep
+    finished work; raising train.iterations continues every block from its checkpoint; a change that
+    would redo trained blocks is refused with the list of what it would redo (--replan / --fresh).
+    Ctrl-C or SIGTERM checkpoints the running blocks and exits 130 / 143; rerun to resume."""
     from orchestrator.run import run as run_all
-    from worker.device import DeviceError
     _setup_logging(verbose)
-    _load(config, check_images=True, overrides=set_)
+    cfg, _ = _load(config, check_images=True, overrides=set_)
+    RESUME["line"] = " ".join(["giga-orchestrate", "run", shlex.quote(str(config))]
+                              + [f"--set {shlex.quote(x)}" for x in set_]
+                              + ["--out", shlex.quote(str(out or cfg.output))])
     server = None
     url = None
     if rerun_serve:
@@ -163,15 +238,11 @@ def run(config: Path = typer.Argument(..., help="scene YAML"),
         server, url = serve(None)
     try:
         res = run_all(config, fresh=fresh, rerun_url=url, quiet=quiet, overrides=set_, out=out,
-                      log_every_s=log_every_s)
-    except BaseException as e:
+                      log_every_s=log_every_s, replan=replan)
+    except BaseException:
         if server is not None:                       # the viewer never outlives a failed run
             from orchestrator.viewer import stop
             stop(server)
-        if isinstance(e, RunFailed):
-            _fail(f"run failed: {e}", 1)
-        if isinstance(e, (PlacementError, DeviceError)):
-            _fail(f"{config}: {e}")
         raise
     if server is not None:
         typer.echo("rerun viewer still serving; press Ctrl-C to stop", err=True)
@@ -189,7 +260,8 @@ def demo(fresh: bool = typer.Option(False, "--fresh", help="start the demo run o
     scene_dir = REPO / ".demo" / "scene"
     if not (scene_dir / "demo.json").exists():
         demo_scene(scene_dir, seed=0)
-    run(cfgp, out=None, set_=[], log_every_s=30.0, fresh=fresh, rerun_serve=False, quiet=quiet, verbose=False)
+    run(cfgp, out=None, set_=[], log_every_s=30.0, fresh=fresh, replan=False, rerun_serve=False, quiet=quiet,
+        verbose=False)
 
 
 @app.command("train-block")
@@ -198,25 +270,26 @@ def train_block_cmd(run_dir: Path = typer.Argument(..., help="run folder with a 
                     config: Optional[Path] = typer.Option(None, help="scene YAML (default: the one the run used)")):
     """Train (or resume) one block by hand, with a progress bar (config: RUN_DIR/config.yaml)."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-    from core.config import ConfigError, load_config
-    from core.scene import SceneError, scene_from_config
-    from worker.checkpoint import CheckpointError
-    from worker.device import DeviceError, describe, resolve_device
+    from core.atomic import sweep_temp
+    from core.config import load_config
+    from core.lock import RunLock
+    from core.scene import scene_from_config
+    from orchestrator.signals import signal_flag
+    from planner.plan import load_plan
+    from worker.device import describe, resolve_device
     from worker.train import train_block
     if config is None:
         config = run_config(run_dir)
-    try:
-        cfg = load_config(config)
-        cfg.output = run_dir
-        scene = scene_from_config(cfg)
-    except (ConfigError, SceneError) as e:
-        _fail(str(e))
+    cfg = load_config(config)
+    cfg.output = run_dir
+    scene = scene_from_config(cfg)
     if not (run_dir / "plan" / "plan.json").is_file():
         _fail(f"{run_dir / 'plan' / 'plan.json'}: no plan; run `giga-orchestrate plan {config} --out {run_dir}`")
-    try:
-        device = resolve_device(cfg.train.device)
-    except DeviceError as e:
-        _fail(f"{config}: {e}")
+    n_blocks = len(load_plan(run_dir).blocks)
+    if not 0 <= block_id < n_blocks:
+        _fail(f"block {block_id}: no such block in {run_dir / 'plan' / 'plan.json'} (it has blocks 0 to {n_blocks - 1})")
+    device = resolve_device(cfg.train.device)
+    RESUME["line"] = f"giga-orchestrate train-block {shlex.quote(str(run_dir))} {block_id}"
     typer.echo(f"block {block_id}: training on {describe(device)}", err=True)
     with Progress(TextColumn("block {task.fields[b]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TextColumn("{task.fields[info]}"), TimeRemainingColumn()) as prog:
@@ -226,11 +299,15 @@ def train_block_cmd(run_dir: Path = typer.Argument(..., help="run folder with a 
             if ev["event"] == "progress":
                 prog.update(task, completed=ev["iteration"],
                             info=f"loss {ev['loss']:.4f} PSNR {ev['psnr']:.2f} {ev['gaussians']} G {ev['it_per_s']:.1f} it/s")
-        try:
-            r = train_block(run_dir / "plan", block_id, scene, cfg, run_dir / "blocks" / str(block_id), progress=cb,
-                            device=device)
-        except CheckpointError as e:
-            _fail(str(e))
+        # a signal sets a flag; the block checkpoints at the next iteration, then this exits 130 / 143
+        with RunLock(run_dir, f"train-block {block_id}"), signal_flag() as stop:
+            sweep_temp(run_dir / "blocks" / str(block_id))
+            r = train_block(run_dir / "plan", block_id, scene, cfg, run_dir / "blocks" / str(block_id),
+                            progress=cb, device=device, should_stop=lambda: stop["sig"] is not None)
+    if r.get("interrupted"):
+        from orchestrator.signals import Interrupted
+        typer.echo(f"block {block_id}: checkpointed at iteration {r.get('stopped_at')}", err=True)
+        raise Interrupted(stop["sig"])
     typer.echo(json.dumps(r, indent=2))
 
 
@@ -261,7 +338,9 @@ def eval_cmd(run_dir: Path = typer.Argument(..., help="run folder with a merged 
     cfg, scene = _load(config)
     if not (run_dir / "merged" / "model.pt").is_file():
         _fail(f"{run_dir / 'merged' / 'model.pt'}: no merged model; run `giga-orchestrate run` first")
-    m = stage_eval(cfg, scene, load_plan(run_dir), run_dir)
+    from core.lock import RunLock
+    with RunLock(run_dir, "eval"):
+        m = stage_eval(cfg, scene, load_plan(run_dir), run_dir)
     if as_json:
         typer.echo(json.dumps(m))
     else:
@@ -291,6 +370,10 @@ def submit(config: Path = typer.Argument(..., help="scene YAML (its paths must b
     _load(config, check_images=False, overrides=set_)
     code = submit_job(config, address, wait=wait, python=python, log_every_s=log_every_s, overrides=set_)
     raise typer.Exit(code)
+
+
+for _c in app.registered_commands:          # one-line failures and exit codes for every command
+    _c.callback = _guard(_c.callback)
 
 
 def main():  # pragma: no cover

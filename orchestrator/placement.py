@@ -8,9 +8,10 @@ import math
 import time
 from dataclasses import dataclass
 from typing import Callable, Optional
+from core.errors import InputError
 
 
-class PlacementError(Exception):
+class PlacementError(InputError):
     """The cluster cannot run the configured training; the message names the setting."""
 
 

@@ -14,11 +14,12 @@ import numpy as np
 
 from .journal import Journal
 from .stages import block_done, stage_eval, stage_merge, stage_plan
+from core.errors import StageError
 
 log = logging.getLogger(__name__)
 
 
-class RunFailed(Exception):
+class RunFailed(StageError):
     pass
 
 
@@ -71,10 +72,11 @@ def _block_size(b) -> int:
     return b.train_anchors * max(1, len(b.cameras))
 
 
-def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, on_update=None) -> dict:
+def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, on_update=None,
+                 stop_grace_s: float = 60.0) -> dict:
     """Train every unfinished block on Ray actors; returns {block: result or error string}."""
     import ray
-    from ray.exceptions import RayActorError, RayTaskError
+    from .signals import Interrupted
     from .worker_actor import BlockWorker
     todo = [b for b in plan.blocks if not block_done(run_dir, cfg, plan, b.id)]
     for b in plan.blocks:
@@ -99,6 +101,20 @@ def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, 
     log.info("training on %s", pl.describe())
     inflight: dict = {}
     out: dict = {}
+    try:
+        _schedule(queue, free, inflight, out, new_actor, journal, cc, on_update)
+    except Interrupted as e:
+        _stop_blocks(run_dir, inflight, journal, str(e), stop_grace_s)
+        raise
+    finally:
+        for a in free + [a for _, a in inflight.values()]:
+            ray.kill(a)
+    return out
+
+
+def _schedule(queue, free, inflight, out, new_actor, journal, cc, on_update):
+    import ray
+    from ray.exceptions import RayActorError, RayTaskError
     while queue or inflight:
         while queue and free:
             b = queue.pop(0)
@@ -130,9 +146,30 @@ def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, 
                     ray.kill(idle)
         if on_update:
             on_update()
-    for a in free:
-        ray.kill(a)
-    return out
+
+
+def _stop_blocks(run_dir: Path, inflight: dict, journal: Journal, why: str, grace_s: float):
+    """Ask the running blocks to checkpoint and return (the stop file), and wait up to
+    `grace_s` for them; a second signal ends the wait."""
+    import ray
+    from .signals import Interrupted, request_stop
+    journal.log("interrupted", stage="train", signal=why, running=sorted(b for b, _ in inflight.values()))
+    if not inflight:
+        return
+    request_stop(run_dir, why)
+    log.warning("%s: asking %d running block(s) to checkpoint (up to %.0f s)", why, len(inflight), grace_s)
+    try:
+        ready, _ = ray.wait(list(inflight), num_returns=len(inflight), timeout=grace_s)
+        for ref in ready:
+            bid, _ = inflight[ref]
+            try:
+                r = ray.get(ref)
+                journal.log("checkpointed", stage="train", block=bid, iteration=r.get("stopped_at", r.get("iterations")))
+            except Exception as e:      # a block that failed while stopping: its last checkpoint stands
+                journal.log("failed", stage="train", block=bid, error=str(e).splitlines()[-1])
+    except Interrupted:
+        log.warning("second signal: not waiting for the blocks")
+
 
 
 def read_progress(run_dir: Path, plan) -> dict:
@@ -159,28 +196,77 @@ def read_progress(run_dir: Path, plan) -> dict:
     return out
 
 
+def check_gt_mesh(cfg) -> None:
+    """A ground-truth mesh that cannot serve (missing, no triangles) fails before training, not after."""
+    from core.errors import InputError
+    p = cfg.scene.gt_mesh
+    if p is None:
+        return
+    if not Path(p).is_file():
+        raise InputError(f"scene.gt_mesh: file not found ({p})")
+    import open3d as o3d
+    if len(o3d.io.read_triangle_mesh(str(p)).triangles) == 0:
+        raise InputError(f"scene.gt_mesh: {p} has no triangles (not a mesh, or unreadable)")
+
+
+def prepare_run_dir(cfg, scene, run_dir: Path, replan: bool, journal_fn=None):
+    """Under the lock: remove what interrupted writes left, clear a stale stop request, and
+    check the config change against the finished work (refuse, or supersede with --replan)."""
+    from core.atomic import sweep_temp
+    from .changes import ChangeRefused, assess, supersede
+    from .signals import clear_stop
+    from .stages import plan_identity
+    removed = sweep_temp(run_dir)
+    if removed:
+        log.warning("removed %d temp file(s) of an interrupted write in %s", len(removed), run_dir)
+    clear_stop(run_dir)
+    a = assess(cfg, plan_identity(cfg, scene), run_dir)
+    moved = None
+    if a.refused:
+        if not replan:
+            raise ChangeRefused(a.message(run_dir))
+        moved = supersede(run_dir, a)
+    return a, removed, moved
+
+
 def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, quiet: bool = False,
-        overrides=(), out: Path | None = None, log_every_s: float = 30.0) -> dict:
+        overrides=(), out: Path | None = None, log_every_s: float = 30.0, replan: bool = False) -> dict:
     """The whole pipeline. `overrides` are `--set key.path=value` strings; `out` replaces the
     config's output folder. The resolved config is saved as RUN_DIR/config.yaml, and the block
-    actors read that file, so what they train with is what the run folder says."""
-    from core.config import load_config, save_config
+    actors read that file, so what they train with is what the run folder says. Holds the run
+    lock throughout; SIGTERM / SIGINT raise `Interrupted` after the blocks have checkpointed."""
+    from core.config import load_config
+    from core.lock import RunLock
     from core.scene import scene_from_config
-    from .dashboard import Dashboard, finalize
-    from .progress import LiveTable
+    from .signals import stop_signals
     cfg = load_config(config_path, overrides)
     if out is not None:
         cfg.output = Path(out).resolve()
     scene = scene_from_config(cfg)
+    check_gt_mesh(cfg)
     run_dir = fresh_dir(cfg.output) if fresh else Path(cfg.output)
     cfg.output = run_dir
-    run_dir.mkdir(parents=True, exist_ok=True)
+    with RunLock(run_dir, "run"), stop_signals():
+        return _run_locked(cfg, scene, config_path, run_dir, rerun_url, quiet, overrides, log_every_s, replan)
+
+
+def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overrides, log_every_s, replan) -> dict:
+    from core.config import save_config
+    from .dashboard import Dashboard, finalize
+    from .progress import LiveTable
+    from .signals import Interrupted
+    changes, removed, moved = prepare_run_dir(cfg, scene, run_dir, replan)
     snapshot = save_config(cfg, run_dir / "config.yaml")
     if rerun_url:
         os.environ["GIGA_RERUN_URL"] = rerun_url
     journal = Journal.open_new(run_dir)
     journal.log("run_started", stage="run", config=str(Path(config_path).resolve()), overrides=list(overrides),
-                snapshot=str(snapshot), run_dir=str(run_dir))
+                snapshot=str(snapshot), run_dir=str(run_dir), pid=os.getpid(),
+                changed=[k for k, *_ in changes.settings], continued=changes.continue_blocks,
+                superseded=str(moved) if moved else None, temp_files_removed=len(removed))
+    if changes.continue_blocks:
+        log.warning("train.iterations raised to %d: blocks %s continue from their checkpoints",
+                    cfg.train.iterations, ", ".join(map(str, sorted(changes.continue_blocks))))
     dash = Dashboard(run_dir, "driver", rerun_url)
     t = {}
     try:
@@ -253,6 +339,9 @@ def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, qu
         journal.log("stage_done", stage="eval", seconds=t["eval"], psnr=metrics.get("psnr"))
         journal.log("run_done", stage="run", seconds=sum(t.values()))
         return {"run_dir": str(run_dir), "metrics": metrics}
+    except Interrupted as e:
+        journal.log("interrupted", stage="run", signal=str(e), pid=os.getpid())
+        raise
     finally:
         dash.close()
         journal.close()

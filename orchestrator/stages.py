@@ -2,6 +2,7 @@
 were made from the same config (hash of the sections it depends on) is skipped."""
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import time
@@ -11,14 +12,21 @@ import numpy as np
 from rich.progress import Progress
 
 from core.atomic import atomic_dir, write_json
-from core.config import merge_hash, plan_hash, train_hash  # noqa: F401 (re-exported)
+from core.config import input_identity, merge_hash, plan_hash, train_hash
+from core.errors import InputError
 
 log = logging.getLogger(__name__)
+
+
+def plan_identity(cfg, scene) -> str:
+    """The plan hash for this config and scene: its settings and the content of its inputs."""
+    return plan_hash(cfg, input_identity(cfg, [c.name for c in scene.cameras]))
+
 
 def stage_plan(cfg, scene, run_dir: Path, force: bool = False, quiet: bool = False):
     from planner.plan import load_plan, make_plan, write_plan
     run_dir = Path(run_dir)
-    h = plan_hash(cfg)
+    h = plan_identity(cfg, scene)
     if not force:
         try:
             p = load_plan(run_dir)
@@ -43,7 +51,43 @@ def block_done(run_dir: Path, cfg, plan, block_id: int) -> bool:
         res = json.loads(r.read_text())
     except ValueError:
         return False
-    return res.get("plan_hash") == plan.config_hash and res.get("config_hash") == train_hash(cfg)
+    return (res.get("plan_hash") == plan.config_hash and res.get("config_hash") == train_hash(cfg)
+            and res.get("iterations") == cfg.train.iterations)
+
+
+def result_digest(run_dir: Path, block_id: int) -> str | None:
+    """Identity of a block's finished result (a retrained block has another one)."""
+    import hashlib
+    r = Path(run_dir) / "blocks" / str(block_id) / "result.json"
+    return hashlib.sha256(r.read_bytes()).hexdigest()[:16] if r.is_file() else None
+
+
+def merge_sources(run_dir: Path, plan) -> dict:
+    """What a merge is made from: the plan and every block's result."""
+    return {"plan_hash": plan.config_hash, "blocks": {str(b.id): result_digest(run_dir, b.id) for b in plan.blocks}}
+
+
+class StaleMerge(InputError):
+    pass
+
+
+def check_merged(run_dir: Path, plan) -> dict:
+    """merge.json of RUN_DIR/merged, checked against the current plan and block results."""
+    p = Path(run_dir) / "merged" / "merge.json"
+    try:
+        info = json.loads(p.read_text())
+    except (OSError, ValueError):
+        raise StaleMerge(f"{p}: missing or unreadable; run `giga-orchestrate run` to merge again") from None
+    src = info.get("sources") or {}
+    now = merge_sources(run_dir, plan)
+    if src.get("plan_hash") != now["plan_hash"]:
+        raise StaleMerge(f"{run_dir / 'merged'}: made from another plan ({src.get('plan_hash')}, the run's plan is "
+                         f"{now['plan_hash']}); run `giga-orchestrate run` to merge again")
+    changed = sorted(k for k, v in now["blocks"].items() if (src.get("blocks") or {}).get(k) != v)
+    if changed:
+        raise StaleMerge(f"{run_dir / 'merged'}: block(s) {', '.join(changed)} were retrained after the merge; "
+                         "run `giga-orchestrate run` to merge again")
+    return info
 
 
 def default_voxel(plan, cfg) -> float:
@@ -80,8 +124,8 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
     run_dir = Path(run_dir)
     out = run_dir / "merged"
     h = merge_hash(cfg)
-    info_p = out / "merge.json"
-    if not force and info_p.is_file() and json.loads(info_p.read_text()).get("hash") == h:
+    sources = merge_sources(run_dir, plan)
+    if not force and _merge_up_to_date(out, h, sources):
         log.info("merge: up to date, skipped")
         return out
     t0 = time.perf_counter()
@@ -108,16 +152,40 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
         Ti = np.linalg.inv(plan.T)
         mesh.transform(Ti)
         mesh.compute_vertex_normals()
-        o3d.io.write_triangle_mesh(str(tmp / "mesh.ply"), mesh)
+        _write_mesh(tmp / "mesh.ply", mesh)
         cm = clean(mesh, cfg.merge.min_component_fraction)
-        o3d.io.write_triangle_mesh(str(tmp / "mesh_clean.ply"), cm)
-        info = {"hash": h, "anchors": merged.num_anchors, "gaussians": n_ply,
+        _write_mesh(tmp / "mesh_clean.ply", cm)
+        info = {"hash": h, "sources": sources, "anchors": merged.num_anchors, "gaussians": n_ply,
                 "anchors_per_block": {str(i): m.num_anchors for i, m in merged.blocks},
                 "mesh_triangles": len(mesh.triangles), "clean_triangles": len(cm.triangles),
                 "tsdf": st, "merge_seconds": t1 - t0, "mesh_seconds": time.perf_counter() - t1,
                 "frame": "input world frame (the COLMAP model's)"}
         write_json(tmp / "merge.json", info)
     return out
+
+
+def _write_mesh(path: Path, mesh) -> None:
+    import open3d as o3d
+    if not o3d.io.write_triangle_mesh(str(path), mesh):      # Open3D reports failure only as False
+        raise OSError(errno.EIO, "Open3D could not write the mesh (disk full or not writable?)", str(path))
+
+
+def _merge_up_to_date(out: Path, h: str, sources: dict) -> bool:
+    """The merge is reused while its settings, plan and block results match and model.pt loads
+    (a corrupt model is merged again rather than failing every eval)."""
+    from merger.merge import MergedModelError, load_merged_state
+    try:
+        info = json.loads((out / "merge.json").read_text())
+    except (OSError, ValueError):
+        return False
+    if info.get("hash") != h or info.get("sources") != sources:
+        return False
+    try:
+        load_merged_state(out / "model.pt")
+    except MergedModelError as e:
+        log.warning("merge: %s; merging again", e)
+        return False
+    return True
 
 
 def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
@@ -131,6 +199,7 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
     run_dir = Path(run_dir)
     from worker.device import image_to
     dev = driver_device(cfg)
+    check_merged(run_dir, plan)
     merged = load_merged(run_dir / "merged" / "model.pt", cfg).to(dev)
     test = scene.test_indices(cfg.scene.test_every)
     views = aligned_views(scene, plan.T, test, dev)
@@ -143,7 +212,12 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
             name = scene.cameras[v.index].name
             per[name] = image_metrics(out.image, gt)
             img = (out.image.clamp(0, 1).cpu().numpy()[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
-            cv2.imwrite(str(tmp / "renders" / f"{Path(name).stem}.png"), img)
+            # the image's own relative path (sub/a.jpg -> renders/sub/a.png): two images with the
+            # same file name in different folders keep one render each
+            dst = tmp / "renders" / Path(name).with_suffix(".png")
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            if not cv2.imwrite(str(dst), img):
+                raise OSError(errno.EIO, "OpenCV could not write the render (disk full or not writable?)", str(dst))
     m = {"views": per}
     if per:
         m["psnr"] = float(np.mean([x["psnr"] for x in per.values()]))

@@ -1,7 +1,11 @@
 """`status`: fold every journal event of a run into a table of blocks and stages."""
 from __future__ import annotations
 
+import socket
+import time
 from pathlib import Path
+
+import numpy as np
 
 from .journal import read_events
 
@@ -28,6 +32,10 @@ def summarize(run_dir: Path) -> dict:
                 s.update(state="done", finished=e["time"], psnr=e.get("test_psnr", s["psnr"]), error=None)
             elif k == "failed":
                 s.update(state="failed", error=e.get("error"))
+            elif k == "interrupted":
+                s.update(state="interrupted", iteration=e.get("iteration", s["iteration"]))
+            elif k == "resumed":
+                s["resumed_from"] = e.get("iteration")
             elif k == "skipped":
                 s.update(state="done")
         st = e.get("stage")
@@ -39,9 +47,34 @@ def summarize(run_dir: Path) -> dict:
                 g.update(state="done", seconds=e.get("seconds"))
             elif k == "run_failed":
                 g["state"] = "failed"
+            elif k == "interrupted":
+                g["state"] = "interrupted"
+        if b is not None:
+            s = blocks[int(b)]
+            s["last_seen"] = e["time"]
+            if k == "progress":
+                s.setdefault("_beats", []).append(e["time"])
+    now = time.time()
     for s in blocks.values():
         if s["started"] and s["finished"]:
             s["seconds"] = s["finished"] - s["started"]
+        beats = s.pop("_beats", [])
+        gaps = np.diff(beats) if len(beats) > 1 else []
+        # stale: no heartbeat for a few log intervals (a killed node, a driver gone without a word)
+        s["stale_after_s"] = max(5 * float(np.median(gaps)), 120.0) if len(gaps) else 900.0
+        s["heartbeat_age_s"] = now - s["last_seen"] if s.get("last_seen") else None
+        if s["state"] == "running" and s["heartbeat_age_s"] is not None and s["heartbeat_age_s"] > s["stale_after_s"]:
+            s["state"] = "stale"
+    from core.lock import read_lock
+    lock = read_lock(run_dir)
+    holder = None
+    if lock:
+        from core.lock import _alive
+        live = lock.get("host") != socket.gethostname() or _alive(int(lock.get("pid", -1)))
+        holder = {**lock, "alive": live}
+    for g in stages.values():       # a "running" stage with no live operator was cut off
+        if g["state"] == "running" and not (holder and holder["alive"]):
+            g["state"] = "stopped"
     cfg_p = Path(run_dir) / "config.yaml"
     config = None
     if cfg_p.is_file():
@@ -50,7 +83,7 @@ def summarize(run_dir: Path) -> dict:
             config = yaml.safe_load(cfg_p.read_text())
         except yaml.YAMLError:
             config = None
-    return {"run_dir": str(run_dir), "events": len(ev), "blocks": [blocks[k] for k in sorted(blocks)],
+    return {"run_dir": str(run_dir), "events": len(ev), "lock": holder, "blocks": [blocks[k] for k in sorted(blocks)],
             "stages": list(stages.values()), "config_file": str(cfg_p) if cfg_p.is_file() else None,
             "config": config}
 
@@ -73,6 +106,10 @@ def render_table(s: dict):
     for g in s["stages"]:
         t2.add_row(g["stage"], g["state"], f"{g['seconds']:.1f}" if g["seconds"] else "")
     c.print(t2)
+    if s.get("lock"):
+        lk = s["lock"]
+        c.print(f"held by `{lk.get('command')}` (pid {lk.get('pid')} on {lk.get('host')})"
+                + ("" if lk["alive"] else " [red]- that process is gone (stale lock)[/red]"))
     if s.get("config"):
         import yaml
         c.print(f"[bold]config[/bold] ({s['config_file']}):")

@@ -10,6 +10,8 @@ from pathlib import Path
 from core.atomic import write_json
 from worker.device import DeviceError, describe
 
+from .signals import stop_poller
+
 
 def actor_device(setting: str, gpu_ids: list[str], cuda_available: bool):
     """The device an actor trains on. Ray sets CUDA_VISIBLE_DEVICES to the actor's GPUs, so a
@@ -53,13 +55,8 @@ class BlockWorker:
         attempts = folder / "attempts"
         n = int(attempts.read_text()) + 1 if attempts.exists() else 1
         attempts.write_text(str(n))
-        ckpt_iter = None
-        if (folder / "ckpt.pt").exists():
-            from worker.checkpoint import load
-            try:
-                ckpt_iter = int(load(folder / "ckpt.pt")["iteration"])
-            except Exception:
-                ckpt_iter = None
+        from worker.checkpoint import peek_iteration
+        ckpt_iter = peek_iteration(folder)
         journal = Journal.open_new(folder)
         ctx = ray.get_runtime_context()
         gpu_ids = [str(g) for g in ray.get_gpu_ids()]
@@ -83,17 +80,22 @@ class BlockWorker:
                 return
             if ev["event"] == "progress":
                 write_json(folder / "progress.json", {**ev, "pid": os.getpid(), "host": where["host"],
-                                                      "attempt": n, "time": time.time()})
+                                                      "attempt": n, "time": time.time()}, durable=False)
                 dash.progress(block_id, ev)
             journal.log(ev["event"], **{k: v for k, v in ev.items() if k != "event"}, block=block_id)
 
         try:
-            result = train_block(self.run_dir / "plan", block_id, scene, cfg, folder, progress=progress, device=dev)
+            result = train_block(self.run_dir / "plan", block_id, scene, cfg, folder, progress=progress, device=dev,
+                                 should_stop=stop_poller(self.run_dir))
         except Exception as e:
             journal.log("failed", block=block_id, error=f"{type(e).__name__}: {e}", attempt=n)
             raise
         finally:
             dash.close()
+        if result.get("interrupted"):
+            journal.log("interrupted", block=block_id, iteration=result["stopped_at"], attempt=n)
+            journal.close()
+            return {**result, "host": where["host"], "attempt": n}
         journal.log("done", block=block_id, seconds=time.time() - t0, test_psnr=result.get("test_psnr"),
                     attempt=n, host=where["host"], node_id=where["node_id"])
         journal.close()

@@ -5,11 +5,12 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+from core.errors import InputError
 
 log = logging.getLogger(__name__)
 
 
-class PartitionError(Exception):
+class PartitionError(InputError):
     pass
 
 

@@ -11,11 +11,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from core.errors import InputError
 
 log = logging.getLogger(__name__)
 
 
-class DeviceError(Exception):
+class DeviceError(InputError):
     """The configured device cannot be had; the message names the setting."""
 
 

@@ -176,10 +176,15 @@ class BlockTrainer:
         tc = self.tc
         return Appearance(len(self.views), tc.appearance_dim).to(self.device) if tc.appearance_dim else None
 
+    def _corrupt(self, msg: str, aside: Path):
+        log.warning("block %d: %s; moved to %s", self.block_id, msg, aside.name)
+        if self.progress:
+            self.progress({"event": "checkpoint_corrupt", "error": msg, "moved_to": str(aside)})
+
     def _setup(self):
         tc, dev = self.tc, self.device
-        if self.path.exists():
-            ck = ckpt.load(self.path, self.phash, self.chash)
+        ck = ckpt.load_latest(self.out_dir, self.phash, self.chash, self.total, on_corrupt=self._corrupt)
+        if ck is not None:
             self.model = AnchorModel.from_state(ck["model"], tc.feat_dim, tc.n_offsets).to(dev)
             self.app = self._new_appearance()
             if self.app is not None:
@@ -191,6 +196,8 @@ class BlockTrainer:
             torch.set_rng_state(ck["rng"]["torch"])
             self.gen.set_state(ck["rng"]["gen"])
             self.order = ck["order"].tolist()
+            if self.progress:
+                self.progress({"event": "resumed", "iteration": self.start, "total": self.total})
             log.info("block %d: resumed at iteration %d on %s", self.block_id, self.start, dev)
         else:
             with np.load(self.plan_dir / self.block.anchor_file) as z:
@@ -264,7 +271,7 @@ class BlockTrainer:
                            "it_per_s": (done - last_log[0]) / max(now - last_log[1], 1e-9)})
         return done, now
 
-    def save_checkpoint(self, it: int):
+    def save_checkpoint(self, it: int, previews: bool = True):
         ckpt.save(self.path, {"plan_hash": self.phash, "config_hash": self.chash, "block_id": self.block_id,
                               "iteration": it, "model": self.model.state_dict(),
                               "appearance": self.app.state_dict() if self.app else {},
@@ -273,6 +280,7 @@ class BlockTrainer:
                               "levels": self.plan.levels.model_dump(), "alignment": self.plan.alignment})
         if self.progress:
             self.progress({"event": "checkpoint", "iteration": it, "path": str(self.path)})
+        if self.progress and previews:
             with torch.no_grad():
                 _, o = render_view(self.model, self.preview, self.level_of)
             n = o.normal / o.normal.norm(dim=-1, keepdim=True).clamp_min(1e-9)
@@ -280,13 +288,19 @@ class BlockTrainer:
                            "depth": o.depth[..., 0].cpu().numpy(), "normal": n.cpu().numpy()})
 
     # -- the run -------------------------------------------------------------------------------
-    def train(self, stop_at: Optional[int] = None) -> dict:
+    def train(self, stop_at: Optional[int] = None, should_stop: Optional[Callable[[], bool]] = None) -> dict:
+        """Train to `train.iterations`. `should_stop` is polled between iterations (a signal, a
+        stop request from the driver): the block checkpoints where it is and returns
+        {"stopped_at": it, "interrupted": True}."""
         tc, total = self.tc, self.total
         t0 = time.perf_counter()
         last_log = (self.start, t0)
         for it in range(self.start, total):
             if stop_at is not None and it >= stop_at:
                 return {"stopped_at": it}
+            if should_stop is not None and it > self.start and should_stop():
+                self.save_checkpoint(it, previews=False)
+                return {"stopped_at": it, "interrupted": True, "checkpoint": str(self.path)}
             terms = self.step(it)
             done = it + 1
             if done % tc.log_every == 0 or done == total:
@@ -310,9 +324,10 @@ class BlockTrainer:
 
 def train_block(plan_dir: Path, block_id: int, scene, cfg, out_dir: Path,
                 progress: Optional[Callable[[dict], None]] = None, stop_at: Optional[int] = None,
-                device: Optional[torch.device] = None) -> dict:
-    """Train (or resume) one block. Returns the result dict also written to out_dir/result.json."""
-    return BlockTrainer(plan_dir, block_id, scene, cfg, out_dir, progress, device).train(stop_at)
+                device: Optional[torch.device] = None, should_stop: Optional[Callable[[], bool]] = None) -> dict:
+    """Train (or resume) one block. Returns the result dict also written to out_dir/result.json
+    (or {"stopped_at", "interrupted"} when `should_stop` asked it to stop)."""
+    return BlockTrainer(plan_dir, block_id, scene, cfg, out_dir, progress, device).train(stop_at, should_stop)
 
 
 @torch.no_grad()

@@ -102,10 +102,11 @@ def _load(config: Path, check_images: bool = True, overrides=()):
 
 @app.command()
 def validate(config: Path = typer.Argument(..., help="scene YAML"),
-             decode: bool = typer.Option(True, help="also decode every image and check its size")):
+             decode: bool = typer.Option(True, help="also decode every image and check its size"),
+             set_: list[str] = typer.Option([], "--set", help=SET_HELP)):
     """Check a scene YAML and the scene it points at; every error names its key/file. Exit 2 on error."""
     from core.scene import SceneError, load_image
-    cfg, scene = _load(config)
+    cfg, scene = _load(config, overrides=set_)
     errors = []
     if decode:
         for cam in scene.cameras:

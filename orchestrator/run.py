@@ -76,7 +76,7 @@ def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, 
                  stop_grace_s: float = 60.0) -> dict:
     """Train every unfinished block on Ray actors; returns {block: result or error string}."""
     import ray
-    from .signals import Interrupted
+    from .signals import Interrupted, deferred
     from .worker_actor import BlockWorker
     todo = [b for b in plan.blocks if not block_done(run_dir, cfg, plan, b.id)]
     for b in plan.blocks:
@@ -101,21 +101,24 @@ def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, 
     log.info("training on %s", pl.describe())
     inflight: dict = {}
     out: dict = {}
-    try:
-        _schedule(queue, free, inflight, out, new_actor, journal, cc, on_update)
-    except Interrupted as e:
-        _stop_blocks(run_dir, inflight, journal, str(e), stop_grace_s)
-        raise
-    finally:
-        for a in free + [a for _, a in inflight.values()]:
-            ray.kill(a)
+    with deferred():                  # signals are acted on between Ray calls, not inside them
+        try:
+            _schedule(queue, free, inflight, out, new_actor, journal, cc, on_update)
+        except Interrupted as e:
+            _stop_blocks(run_dir, inflight, journal, str(e), stop_grace_s)
+            raise
+        finally:
+            for a in free + [a for _, a in inflight.values()]:
+                ray.kill(a)
     return out
 
 
 def _schedule(queue, free, inflight, out, new_actor, journal, cc, on_update):
     import ray
     from ray.exceptions import RayActorError, RayTaskError
+    from .signals import raise_pending
     while queue or inflight:
+        raise_pending()
         while queue and free:
             b = queue.pop(0)
             a = free.pop()
@@ -152,23 +155,26 @@ def _stop_blocks(run_dir: Path, inflight: dict, journal: Journal, why: str, grac
     """Ask the running blocks to checkpoint and return (the stop file), and wait up to
     `grace_s` for them; a second signal ends the wait."""
     import ray
-    from .signals import Interrupted, request_stop
+    from .signals import pending, request_stop
     journal.log("interrupted", stage="train", signal=why, running=sorted(b for b, _ in inflight.values()))
     if not inflight:
         return
     request_stop(run_dir, why)
     log.warning("%s: asking %d running block(s) to checkpoint (up to %.0f s)", why, len(inflight), grace_s)
-    try:
-        ready, _ = ray.wait(list(inflight), num_returns=len(inflight), timeout=grace_s)
+    t0 = time.time()
+    while inflight and time.time() - t0 < grace_s:
+        if len(pending()) > 1:
+            log.warning("second signal: not waiting for the blocks")
+            return
+        ready, _ = ray.wait(list(inflight), num_returns=1, timeout=0.5)
         for ref in ready:
-            bid, _ = inflight[ref]
+            bid, actor = inflight.pop(ref)
+            ray.kill(actor)
             try:
                 r = ray.get(ref)
                 journal.log("checkpointed", stage="train", block=bid, iteration=r.get("stopped_at", r.get("iterations")))
             except Exception as e:      # a block that failed while stopping: its last checkpoint stands
                 journal.log("failed", stage="train", block=bid, error=str(e).splitlines()[-1])
-    except Interrupted:
-        log.warning("second signal: not waiting for the blocks")
 
 
 
@@ -254,7 +260,7 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
     from core.config import save_config
     from .dashboard import Dashboard, finalize
     from .progress import LiveTable
-    from .signals import Interrupted
+    from .signals import Interrupted, retake_signals
     changes, removed, moved = prepare_run_dir(cfg, scene, run_dir, replan)
     snapshot = save_config(cfg, run_dir / "config.yaml")
     if rerun_url:
@@ -273,6 +279,7 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
         # the cluster first: a run that cannot be placed (train.device: cuda, no GPU) fails
         # before any planning or training
         connect(cfg.cluster)
+        retake_signals()
         pl, _ = placement_for(cfg, cfg.partition.cells[0] * cfg.partition.cells[1], journal)
         journal.log("placement", stage="run", placement=pl.describe())
         t0 = time.time()

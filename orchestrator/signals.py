@@ -35,14 +35,51 @@ def stop_signals() -> Iterator[None]:
         yield
         return
 
-    def handler(signum, frame):
-        raise Interrupted(signum)
-    old = {s: signal.signal(s, handler) for s in NAMES}
+    _state["pending"].clear()
+    old = {s: signal.signal(s, _raise) for s in NAMES}
     try:
         yield
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+
+
+# Raising from a handler while Ray's Cython code runs corrupts the call (a SystemError), so the
+# scheduler defers: inside `deferred()` a signal is only recorded and the loop raises it itself.
+_state: dict = {"defer": 0, "pending": []}
+
+
+def _raise(signum, frame):
+    if _state["defer"]:
+        _state["pending"].append(signum)
+        return
+    raise Interrupted(signum)
+
+
+@contextmanager
+def deferred() -> Iterator[None]:
+    _state["defer"] += 1
+    try:
+        yield
+    finally:
+        _state["defer"] -= 1
+
+
+def pending() -> list[int]:
+    """Signals received inside `deferred()` and not yet acted on."""
+    return list(_state["pending"])
+
+
+def raise_pending() -> None:
+    if _state["pending"]:
+        raise Interrupted(_state["pending"][0])
+
+
+def retake_signals() -> None:
+    """Install the handlers again: `ray.init` replaces SIGTERM's with its own (which aborts)."""
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) is not _raise:
+        for s in NAMES:
+            signal.signal(s, _raise)
 
 
 def request_stop(run_dir: Path, reason: str) -> Path:

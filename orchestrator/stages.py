@@ -164,8 +164,16 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
     return out
 
 
+EMPTY_PLY = ("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\n"
+             "element face 0\nproperty list uchar int vertex_indices\nend_header\n")
+
+
 def _write_mesh(path: Path, mesh) -> None:
     import open3d as o3d
+    if len(mesh.vertices) == 0:          # Open3D will not write an empty mesh; an empty PLY reads back empty
+        from core.atomic import write_text
+        write_text(path, EMPTY_PLY, durable=False)
+        return
     if not o3d.io.write_triangle_mesh(str(path), mesh):      # Open3D reports failure only as False
         raise OSError(errno.EIO, "Open3D could not write the mesh (disk full or not writable?)", str(path))
 

@@ -72,9 +72,13 @@ def summarize(run_dir: Path) -> dict:
         from core.lock import _alive
         live = lock.get("host") != socket.gethostname() or _alive(int(lock.get("pid", -1)))
         holder = {**lock, "alive": live}
-    for g in stages.values():       # a "running" stage with no live operator was cut off
-        if g["state"] == "running" and not (holder and holder["alive"]):
+    live = bool(holder and holder["alive"])
+    for g in stages.values():       # "running" with no live operator: it was cut off
+        if g["state"] == "running" and not live:
             g["state"] = "stopped"
+    for s in blocks.values():
+        if s["state"] == "running" and not live:
+            s["state"] = "stopped"
     cfg_p = Path(run_dir) / "config.yaml"
     config = None
     if cfg_p.is_file():

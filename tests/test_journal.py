@@ -43,11 +43,17 @@ def test_truncated_file_and_status(tmp_path):
     w.log("failed", block=1, error="OOM"); w.close()
     ev = read_events(tmp_path)
     assert [e["event"] for e in ev].count("started") == 1
-    r = CliRunner().invoke(app, ["status", str(tmp_path), "--json"])
+    from core.lock import RunLock
+    with RunLock(tmp_path, "run"):                  # an operator is alive: the block is running
+        r = CliRunner().invoke(app, ["status", str(tmp_path), "--json"])
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
     b = {x["block"]: x for x in s["blocks"]}
     assert b[0]["state"] == "running" and b[0]["iteration"] == 10
+    assert s["lock"]["command"] == "run" and s["lock"]["alive"]
+    # nobody holds the run any more (a driver killed with SIGKILL): not "running" forever
+    s2 = json.loads(CliRunner().invoke(app, ["status", str(tmp_path), "--json"]).stdout)
+    assert {x["block"]: x["state"] for x in s2["blocks"]}[0] == "stopped"
     assert b[1]["state"] == "failed" and b[1]["error"] == "OOM"
     assert {g["stage"]: g["state"] for g in s["stages"]}["plan"] == "done"
     r = CliRunner().invoke(app, ["status", str(tmp_path)])

@@ -134,12 +134,15 @@ def test_failed_block_is_reported_and_others_finish(ray_session, tiny_scene, tmp
     c = load_config(cfg)
     stage_plan(c, scene_from_config(c), run_dir, quiet=True)
     (run_dir / "blocks" / "1").mkdir(parents=True)
-    (run_dir / "blocks" / "1" / "ckpt.pt").write_bytes(b"corrupt")   # block 1 cannot resume
+    import torch
+    from worker.checkpoint import FORMAT          # a checkpoint block 1 must not resume from
+    torch.save({"format": FORMAT, "plan_hash": "another-plan", "config_hash": "x", "iteration": 3},
+               run_dir / "blocks" / "1" / "ckpt.pt")
     with pytest.raises(RunFailed, match="block 1"):
         run(cfg, quiet=True)
     assert (run_dir / "blocks" / "0" / "result.json").exists()
     ev = read_events(run_dir)
-    assert any(e["event"] == "failed" and e.get("block") == 1 and "unreadable" in e.get("error", "") for e in ev)
+    assert any(e["event"] == "failed" and e.get("block") == 1 and "another plan" in e.get("error", "") for e in ev)
     (run_dir / "blocks" / "1" / "ckpt.pt").unlink()
     run(cfg, quiet=True)                                              # rerunning the command resumes
     assert (run_dir / "blocks" / "1" / "result.json").exists()

@@ -112,6 +112,51 @@ def test_checkpoint_from_other_config_is_refused(tiny_run, tmp_path):
     cfg2.train.lambda_ncc = 0.5
     with pytest.raises(CheckpointError, match="another train config"):
         train_block(run / "plan", 0, scene, cfg2, out)
-    (out / "ckpt.pt").write_bytes(b"garbage")
-    with pytest.raises(CheckpointError, match="unreadable"):
-        train_block(run / "plan", 0, scene, cfg, out)
+    cfg3 = cfg.model_copy(deep=True)
+    cfg3.train.iterations = 5                               # fewer iterations than already trained
+    with pytest.raises(CheckpointError, match="more than train.iterations"):
+        train_block(run / "plan", 0, scene, cfg3, out)
+
+
+def test_corrupt_latest_checkpoint_resumes_from_previous(tiny_run, tmp_path):
+    from worker.checkpoint import load
+    from worker.train import train_block
+    cfg, scene, run = tiny_run
+    out = tmp_path / "c"
+    cfg.train.checkpoint_every = 10                              # not part of the identity
+    train_block(run / "plan", 0, scene, cfg, out, stop_at=25)      # checkpoints at 10 and 20
+    assert load(out / "ckpt.pt")["iteration"] == 20 and load(out / "ckpt.prev.pt")["iteration"] == 10
+    assert json.loads((out / "ckpt.json").read_text())["iteration"] == 20
+    data = (out / "ckpt.pt").read_bytes()
+    (out / "ckpt.pt").write_bytes(data[: len(data) // 2])              # a write cut short
+    events = []
+    r = train_block(run / "plan", 0, scene, cfg, out, progress=events.append, stop_at=12)
+    assert r == {"stopped_at": 12}
+    kinds = {e["event"]: e for e in events}
+    assert "checkpoint_corrupt" in kinds and "unreadable" in kinds["checkpoint_corrupt"]["error"]
+    assert kinds["resumed"]["iteration"] == 10                          # from the previous checkpoint
+    aside = list(out.glob("ckpt.pt.corrupt-*"))
+    assert len(aside) == 1 and aside[0].read_bytes() == data[: len(data) // 2]   # kept for inspection
+
+
+def test_raising_iterations_continues_and_stop_request_checkpoints(tiny_run, tmp_path):
+    from worker.checkpoint import load
+    from worker.train import train_block
+    cfg, scene, run = tiny_run
+    out = tmp_path / "c"
+    r1 = train_block(run / "plan", 0, scene, cfg, out)
+    n = cfg.train.iterations
+    cfg2 = cfg.model_copy(deep=True)
+    cfg2.train.iterations = n + 20
+    polls = []
+
+    def stop():                      # a stop request arrives after 7 more iterations
+        polls.append(1)
+        return len(polls) > 7
+    r2 = train_block(run / "plan", 0, scene, cfg2, out, should_stop=stop)
+    assert r2["interrupted"] and n < r2["stopped_at"] < n + 20
+    assert load(out / "ckpt.pt")["iteration"] == r2["stopped_at"]       # checkpointed where it stopped
+    r3 = train_block(run / "plan", 0, scene, cfg2, out)
+    assert r3["resumed_from"] == r2["stopped_at"] and r3["iterations"] == n + 20
+    assert r1["config_hash"] == r3["config_hash"]      # iterations are not part of the train identity
+    assert not list(out.glob(".*.tmp"))

@@ -47,7 +47,7 @@ def load(path: Path, plan_hash: str | None = None, config_hash: str | None = Non
     except FileNotFoundError:
         raise
     except Exception as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else "truncated"
+        msg = (str(e).strip().splitlines()[0] if str(e).strip() else "truncated")[:120]
         raise CorruptCheckpoint(f"{path}: unreadable checkpoint ({type(e).__name__}: {msg})") from None
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
         raise CorruptCheckpoint(f"{path}: not a giga-orchestrate block checkpoint")

@@ -35,6 +35,9 @@ spec:
       num-gpus: "0"
     template:
       spec:
+        # `ray job stop` and pod deletion send SIGTERM: the driver asks every block to checkpoint
+        # (up to 60 s) before it exits, so both grace periods are longer than that
+        terminationGracePeriodSeconds: 90
         containers:
           - name: ray-head
             image: ghcr.io/giga-orchestrate/giga-orchestrate:cuda
@@ -51,6 +54,7 @@ spec:
               - {name: RAY_AUTH_MODE, value: token}
               - name: RAY_AUTH_TOKEN
                 valueFrom: {secretKeyRef: {name: giga-ray-token, key: auth_token}}
+              - {name: RAY_JOB_STOP_WAIT_TIME_S, value: "75"}   # Ray's default SIGKILLs a job 3 s after SIGTERM
             volumeMounts:
               - {name: data, mountPath: /data}
         volumes:
@@ -66,6 +70,7 @@ spec:
         num-cpus: "8"
       template:
         spec:
+          terminationGracePeriodSeconds: 90
           containers:
             - name: ray-worker
               image: ghcr.io/giga-orchestrate/giga-orchestrate:cuda

@@ -25,6 +25,7 @@ docker:
     - -e RAY_AUTH_MODE=token
     - -v /etc/giga/ray_token:/run/secrets/ray_token:ro
     - -e RAY_AUTH_TOKEN_PATH=/run/secrets/ray_token
+    - -e RAY_JOB_STOP_WAIT_TIME_S=75    # `ray job stop`: time for the blocks to checkpoint (Ray's default: 3 s)
     - --shm-size=16g
 head_start_ray_commands:
   - ray stop

@@ -34,11 +34,16 @@ def summarize(run_dir: Path) -> dict:
                 s.update(state="failed", error=e.get("error"))
             elif k == "interrupted":
                 s.update(state="interrupted", iteration=e.get("iteration", s["iteration"]))
+            elif k == "queued":
+                s["state"] = "queued"
             elif k == "resumed":
                 s["resumed_from"] = e.get("iteration")
             elif k == "skipped":
                 s.update(state="done")
         st = e.get("stage")
+        if k == "run_started":          # a new run: the stages of the previous one are history
+            for g in stages.values():
+                g.update(state="pending", seconds=None)
         if st and b is None:
             g = stages.setdefault(st, {"stage": st, "state": "pending", "seconds": None})
             if k in ("stage_started", "run_started"):

@@ -353,3 +353,27 @@ def test_full_disk_during_merge_keeps_the_old_merge(done_run, tmp_path, monkeypa
     assert code == 1 and "no space left" in msg and "\n" not in msg
     assert {p.name: p.read_bytes() for p in (run_dir / "merged").iterdir()} == before   # untouched
     assert not [p for p in run_dir.iterdir() if p.name.startswith(".merged.")]
+
+
+def test_exit_codes_and_traceback_only_with_verbose(tmp_path, monkeypatch):
+    from core.errors import InputError
+    from merger.merge import MergeError
+    from orchestrator.cli import VERBOSE, failure
+    from orchestrator.run import RunFailed
+    from orchestrator.signals import Interrupted
+    assert failure(InputError("x.yaml: scene.colmap: missing")) == ("x.yaml: scene.colmap: missing", 2)
+    assert failure(MergeError("run/blocks/1: block 1 has not finished"))[1] == 1
+    assert failure(RunFailed("block 1: error"))[1] == 1
+    assert failure(Interrupted(signal.SIGTERM))[1] == 143 and failure(Interrupted(signal.SIGINT))[1] == 130
+    msg, code = failure(OSError(errno.ENOSPC, "No space left on device", "/x/ckpt.pt"))
+    assert code == 1 and "/x/ckpt.pt" in msg
+    import orchestrator.status as st
+
+    def boom(run_dir):
+        raise RuntimeError("boom")
+    monkeypatch.setattr(st, "summarize", boom)
+    r = runner.invoke(app, ["status", str(tmp_path)])
+    one_line(r, 1, "internal error: RuntimeError: boom", "-v")
+    monkeypatch.setitem(VERBOSE, "on", False)
+    r = runner.invoke(app, ["-v", "status", str(tmp_path)])
+    assert r.exit_code == 1 and "Traceback" in r.output and "boom" in r.output

@@ -94,6 +94,8 @@ def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, 
             str(Path(config_path).resolve()), str(run_dir), pl.threads)
 
     queue = sorted(todo, key=_block_size, reverse=True)
+    for b in queue:     # attempts count within this run: a block continued by a new run "started"
+        (Path(run_dir) / "blocks" / str(b.id) / "attempts").unlink(missing_ok=True)
     for b in queue:
         journal.log("queued", stage="train", block=b.id, cameras=len(b.cameras), anchors=b.train_anchors)
     free = [new_actor() for _ in range(n)]

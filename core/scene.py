@@ -206,30 +206,45 @@ def load_image(cam: Camera) -> np.ndarray:
     return np.ascontiguousarray(raw[:, :, ::-1])
 
 
-def _read_reconstruction(folder: Path):
-    import pycolmap
+def _read_model(folder: Path):
+    """(cameras, images, points) of a COLMAP model as flat arrays (`core.colmap_bin`). A text
+    model is converted by pycolmap into a temporary binary one first."""
+    from .colmap_bin import read_cameras, read_images, read_points3D
     if not folder.is_dir():
         raise SceneError(f"{folder}: COLMAP model folder not found")
     has_bin = all((folder / f"{n}.bin").is_file() for n in ("cameras", "images", "points3D"))
     has_txt = all((folder / f"{n}.txt").is_file() for n in ("cameras", "images", "points3D"))
     if not (has_bin or has_txt):
         raise SceneError(f"{folder}: no COLMAP model here (need cameras, images and points3D as .bin or .txt)")
+    kind = "bin" if has_bin else "txt"
     try:
-        return pycolmap.Reconstruction(str(folder))
-    except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on corrupt files
-        kind = "bin" if has_bin else "txt"
-        raise SceneError(f"{folder}: cannot read the COLMAP model ({kind} files corrupt or truncated?): "
-                         f"{str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__}") from None
+        if has_bin:
+            return (read_cameras(folder / "cameras.bin"), read_images(folder / "images.bin"),
+                    read_points3D(folder / "points3D.bin"))
+        import tempfile
+        import pycolmap
+        rec = pycolmap.Reconstruction(str(folder))
+        with tempfile.TemporaryDirectory() as tmp:
+            rec.write_binary(tmp)
+            t = Path(tmp)
+            return read_cameras(t / "cameras.bin"), read_images(t / "images.bin"), read_points3D(t / "points3D.bin")
+    except SceneError:
+        raise
+    except Exception as e:  # struct / index errors on a truncated file, pycolmap's RuntimeError on text
+        msg = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
+        raise SceneError(f"{folder}: cannot read the COLMAP model ({kind} files corrupt or truncated?): {msg}") from None
 
 
 def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
                distorted: str = "undistort", cache_mb: int = 512, check_images: bool = True) -> Scene:
-    """Read a COLMAP model (binary or text) into the scene model."""
+    """Read a COLMAP model (binary or text) into the scene model. Vectorised: the cost is a
+    pass over the files, not a Python call per observation (5M observations load in seconds)."""
+    from .colmap_bin import qvec_to_rotmat
     colmap, images = Path(colmap), Path(images)
-    rec = _read_reconstruction(colmap)
+    bcams, bims, bpts = _read_model(colmap)
     if not images.is_dir():
         raise SceneError(f"{images}: image folder not found")
-    reg = [im for im in rec.images.values() if im.has_pose]
+    reg = [im for im in bims if np.all(np.isfinite(im.qvec)) and np.linalg.norm(im.qvec) > 0]
     if len(reg) == 0:
         raise SceneError(f"{colmap}: the model has no registered images")
     reg.sort(key=lambda im: im.name)
@@ -244,9 +259,11 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
     models = []
     missing = []
     for im in reg:
-        c = rec.cameras[im.camera_id]
-        model = c.model_name
-        if (model, c.camera_id) not in undist:     # one undistortion (and its maps) per camera
+        if im.camera_id not in bcams:
+            raise SceneError(f"{colmap}: image {im.name} uses camera {im.camera_id}, which the model lacks")
+        c = bcams[im.camera_id]
+        model = c.model
+        if c.camera_id not in undist:     # one undistortion (and its maps) per camera
             fx, fy, cx, cy, dist = _colmap_to_opencv(model, np.asarray(c.params, float))
             K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
             if dist is not None and np.any(dist != 0):
@@ -256,54 +273,61 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
                 import cv2
                 Kn, _ = cv2.getOptimalNewCameraMatrix(K, dist, (c.width, c.height), 0.0,
                                                       (c.width, c.height))
-                undist[model, c.camera_id] = (Undistortion(K, dist, Kn, (c.width, c.height)), Kn)
+                undist[c.camera_id] = (Undistortion(K, dist, Kn, (c.width, c.height)), Kn)
             else:
-                undist[model, c.camera_id] = (None, K)
-        ud, K = undist[model, c.camera_id]
+                undist[c.camera_id] = (None, K)
+        ud, K = undist[c.camera_id]
         # a downscale that does not divide the size rounds it, and the intrinsics follow the
         # actual ratio per axis (as the 3DGS tools do)
         w, h = max(1, round(c.width / downscale)), max(1, round(c.height / downscale))
         Ks = K.copy()
         Ks[0] *= w / c.width
         Ks[1] *= h / c.height
-        cfw = im.cam_from_world()
         path = images / im.name
         if check_images and not path.is_file():
             missing.append(str(path))
-        cams.append(Camera(im.name, Ks, np.asarray(cfw.rotation.matrix(), float),
-                           np.asarray(cfw.translation, float), w, h, path, ud, downscale, (c.width, c.height)))
+        cams.append(Camera(im.name, Ks, qvec_to_rotmat(im.qvec), np.asarray(im.tvec, float), w, h, path, ud,
+                           downscale, (c.width, c.height)))
         models.append(model)
     if missing:
         more = f" (and {len(missing) - 5} more)" if len(missing) > 5 else ""
         raise SceneError(f"{images}: {len(missing)} image(s) named in {colmap} are missing: "
                          f"{', '.join(missing[:5])}{more}")
-    id_to_idx = {im.image_id: i for i, im in enumerate(reg)}
-    pts, cols, offs, tcams, txy = [], [], [0], [], []
-    for pid in sorted(rec.points3D.keys()):
-        p = rec.points3D[pid]
-        els = [(id_to_idx[e.image_id], e.point2D_idx) for e in p.track.elements if e.image_id in id_to_idx]
-        if not els:
-            continue
-        pts.append(p.xyz)
-        cols.append(p.color)
-        for ci, p2 in els:
-            tcams.append(ci)
-            txy.append(rec.images[reg[ci].image_id].points2D[p2].xy)
-        offs.append(len(tcams))
-    txy = np.asarray(txy, float).reshape(-1, 2)
-    tcams = np.asarray(tcams, np.int64)
-    # observations into the pinhole, downscaled images
-    for ci, cam in enumerate(cams):
-        sel = tcams == ci
+    # observations: (image id, keypoint index) -> camera index and keypoint position, by lookup
+    ids = np.array([im.image_id for im in reg], np.int64)
+    max_id = int(max(ids.max(), bpts.track_image.max() if len(bpts.track_image) else 0))
+    cam_of = np.full(max_id + 1, -1, np.int64)
+    cam_of[ids] = np.arange(len(reg))
+    kp_off = np.zeros(len(reg) + 1, np.int64)
+    np.cumsum([len(im.xy) for im in reg], out=kp_off[1:])
+    all_xy = np.concatenate([im.xy for im in reg]) if kp_off[-1] else np.zeros((0, 2))
+    tc = cam_of[bpts.track_image.astype(np.int64)]
+    kp = bpts.track_point2D.astype(np.int64)
+    ok = tc >= 0
+    ok[ok] &= kp[ok] < (kp_off[tc[ok] + 1] - kp_off[tc[ok]])
+    n_el = np.diff(bpts.track_offsets)
+    owner = np.repeat(np.arange(len(n_el)), n_el)
+    tc, kp, owner = tc[ok], kp[ok], owner[ok]
+    cnt = np.bincount(owner, minlength=len(n_el))
+    keep = cnt > 0                                        # points seen by at least one registered image
+    offs = np.zeros(int(keep.sum()) + 1, np.int64)
+    np.cumsum(cnt[keep], out=offs[1:])
+    order = np.argsort(owner, kind="stable")              # elements grouped by point (already are)
+    tc, kp = tc[order], kp[order]
+    txy = all_xy[kp_off[tc] + kp].astype(float)
+    # observations into the pinhole, downscaled images: one undistortion call per camera model
+    cam_ids = np.array([im.camera_id for im in reg])
+    for cid, (ud, _) in undist.items():
+        sel = cam_ids[tc] == cid
         if not sel.any():
             continue
-        xy = txy[sel]
-        if cam.undistort is not None:
-            xy = cam.undistort.points(xy)
-        txy[sel] = xy * (np.array([cam.width, cam.height]) / np.array(cam.source_size))
-    scene = Scene(cams, np.asarray(pts, float).reshape(-1, 3), np.asarray(cols, np.uint8).reshape(-1, 3),
-                  np.asarray(offs, np.int64), tcams, txy, models, ImageCache(cache_mb))
-    scene._num_images = rec.num_images()
+        if ud is not None:
+            txy[sel] = ud.points(txy[sel])
+        c0 = cams[int(np.nonzero(cam_ids == cid)[0][0])]
+        txy[sel] *= np.array([c0.width, c0.height]) / np.array(c0.source_size)
+    scene = Scene(cams, bpts.xyz[keep].astype(float), bpts.rgb[keep].astype(np.uint8), offs, tc, txy, models,
+                  ImageCache(cache_mb))
+    scene._num_images = len(bims)
     if len(scene.points) == 0:
         raise SceneError(f"{colmap}: the model has no 3D points")
     return scene

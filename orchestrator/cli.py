@@ -139,10 +139,27 @@ def inspect(config: Path = typer.Argument(..., help="scene YAML"),
 
 @app.command("demo-scene")
 def demo_scene(out_dir: Path = typer.Argument(..., help="folder to write (replaced atomically)"),
-               seed: int = typer.Option(0, help="random seed; same seed, same scene")):
+               seed: int = typer.Option(0, help="random seed; same seed, same scene"),
+               cameras: int = typer.Option(0, "--cameras", min=0,
+                                           help="0: the small demo (37 photos); N: a survey of N full-size "
+                                                "distorted JPEG photos over a district, for the scale benchmark"),
+               size: str = typer.Option("4000x3000", help="with --cameras: stored photo size WxH")):
     """Write the synthetic demo district: images, COLMAP model, ground-truth mesh."""
     from rich.progress import Progress
     from core.demo_scene import DemoSpec, write_demo_scene
+    if cameras:
+        from core.survey_scene import SurveySpec, write_survey_scene
+        try:
+            w, h = (int(x) for x in size.lower().split("x"))
+        except ValueError:
+            _fail(f"--size {size}: expected WxH, e.g. 4000x3000")
+        with Progress(transient=True) as p:
+            task = p.add_task(f"rendering {cameras} survey photos", total=cameras)
+            info = write_survey_scene(out_dir, SurveySpec(cameras=cameras, seed=seed, width=w, height=h),
+                                      progress=lambda i, n: p.update(task, completed=i))
+        typer.echo(f"wrote {out_dir}: {info['n_images']} photos {w}x{h} (OPENCV lens), {info['n_points']} points, "
+                   f"{info['n_observations']} observations, {info['image_bytes'] / 2**30:.2f} GiB of JPEG")
+        return
     with Progress(transient=True) as p:
         task = p.add_task("rendering demo images", total=None)
         info = write_demo_scene(out_dir, DemoSpec(seed=seed),

@@ -44,14 +44,20 @@ class Undistortion:
     dist: np.ndarray
     K_out: np.ndarray
     size: tuple[int, int]  # (w, h) of the output, before downscale
-    _maps: Optional[tuple] = field(default=None, repr=False)
+    _maps: dict = field(default_factory=dict, repr=False)
 
-    def maps(self):
+    def maps(self, reduce: int = 1):
+        """Remap tables for a source decoded at 1/`reduce` of its size (JPEG's reduced decoding),
+        to the pinhole image at the same reduced size: tables of 1/reduce^2 the full ones."""
         import cv2
-        if self._maps is None:
-            self._maps = cv2.initUndistortRectifyMap(self.K_in, self.dist, None, self.K_out,
-                                                     self.size, cv2.CV_32FC1)
-        return self._maps
+        if reduce not in self._maps:
+            w, h = self.size
+            size = (-(-w // reduce), -(-h // reduce))
+            sx, sy = size[0] / w, size[1] / h
+            S = np.diag([sx, sy, 1.0])
+            self._maps[reduce] = cv2.initUndistortRectifyMap(S @ self.K_in, self.dist, None, S @ self.K_out,
+                                                             size, cv2.CV_32FC1)
+        return self._maps[reduce]
 
     def points(self, xy: np.ndarray) -> np.ndarray:
         import cv2
@@ -190,16 +196,30 @@ def load_image(cam: Camera) -> np.ndarray:
     """RGB uint8 [H,W,3]: undistorted, downscaled. Pixels are read as stored, EXIF orientation
     ignored, as COLMAP and every SfM tool read them."""
     import cv2
-    raw = cv2.imread(str(cam.image_path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    w0, h0 = cam.source_size or (cam.width * cam.downscale, cam.height * cam.downscale)
+    # JPEG decodes at 1/2, 1/4 or 1/8 of its size for a fraction of the time and memory: used
+    # when the output is at least that much smaller
+    # (with undistortion, at twice the output size: the remap then interpolates finer than it shows)
+    margin = 2 if cam.undistort is not None else 1
+    reduce = next((r for r in (8, 4, 2) if w0 / cam.width >= r * margin and h0 / cam.height >= r * margin), 1) \
+        if cam.image_path.suffix.lower() in (".jpg", ".jpeg") else 1
+    raw = None
+    if reduce > 1:
+        flag = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[reduce]
+        raw = cv2.imread(str(cam.image_path), flag | cv2.IMREAD_IGNORE_ORIENTATION)
+        if raw is not None and (raw.shape[1], raw.shape[0]) != (-(-w0 // reduce), -(-h0 // reduce)):
+            raw, reduce = None, 1             # not the size the model says: decode fully for the message
+    if raw is None:
+        reduce = 1
+        raw = cv2.imread(str(cam.image_path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if raw is None:
         raise SceneError(f"{cam.image_path}: image missing or unreadable")
-    w0, h0 = cam.source_size or (cam.width * cam.downscale, cam.height * cam.downscale)
-    if raw.shape[1] != w0 or raw.shape[0] != h0:
+    if reduce == 1 and (raw.shape[1] != w0 or raw.shape[0] != h0):
         hint = " (rotated: is an EXIF orientation applied by another tool?)" if (raw.shape[1], raw.shape[0]) == (h0, w0) else ""
         raise SceneError(f"{cam.image_path}: image is {raw.shape[1]}x{raw.shape[0]}, the COLMAP "
                          f"camera says {w0}x{h0}{hint}")
     if cam.undistort is not None:
-        m1, m2 = cam.undistort.maps()
+        m1, m2 = cam.undistort.maps(reduce)
         raw = cv2.remap(raw, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     if raw.shape[1] != cam.width or raw.shape[0] != cam.height:
         raw = cv2.resize(raw, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
@@ -236,9 +256,12 @@ def _read_model(folder: Path):
 
 
 def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
-               distorted: str = "undistort", cache_mb: int = 512, check_images: bool = True) -> Scene:
+               distorted: str = "undistort", cache_mb: int = 512, check_images: bool = True,
+               tracks: bool = True) -> Scene:
     """Read a COLMAP model (binary or text) into the scene model. Vectorised: the cost is a
-    pass over the files, not a Python call per observation (5M observations load in seconds)."""
+    pass over the files, not a Python call per observation (5M observations load in seconds).
+    `tracks=False` (block actors: they train from the plan's anchors) keeps the points but not
+    the observations, whose memory grows with the survey."""
     from .colmap_bin import qvec_to_rotmat
     colmap, images = Path(colmap), Path(images)
     bcams, bims, bpts = _read_model(colmap)
@@ -293,6 +316,12 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
         more = f" (and {len(missing) - 5} more)" if len(missing) > 5 else ""
         raise SceneError(f"{images}: {len(missing)} image(s) named in {colmap} are missing: "
                          f"{', '.join(missing[:5])}{more}")
+    if not tracks:
+        n_el = np.diff(bpts.track_offsets)
+        scene = Scene(cams, bpts.xyz[n_el > 0].astype(float), bpts.rgb[n_el > 0].astype(np.uint8),
+                      np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), models, ImageCache(cache_mb))
+        scene._num_images = len(bims)
+        return scene
     # observations: (image id, keypoint index) -> camera index and keypoint position, by lookup
     ids = np.array([im.image_id for im in reg], np.int64)
     max_id = int(max(ids.max(), bpts.track_image.max() if len(bpts.track_image) else 0))
@@ -333,6 +362,6 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
     return scene
 
 
-def scene_from_config(cfg, check_images: bool = True) -> Scene:
+def scene_from_config(cfg, check_images: bool = True, tracks: bool = True) -> Scene:
     s = cfg.scene
-    return load_scene(s.colmap, s.images, s.downscale, s.distorted, s.image_cache_mb, check_images)
+    return load_scene(s.colmap, s.images, s.downscale, s.distorted, s.image_cache_mb, check_images, tracks)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -150,25 +151,70 @@ def _rss_mb() -> float:
 
 
 def fuse(frames: list[Frame], voxel: float, trunc: float, budget_mb: float, depth_max: float, progress=None):
-    """-> (Open3D mesh in the aligned frame, stats). `budget_mb` bounds the whole process: the
-    grid of a tile gets what the process does not already use (plus room for the tile's mesh)."""
-    pts = np.concatenate([_points(f) for f in frames]) if frames else np.zeros((0, 3))
-    if len(pts) == 0:
+    """`fuse_stream` over frames already in memory (tests, small scenes)."""
+    return fuse_stream(lambda i: frames[i], len(frames), voxel, trunc, budget_mb, depth_max, progress)
+
+
+def fuse_stream(frame: Callable[[int], Frame], n: int, voxel: float, trunc: float, budget_mb: float,
+                depth_max: float, progress=None):
+    """-> (Open3D mesh in the aligned frame, stats). Frames are made on demand (`frame(i)`, a
+    render) and never all held: a first pass keeps only each frame's ground box and the set of
+    voxel blocks the surface touches (which grows with the surface, not with the number of
+    frames); each tile then re-makes just the frames whose box reaches it. `budget_mb` bounds the
+    whole process: a tile's grid gets what the process does not already use."""
+    bs = voxel * BLOCK_RES
+    keys = np.zeros((0, 3), np.int64)
+    boxes = np.full((n, 4), np.nan)
+    # frames are kept from the first pass if all of them fit a quarter of the budget (a small
+    # scene is rendered once); otherwise none is, and each tile renders the frames it needs
+    kept: dict[int, Frame] = {}
+    room = [budget_mb * 2 ** 20 / 4]
+    make = frame
+
+    def frame(i: int) -> Frame:
+        if i in kept:
+            return kept[i]
+        f = make(i)
+        size = f.depth.nbytes + f.color.nbytes
+        if room[0] is not None and size <= room[0]:
+            kept[i] = f
+            room[0] -= size
+        elif room[0] is not None:
+            kept.clear()
+            room[0] = None
+        return f
+    pending = []
+    for i in range(n):
+        p = _points(frame(i), step=2)
+        if len(p):
+            boxes[i] = [*p[:, :2].min(0), *p[:, :2].max(0)]
+            pending.append(np.unique(np.floor(p / bs).astype(np.int64), axis=0))
+        if len(pending) >= 32 or (i == n - 1 and pending):
+            keys = np.unique(np.concatenate([keys] + pending), axis=0)
+            pending = []
+        if progress:
+            progress(i + 1, n, "meshing: surface extent")
+    if len(keys) == 0:
         raise ValueError("TSDF fusion: no depth samples in any frame")
     grid_mb = max(16.0, (budget_mb - _rss_mb()) * 0.6)
-    tiles, max_blocks = plan_tiles(pts, voxel, trunc, grid_mb)
-    parts = []
+    tiles, max_blocks = plan_tiles((keys + 0.5) * bs, voxel, trunc, grid_mb)
+    margin = trunc + 2 * bs
+    parts, renders = [], 0
     for k, (a, b, need) in enumerate(tiles):
-        part, used = fuse_tile(frames, a, b, voxel, trunc, max(1024, min(max_blocks, int(need * 1.5) + 1024)), depth_max)
+        near = np.nonzero((boxes[:, 0] <= b[0] + margin) & (boxes[:, 2] >= a[0] - margin) &
+                          (boxes[:, 1] <= b[1] + margin) & (boxes[:, 3] >= a[1] - margin))[0]
+        renders += len([i for i in near if int(i) not in kept])
+        part, used = fuse_tile((frame(int(i)) for i in near), a, b, voxel, trunc,
+                               max(1024, min(max_blocks, int(need * 1.5) + 1024)), depth_max)
         if part is not None and len(part[1]):
             parts.append(part)
         if progress:
-            progress(k + 1, len(tiles))
+            progress(k + 1, len(tiles), "meshing: TSDF tiles")
     mesh = weld(parts, voxel)
     if len(mesh.triangles) == 0:
         log.warning("TSDF fusion produced no surface (too little opaque depth: train longer?)")
     return mesh, {"tiles": len(tiles), "max_blocks_per_tile": max_blocks, "voxel": voxel, "trunc": trunc,
-                  "grid_budget_mb": grid_mb}
+                  "grid_budget_mb": grid_mb, "frames": n, "frame_renders": n + renders}
 
 
 def raycast_depth(rs, K: np.ndarray, viewmat: np.ndarray, width: int, height: int):

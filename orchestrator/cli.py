@@ -100,20 +100,39 @@ def _load(config: Path, check_images: bool = True, overrides=()):
     return cfg, scene
 
 
+def _decode_all(cameras, threads: int | None = None) -> list[str]:
+    """Decode every image as training will (undistorted, downscaled), on all cores (OpenCV
+    releases the GIL), with a progress bar; nothing is kept. Returns the errors."""
+    from concurrent.futures import ThreadPoolExecutor
+    from rich.progress import Progress
+    from core.scene import SceneError, load_image
+
+    def one(cam):
+        try:
+            load_image(cam)
+            return None
+        except SceneError as e:
+            return str(e)
+    n = threads or len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    errors = []
+    with ThreadPoolExecutor(n) as pool, Progress(transient=True, disable=not sys.stderr.isatty()) as prog:
+        task = prog.add_task(f"decoding {len(cameras)} images", total=len(cameras))
+        for err in pool.map(one, cameras):
+            prog.advance(task)
+            if err:
+                errors.append(err)
+    return errors
+
+
 @app.command()
 def validate(config: Path = typer.Argument(..., help="scene YAML"),
              decode: bool = typer.Option(True, help="also decode every image and check its size"),
              set_: list[str] = typer.Option([], "--set", help=SET_HELP)):
     """Check a scene YAML and the scene it points at; every error names its key/file. Exit 2 on error."""
-    from core.scene import SceneError, load_image
     cfg, scene = _load(config, overrides=set_)
     errors = []
     if decode:
-        for cam in scene.cameras:
-            try:
-                load_image(cam)
-            except SceneError as e:
-                errors.append(str(e))
+        errors += _decode_all(scene.cameras)
     if cfg.scene.gt_mesh is not None and not cfg.scene.gt_mesh.is_file():
         errors.append(f"{config}: scene.gt_mesh: file not found (got '{cfg.scene.gt_mesh}')")
     cells = cfg.partition.cells[0] * cfg.partition.cells[1]
@@ -244,8 +263,9 @@ def run(config: Path = typer.Argument(..., help="scene YAML"),
     would redo trained blocks is refused with the list of what it would redo (--replan / --fresh).
     Ctrl-C or SIGTERM checkpoints the running blocks and exits 130 / 143; rerun to resume."""
     from orchestrator.run import run as run_all
+    from core.config import load_config
     _setup_logging(verbose)
-    cfg, _ = _load(config, check_images=True, overrides=set_)
+    cfg = load_config(config, set_)             # the scene is loaded once, by the run itself
     RESUME["line"] = " ".join(["giga-orchestrate", "run", shlex.quote(str(config))]
                               + [f"--set {shlex.quote(x)}" for x in set_]
                               + ["--out", shlex.quote(str(out or cfg.output))])

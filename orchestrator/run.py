@@ -204,6 +204,14 @@ def read_progress(run_dir: Path, plan) -> dict:
     return out
 
 
+def _stage_peak() -> float:
+    """This process's peak RSS since the last call (MB), then a new peak starts."""
+    from core.memory import peak_rss_mb, reset_peak
+    p = peak_rss_mb()
+    reset_peak()
+    return p
+
+
 def check_gt_mesh(cfg) -> None:
     """A ground-truth mesh that cannot serve (missing, no triangles) fails before training, not after."""
     from core.errors import InputError
@@ -276,7 +284,8 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
         log.warning("train.iterations raised to %d: blocks %s continue from their checkpoints",
                     cfg.train.iterations, ", ".join(map(str, sorted(changes.continue_blocks))))
     dash = Dashboard(run_dir, "driver", rerun_url)
-    t = {}
+    t: dict = {}
+    mem: dict = {"setup": _stage_peak()}
     try:
         # the cluster first: a run that cannot be placed (train.device: cuda, no GPU) fails
         # before any planning or training
@@ -288,7 +297,8 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
         journal.log("stage_started", stage="plan")
         plan = stage_plan(cfg, scene, run_dir, quiet=quiet)
         t["plan"] = time.time() - t0
-        journal.log("stage_done", stage="plan", seconds=t["plan"], blocks=len(plan.blocks))
+        mem["plan"] = _stage_peak()
+        journal.log("stage_done", stage="plan", seconds=t["plan"], blocks=len(plan.blocks), peak_rss_mb=mem["plan"])
         from planner.align import apply
         from worker.train import aligned_views
         pts = apply(plan.T, scene.points)
@@ -331,18 +341,24 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
             journal.log("run_failed", stage="train", failed=failed)
             raise RunFailed("; ".join(f"block {k}: {v}" for k, v in sorted(failed.items())) +
                             f"\nrerun the same command to resume ({run_dir})")
-        journal.log("stage_done", stage="train", seconds=t["train"])
+        mem["train"] = _stage_peak()
+        journal.log("stage_done", stage="train", seconds=t["train"], peak_rss_mb=mem["train"])
         t0 = time.time()
         journal.log("stage_started", stage="merge")
         stage_merge(cfg, scene, plan, run_dir, quiet=quiet)
         t["merge"] = time.time() - t0
-        journal.log("stage_done", stage="merge", seconds=t["merge"])
+        mem["merge"] = _stage_peak()
+        journal.log("stage_done", stage="merge", seconds=t["merge"], peak_rss_mb=mem["merge"])
         _log_outputs(dash, run_dir)
         t0 = time.time()
         journal.log("stage_started", stage="eval")
         metrics = stage_eval(cfg, scene, plan, run_dir, quiet=quiet)
         t["eval"] = time.time() - t0
+        mem["eval"] = _stage_peak()
         metrics["stage_seconds"] = t
+        metrics["driver_peak_rss_mb"] = mem        # per stage, read from the process (VmHWM)
+        metrics["actors"] = {str(k): {f: v.get(f) for f in ("pid", "peak_rss_mb", "cache", "train_seconds")}
+                             for k, v in results.items() if isinstance(v, dict)}
         from core.atomic import write_json
         write_json(run_dir / "metrics.json", metrics)
         journal.log("stage_done", stage="eval", seconds=t["eval"], psnr=metrics.get("psnr"))

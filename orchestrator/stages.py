@@ -120,7 +120,7 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
     import open3d as o3d
     from merger.merge import merge_blocks, save_merged
     from merger.ply import neutral_gaussians, to_world, write_ply
-    from merger.tsdf import clean, fuse
+    from merger.tsdf import clean, fuse_stream
     run_dir = Path(run_dir)
     out = run_dir / "merged"
     h = merge_hash(cfg)
@@ -138,17 +138,15 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
         merged.to(driver_device(cfg))
         t1 = time.perf_counter()
         with Progress(transient=True, disable=quiet) as prog:
-            task = prog.add_task("meshing: rendering depth", total=len(train_idx))
-            frames = []
-            for k in range(0, len(train_idx), 8):
-                frames += render_frames(merged, scene, plan, train_idx[k:k + 8])
-                prog.update(task, completed=len(frames))
+            task = prog.add_task("meshing: surface extent", total=len(train_idx))
             voxel = default_voxel(plan, cfg)
             trunc = cfg.merge.trunc_voxels * voxel
             depth_max = cfg.merge.max_depth or plan.levels.d_max * 1.5
-            prog.update(task, description="meshing: TSDF tiles", completed=0, total=None)
-            mesh, st = fuse(frames, voxel, trunc, cfg.merge.memory_budget_mb, depth_max,
-                            progress=lambda i, n: prog.update(task, completed=i, total=n))
+            # frames are rendered when fusion asks for them, one at a time (bounded memory)
+            mesh, st = fuse_stream(lambda i: render_frames(merged, scene, plan, [train_idx[i]])[0], len(train_idx),
+                                   voxel, trunc, cfg.merge.memory_budget_mb, depth_max,
+                                   progress=lambda i, n, what: prog.update(task, description=what, completed=i,
+                                                                           total=n))
         Ti = np.linalg.inv(plan.T)
         mesh.transform(Ti)
         mesh.compute_vertex_normals()

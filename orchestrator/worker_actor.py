@@ -40,7 +40,7 @@ class BlockWorker:
             from core.scene import scene_from_config
             self._cfg = load_config(self.config_path)
             self._cfg.output = self.run_dir
-            self._scene = scene_from_config(self._cfg, check_images=False)
+            self._scene = scene_from_config(self._cfg, check_images=False, tracks=False)   # once per actor
         return self._cfg, self._scene
 
     def train(self, block_id: int) -> dict:
@@ -96,7 +96,11 @@ class BlockWorker:
             journal.log("interrupted", block=block_id, iteration=result["stopped_at"], attempt=n)
             journal.close()
             return {**result, "host": where["host"], "attempt": n}
-        journal.log("done", block=block_id, seconds=time.time() - t0, test_psnr=result.get("test_psnr"),
+        from core.memory import peak_rss_mb
+        c = scene.cache
+        mem = {"peak_rss_mb": peak_rss_mb(), "pid": os.getpid(),
+               "cache": {"hits": c.hits, "misses": c.misses, "bytes": c.nbytes, "budget": c.budget}}
+        journal.log("done", block=block_id, **mem, seconds=time.time() - t0, test_psnr=result.get("test_psnr"),
                     attempt=n, host=where["host"], node_id=where["node_id"])
         journal.close()
-        return {**result, "host": where["host"], "node_id": where["node_id"], "attempt": n}
+        return {**result, **mem, "host": where["host"], "node_id": where["node_id"], "attempt": n}

@@ -65,3 +65,51 @@ def test_survey_scene_is_a_real_distorted_survey(tmp_path):
     assert again["n_points"] == info["n_points"] and again["n_observations"] == info["n_observations"]
     assert (tmp_path / "s" / "sparse" / "0" / "points3D.bin").read_bytes() == \
         (tmp_path / "s2" / "sparse" / "0" / "points3D.bin").read_bytes()
+
+
+FUSE_MANY = r'''
+import json, sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+import open3d as o3d
+from core.memory import peak_rss_mb, reset_peak
+from merger.tsdf import Frame, fuse_stream, raycast_depth
+from types import SimpleNamespace
+mesh = o3d.geometry.TriangleMesh.create_box(60, 60, 0.5); mesh.translate([-30, -30, -0.5])
+for k in range(9):
+    b = o3d.geometry.TriangleMesh.create_box(4, 4, 3 + k); b.translate([-25 + 6 * (k % 3) * 3, -25 + 6 * (k // 3) * 3, 0]); mesh += b
+rs = o3d.t.geometry.RaycastingScene(); rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+n, W, H = int(sys.argv[2]), 256, 192
+K = np.array([[200.0, 0, W / 2], [0, 250.0, H / 2], [0, 0, 1]])
+def frame(i):
+    g = int(np.sqrt(n)); c = np.array([-24 + 48 * (i % g) / (g - 1), -24 + 48 * (i // g) / (g - 1), 25.0])
+    R = np.diag([1.0, -1.0, -1.0]); vm = np.eye(4); vm[:3, :3] = R; vm[:3, 3] = -R @ c
+    z, _ = raycast_depth(rs, K, vm, W, H)
+    return Frame(z, np.full((H, W, 3), 0.5, np.float32), K, vm)
+reset_peak()
+base = peak_rss_mb()
+mesh, st = fuse_stream(frame, n, 0.25, 1.0, float(sys.argv[3]), 80.0)
+print(json.dumps({"base": base, "peak": peak_rss_mb(), "triangles": len(mesh.triangles), **st}))
+'''
+
+
+def test_merge_of_many_frames_stays_within_its_budget(tmp_path):
+    """196 frames (150 MB of depth and colour if held at once) fused with a 260 MB budget (the
+    interpreter and Open3D take 200 of it): the process's own peak RSS stays near the budget,
+    with the same surface as one untiled grid."""
+    import subprocess
+    import sys
+    from conftest import ROOT
+    script = tmp_path / "fuse_many.py"
+    script.write_text(FUSE_MANY)
+    runs = {}
+    for budget in (260, 4000):
+        r = subprocess.run([sys.executable, str(script), str(ROOT), "196", str(budget)], capture_output=True,
+                           text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+        runs[budget] = json.loads(r.stdout.strip().splitlines()[-1])
+    small, big = runs[260], runs[4000]
+    assert small["frames"] == 196 and small["tiles"] > big["tiles"] >= 1
+    assert small["peak"] < 260 + 60, small                # measured on the process, not a counter
+    assert big["peak"] > small["peak"] + 100, big         # the frames held at once would not fit
+    assert abs(small["triangles"] - big["triangles"]) < 0.02 * big["triangles"]   # same surface

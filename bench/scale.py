@@ -27,10 +27,7 @@ def timed(cmd: list[str], env=None) -> tuple[float, float, int, str]:
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     out, err = p.communicate()
-    _, status, ru = os.wait4(p.pid, 0) if p.returncode is None else (0, 0, None)
-    dt = time.perf_counter() - t0
-    peak = (ru.ru_maxrss / 1024) if ru else _peak_from(out)
-    return dt, peak, p.returncode, (out + err)[-3000:]
+    return time.perf_counter() - t0, _peak_from(out), p.returncode, (out + err)[-3000:]
 
 
 def _peak_from(out: str) -> float:

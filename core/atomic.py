@@ -49,16 +49,19 @@ def atomic_path(path: str | os.PathLike, durable: bool = True, keep_previous: st
             tmp_path.unlink()
 
 
-def write_bytes(path: str | os.PathLike, data: bytes, durable: bool = True, keep_previous: str | None = None) -> None:
-    """Write `data` atomically with plain os.write calls (a full disk raises OSError here, and
-    the file it would replace is untouched)."""
+def write_bytes(path: str | os.PathLike, data, durable: bool = True, keep_previous: str | None = None) -> None:
+    """Write `data` (a bytes-like object, or a list of them written one after the other: no
+    joined copy) atomically with plain os.write calls (a full disk raises OSError here, and the
+    file it would replace is untouched)."""
+    parts = data if isinstance(data, (list, tuple)) else [data]
     with atomic_path(path, durable, keep_previous) as tmp:
         fd = os.open(tmp, os.O_WRONLY | os.O_TRUNC)
         try:
-            view = memoryview(data)
-            while view:
-                n = os.write(fd, view)
-                view = view[n:]
+            for part in parts:
+                view = memoryview(part).cast("B")
+                while view:
+                    n = os.write(fd, view[: 1 << 30])
+                    view = view[n:]
         finally:
             os.close(fd)
 

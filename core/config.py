@@ -91,7 +91,11 @@ class MergeCfg(Strict):
     voxel: Optional[PosFloat] = Field(None, description="TSDF voxel size; default from the scene")
     trunc_voxels: PosFloat = 4.0
     max_depth: Optional[PosFloat] = None
-    memory_budget_mb: PosInt = 1500
+    memory_budget_mb: PosInt = Field(1500, description="RAM for merging and TSDF fusion (the process, "
+                                     "frames and grid); the fusion tiles the ground to stay within it")
+    frame_max_side: Optional[PosInt] = Field(
+        640, description="TSDF depth frames are rendered at most this many pixels on their long side "
+                         "(meshing time grows with it); null = the training resolution")
     min_component_fraction: float = Field(0.01, ge=0, le=1, description="cleaned mesh drops smaller components")
 
 

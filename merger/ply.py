@@ -55,11 +55,13 @@ def write_ply(path: Path, g: dict) -> int:
     header = "ply\nformat binary_little_endian 1.0\nelement vertex %d\n" % n
     header += "".join(f"property float {f}\n" for f in FIELDS) + "end_header\n"
     from core.atomic import write_bytes
-    write_bytes(path, header.encode() + arr.astype("<f4").tobytes(), durable=False)   # inside an atomic_dir
+    write_bytes(path, [header.encode(), np.ascontiguousarray(arr, "<f4")], durable=False)   # inside an atomic_dir
     return n
 
 
-def read_ply(path: Path) -> dict:
+def read_ply(path: Path, max_points: int | None = None) -> dict:
+    """Our PLY layout back as arrays. `max_points`: every k-th Gaussian, read through a memory
+    map (a 3 GB export shown in the dashboard costs what it shows, not its size)."""
     with open(path, "rb") as f:
         head = b""
         while not head.endswith(b"end_header\n"):
@@ -67,10 +69,13 @@ def read_ply(path: Path) -> dict:
             if not line:
                 raise ValueError(f"{path}: not a PLY file")
             head += line
-        lines = head.decode().splitlines()
-        n = int(next(l for l in lines if l.startswith("element vertex")).split()[-1])
-        props = [l.split()[-1] for l in lines if l.startswith("property")]
-        arr = np.frombuffer(f.read(n * len(props) * 4), dtype="<f4").reshape(n, len(props))
+    lines = head.decode().splitlines()
+    n = int(next(l for l in lines if l.startswith("element vertex")).split()[-1])
+    props = [l.split()[-1] for l in lines if l.startswith("property")]
+    arr = np.memmap(path, dtype="<f4", mode="r", offset=len(head), shape=(n, len(props)))
+    if max_points is not None and n > max_points:
+        arr = arr[:: -(-n // max_points)]
+    arr = np.array(arr)
     col = {p: arr[:, i] for i, p in enumerate(props)}
     st = lambda *k: np.stack([col[x] for x in k], -1).astype(np.float64)
     return {"means": st("x", "y", "z"), "colors": st("f_dc_0", "f_dc_1", "f_dc_2") * SH_C0 + 0.5,

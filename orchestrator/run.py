@@ -379,10 +379,9 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
 def _log_outputs(dash, run_dir: Path):
     import open3d as o3d
     from merger.ply import read_ply
-    g = read_ply(run_dir / "merged" / "gaussians.ply")
+    g = read_ply(run_dir / "merged" / "gaussians.ply", max_points=200_000)
     T = np.asarray(json.loads((run_dir / "plan" / "plan.json").read_text())["alignment"])
-    sel = slice(None, None, max(1, len(g["means"]) // 200000))
-    dash.gaussians(g["means"][sel] @ T[:3, :3].T + T[:3, 3], g["colors"][sel])
+    dash.gaussians(g["means"] @ T[:3, :3].T + T[:3, 3], g["colors"])
     m = o3d.io.read_triangle_mesh(str(run_dir / "merged" / "mesh_clean.ply"))
     if len(m.triangles) == 0:
         return

@@ -102,11 +102,20 @@ def driver_device(cfg):
     return resolve_device("cpu" if cfg.train.device == "cpu" else "auto")
 
 
-def render_frames(merged, scene, plan, indices):
+def render_frames(merged, scene, plan, indices, max_side: int | None = None):
+    """Depth + colour frames of the merged model for TSDF fusion, at most `max_side` pixels wide."""
+    from dataclasses import replace
     from merger.tsdf import Frame
     from worker.train import aligned_views
     frames = []
     for v in aligned_views(scene, plan.T, indices, merged.device):
+        s = min(1.0, max_side / max(v.width, v.height)) if max_side else 1.0
+        if s < 1.0:
+            w, h = max(1, round(v.width * s)), max(1, round(v.height * s))
+            K = v.K.clone()
+            K[0] *= w / v.width
+            K[1] *= h / v.height
+            v = replace(v, K=K, width=w, height=h)
         out = merged.render(v)
         depth = out.depth[..., 0].cpu().numpy().astype(np.float32)
         depth[out.alpha[..., 0].cpu().numpy() < 0.5] = 0
@@ -143,7 +152,8 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
             trunc = cfg.merge.trunc_voxels * voxel
             depth_max = cfg.merge.max_depth or plan.levels.d_max * 1.5
             # frames are rendered when fusion asks for them, one at a time (bounded memory)
-            mesh, st = fuse_stream(lambda i: render_frames(merged, scene, plan, [train_idx[i]])[0], len(train_idx),
+            mesh, st = fuse_stream(lambda i: render_frames(merged, scene, plan, [train_idx[i]],
+                                                           cfg.merge.frame_max_side)[0], len(train_idx),
                                    voxel, trunc, cfg.merge.memory_budget_mb, depth_max,
                                    progress=lambda i, n, what: prog.update(task, description=what, completed=i,
                                                                            total=n))

@@ -192,6 +192,19 @@ class ImageCache:
         return img
 
 
+def check_image(cam: Camera) -> None:
+    """Raise SceneError unless the photo decodes at the size the model says. A JPEG is decoded
+    at 1/8 (its whole entropy-coded stream is still read, so truncation and corruption show
+    the same way, in a fraction of the time); other formats as `load_image` reads them."""
+    import cv2
+    w0, h0 = cam.source_size or (cam.width * cam.downscale, cam.height * cam.downscale)
+    if cam.image_path.suffix.lower() in (".jpg", ".jpeg"):
+        raw = cv2.imread(str(cam.image_path), cv2.IMREAD_REDUCED_COLOR_8 | cv2.IMREAD_IGNORE_ORIENTATION)
+        if raw is not None and (raw.shape[1], raw.shape[0]) == (-(-w0 // 8), -(-h0 // 8)):
+            return
+    load_image(cam)
+
+
 def load_image(cam: Camera) -> np.ndarray:
     """RGB uint8 [H,W,3]: undistorted, downscaled. Pixels are read as stored, EXIF orientation
     ignored, as COLMAP and every SfM tool read them."""

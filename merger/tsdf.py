@@ -85,7 +85,7 @@ def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max):
                                         block_resolution=BLOCK_RES, block_count=int(block_count), device=dev)
     margin = trunc + 2 * voxel * BLOCK_RES
     lo, hi = a - margin, b + margin
-    used = 0
+    used = integrated = 0
     for f in frames:
         H, W = f.depth.shape
         v, u = np.mgrid[0:H, 0:W]
@@ -110,9 +110,12 @@ def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max):
             coords = vbg.compute_unique_block_coordinates(alloc, intr, extr, 1.0, float(depth_max), mult)
         except RuntimeError:          # no block of this frame falls in range
             continue
+        if coords.shape[0] == 0:      # (Open3D refuses an empty key set)
+            continue
         vbg.integrate(coords, dt, ct, intr, intr, extr, 1.0, float(depth_max), mult)
-    if used == 0:
-        return None, 0
+        integrated += 1
+    if used == 0 or integrated == 0:
+        return None, used
     mesh = vbg.extract_triangle_mesh().to_legacy()
     V = np.asarray(mesh.vertices); F = np.asarray(mesh.triangles)
     C = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.zeros_like(V)

@@ -101,15 +101,15 @@ def _load(config: Path, check_images: bool = True, overrides=()):
 
 
 def _decode_all(cameras, threads: int | None = None) -> list[str]:
-    """Decode every image as training will (undistorted, downscaled), on all cores (OpenCV
+    """Decode every image and check its size (`core.scene.check_image`), on all cores (OpenCV
     releases the GIL), with a progress bar; nothing is kept. Returns the errors."""
     from concurrent.futures import ThreadPoolExecutor
     from rich.progress import Progress
-    from core.scene import SceneError, load_image
+    from core.scene import SceneError, check_image
 
     def one(cam):
         try:
-            load_image(cam)
+            check_image(cam)
             return None
         except SceneError as e:
             return str(e)

@@ -113,3 +113,23 @@ def test_merge_of_many_frames_stays_within_its_budget(tmp_path):
     assert small["peak"] < 260 + 60, small                # measured on the process, not a counter
     assert big["peak"] > small["peak"] + 100, big         # the frames held at once would not fit
     assert abs(small["triangles"] - big["triangles"]) < 0.02 * big["triangles"]   # same surface
+
+
+def test_validate_checks_every_photo_in_parallel(tmp_path):
+    import cv2
+    from typer.testing import CliRunner
+    from conftest import write_config
+    from core.scene import SceneError, check_image, load_scene
+    from core.survey_scene import SurveySpec, write_survey_scene
+    from orchestrator.cli import app
+    write_survey_scene(tmp_path / "s", SurveySpec(cameras=12, width=400, height=300, render_width=80), workers=1)
+    s = load_scene(tmp_path / "s" / "sparse" / "0", tmp_path / "s" / "images", downscale=4)
+    for c in s.cameras:
+        check_image(c)
+    bad = s.cameras[5].image_path
+    cv2.imwrite(str(bad), np.zeros((200, 400, 3), np.uint8))           # wrong size
+    with pytest.raises(SceneError, match="400x200"):
+        check_image(s.cameras[5])
+    cfg = write_config(tmp_path / "c.yaml", tmp_path / "s", tmp_path / "run")
+    r = CliRunner().invoke(app, ["validate", str(cfg)])
+    assert r.exit_code == 2 and bad.name in r.output and "400x200" in r.output

@@ -6,27 +6,29 @@ import resource
 import sys
 
 
-def peak_rss_mb() -> float:
+def _status_mb(field: str):
+    """A memory line of /proc/self/status in MB (None where there is no /proc)."""
     try:
         with open("/proc/self/status") as f:
             for line in f:
-                if line.startswith("VmHWM:"):
+                if line.startswith(field + ":"):
                     return int(line.split()[1]) / 1024
     except OSError:
         pass
+    return None
+
+
+def peak_rss_mb() -> float:
+    v = _status_mb("VmHWM")
+    if v is not None:
+        return v
     r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return r / 2**20 if sys.platform == "darwin" else r / 1024
 
 
 def rss_mb() -> float:
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return peak_rss_mb()
+    v = _status_mb("VmRSS")
+    return v if v is not None else peak_rss_mb()
 
 
 def reset_peak() -> bool:

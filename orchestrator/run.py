@@ -131,6 +131,8 @@ def _schedule(queue, free, inflight, out, new_actor, journal, cc, on_update):
             bid, a = inflight.pop(ref)
             try:
                 out[bid] = ray.get(ref)
+                if out[bid].get("interrupted"):       # a stop request from another process
+                    out[bid] = f"error: stopped at iteration {out[bid]['stopped_at']} by a stop request"
                 idle = a
             except RayTaskError as e:
                 msg = str(e.cause) if getattr(e, "cause", None) else str(e).splitlines()[-1]

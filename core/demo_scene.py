@@ -107,6 +107,19 @@ def texture(P: np.ndarray, N: np.ndarray, obj: np.ndarray, seed: int) -> np.ndar
     return np.clip(out, 0, 1)
 
 
+def shade_rays(rs, rays: np.ndarray, tri_n: np.ndarray, tri_obj: np.ndarray, seed: int) -> np.ndarray:
+    """Colour [R,3] of rays [R,6] (origin, direction) cast into the scene: the surface texture
+    where they hit, a flat grey sky where they do not."""
+    import open3d as o3d
+    hit = rs.cast_rays(o3d.core.Tensor(rays))
+    th = hit["t_hit"].numpy(); pid = hit["primitive_ids"].numpy().astype(np.int64)
+    ok = np.isfinite(th)
+    P = rays[:, :3] + rays[:, 3:] * th[:, None]
+    col = np.full((len(rays), 3), 0.6)
+    col[ok] = texture(P[ok], tri_n[pid[ok]], tri_obj[pid[ok]], seed)
+    return col
+
+
 def survey_cameras(spec: DemoSpec):
     """Nadir grid + oblique ring, as (R world->cam, t) in the untilted frame."""
     def look_at(c, target, up=np.array([0, 1.0, 0])):
@@ -182,12 +195,7 @@ def write_demo_scene(out: str | Path, spec: DemoSpec = DemoSpec(), progress=None
         for i, (R, t) in enumerate(cams):
             ss = spec.supersample
             rays, _ = _pixel_rays(K, R, t, spec.width, spec.height, ss)
-            hit = rs.cast_rays(o3d.core.Tensor(rays))
-            th = hit["t_hit"].numpy(); pid = hit["primitive_ids"].numpy().astype(np.int64)
-            ok = np.isfinite(th)
-            P = rays[:, :3] + rays[:, 3:] * th[:, None]
-            col = np.full((len(rays), 3), 0.6)
-            col[ok] = texture(P[ok], tri_n[pid[ok]], tri_obj[pid[ok]], spec.seed)
+            col = shade_rays(rs, rays, tri_n, tri_obj, spec.seed)
             img = col.reshape(spec.height, ss, spec.width, ss, 3).mean((1, 3)) * gains[i]
             cv2.imwrite(str(tmp / "images" / names[i]),
                         (np.clip(img, 0, 1)[:, :, ::-1] * 255 + 0.5).astype(np.uint8))

@@ -141,7 +141,7 @@ def write_survey_scene(out: str | Path, spec: SurveySpec = SurveySpec(), progres
     import open3d as o3d
     from .atomic import atomic_dir
     from .colmap_bin import BinCamera, BinImage, BinPoints, rotmat_to_qvec, write_cameras, write_images, write_points3D
-    from .demo_scene import texture
+    from .demo_scene import shade_rays, texture
     out = Path(out)
     Rs, Cs, extent = poses(spec)
     V, F, obj = district(spec, extent)
@@ -171,12 +171,7 @@ def write_survey_scene(out: str | Path, spec: SurveySpec = SurveySpec(), progres
             R, c = Rs[k], Cs[k]
             d = dirs_c @ R                          # world directions (R^T d_c)
             rays = np.concatenate([np.broadcast_to(c, d.shape), d], 1).astype(np.float32)
-            hit = rs.cast_rays(o3d.core.Tensor(rays))
-            th = hit["t_hit"].numpy(); pid = hit["primitive_ids"].numpy().astype(np.int64)
-            ok = np.isfinite(th)
-            P = rays[:, :3] + rays[:, 3:] * th[:, None]
-            col = np.full((len(rays), 3), 0.6)
-            col[ok] = texture(P[ok], tri_n[pid[ok]], obj[pid[ok]], spec.seed)
+            col = shade_rays(rs, rays, tri_n, obj, spec.seed)
             small = (np.clip(col.reshape(rh, rw, 3) * gains[k], 0, 1)[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
             futs.append(pool.submit(_encode, (small, str(tmp / "images" / names[k]), (spec.width, spec.height),
                                               spec.jpeg_quality)))

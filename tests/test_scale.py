@@ -88,29 +88,30 @@ def frame(i):
     return Frame(z, np.full((H, W, 3), 0.5, np.float32), K, vm)
 reset_peak()
 base = peak_rss_mb()
-mesh, st = fuse_stream(frame, n, 0.25, 1.0, float(sys.argv[3]), 80.0)
-print(json.dumps({"base": base, "peak": peak_rss_mb(), "triangles": len(mesh.triangles), **st}))
+budget = base + float(sys.argv[3])          # the budget bounds the whole process: start from what it holds
+mesh, st = fuse_stream(frame, n, 0.25, 1.0, budget, 80.0)
+print(json.dumps({"base": base, "budget": budget, "peak": peak_rss_mb(), "triangles": len(mesh.triangles), **st}))
 '''
 
 
 def test_merge_of_many_frames_stays_within_its_budget(tmp_path):
-    """196 frames (150 MB of depth and colour if held at once) fused with a 260 MB budget (the
-    interpreter and Open3D take 200 of it): the process's own peak RSS stays near the budget,
-    with the same surface as one untiled grid."""
+    """196 frames (150 MB of depth and colour if held at once) fused with a budget of 100 MB over
+    what the interpreter and Open3D already hold (200-260 MB, depending on the machine's wheels):
+    the process's own peak RSS stays near the budget, with the same surface as one untiled grid."""
     import subprocess
     import sys
     from conftest import ROOT
     script = tmp_path / "fuse_many.py"
     script.write_text(FUSE_MANY)
     runs = {}
-    for budget in (260, 4000):
+    for budget in (100, 4000):
         r = subprocess.run([sys.executable, str(script), str(ROOT), "196", str(budget)], capture_output=True,
                            text=True, timeout=600)
         assert r.returncode == 0, r.stderr[-2000:]
         runs[budget] = json.loads(r.stdout.strip().splitlines()[-1])
-    small, big = runs[260], runs[4000]
+    small, big = runs[100], runs[4000]
     assert small["frames"] == 196 and small["tiles"] > big["tiles"] >= 1
-    assert small["peak"] < 260 + 60, small                # measured on the process, not a counter
+    assert small["peak"] < small["budget"] + 60, small    # measured on the process, not a counter
     assert big["peak"] > small["peak"] + 100, big         # the frames held at once would not fit
     assert abs(small["triangles"] - big["triangles"]) < 0.02 * big["triangles"]   # same surface
 

@@ -28,6 +28,9 @@ class SceneCfg(Strict):
     downscale: PosInt = Field(1, description="integer image downscale factor")
     test_every: NonNegInt = Field(8, description="every k-th image (sorted by name) is held out; 0 = none; "
                                                   "1 is refused (it would hold out every image)")
+    masks: Optional[Path] = Field(None, description="optional folder of per-image masks (COLMAP: <name>.png, "
+                                  "or nerfstudio: <stem>.png; black = leave the pixel out of every loss "
+                                  "and of the mesh)")
     gt_mesh: Optional[Path] = Field(None, description="optional ground-truth mesh for evaluation")
     distorted: Literal["undistort", "reject"] = Field(
         "undistort", description="what to do with cameras that have lens distortion")
@@ -77,6 +80,13 @@ class TrainCfg(Strict):
     lambda_ncc: float = 0.15
     lambda_geo: float = 0.03
     multiview_from: float = Field(0.35, description="fraction of iterations where the multi-view losses start")
+    coverage: bool = Field(True, description="seed anchors where the sparse model leaves pixels of training "
+                                             "views unexplained (forest, water, grass: few SfM points)")
+    coverage_cell: Optional[PosInt] = Field(
+        None, description="image cell (training pixels) that must hold an anchor before training; render "
+                          "seeding uses half of it; default: 1/25 of the training image's long side")
+    random_background: bool = Field(True, description="composite training renders over a random colour so "
+                                                      "that surfaces become opaque (the photos have no holes)")
     densify_from: float = 0.05
     densify_until: float = 0.8
     densify_every: PosInt = 100
@@ -133,6 +143,7 @@ class Config(Strict):
         c.scene.colmap = fix(c.scene.colmap)
         c.scene.images = fix(c.scene.images)
         c.scene.gt_mesh = fix(c.scene.gt_mesh)
+        c.scene.masks = fix(c.scene.masks)
         c.output = fix(c.output)
         return c
 
@@ -152,11 +163,12 @@ class Config(Strict):
 # work. Everything not listed changes no result: where and how fast it runs (train.device,
 # threads, log and checkpoint intervals, the cluster, merge.memory_budget_mb, image_cache_mb),
 # what it is compared with (scene.gt_mesh), where files are (scene.colmap and scene.images
-# enter by content, output). `train.iterations` is handled apart: raising it continues.
+# enter by content, output; scene.masks enters by its path). `train.iterations` is handled
+# apart: raising it continues.
 STAGE_KEYS = {
     "plan": ("scene.downscale", "scene.distorted", "partition.", "seed"),
-    "train": ("train.", "scene.test_every", "scene.downscale", "scene.distorted", "seed"),
-    "merge": ("merge.",),
+    "train": ("train.", "scene.test_every", "scene.downscale", "scene.distorted", "scene.masks", "seed"),
+    "merge": ("merge.", "scene.masks"),
 }
 NO_RESULT_KEYS = frozenset({"train.device", "train.threads", "train.log_every", "train.checkpoint_every",
                             "train.iterations", "merge.memory_budget_mb"})

@@ -81,6 +81,7 @@ class Camera:
     undistort: Optional[Undistortion] = None
     downscale: int = 1
     source_size: Optional[tuple[int, int]] = None   # (w, h) of the stored photo, as COLMAP says
+    mask_path: Optional[Path] = None                  # pixels to leave out (0 = masked), if any
 
     @property
     def center(self) -> np.ndarray:
@@ -128,6 +129,12 @@ class Scene:
         this to its device and converts it there (`worker.device.image_to`)."""
         return self.cache.get(self.cameras[i])
 
+    def mask_u8(self, i: int) -> Optional[np.ndarray]:
+        """uint8 [H,W] of camera i, 1 where its pixels count (losses, TSDF), 0 where masked out;
+        None when the camera has no mask (every pixel counts)."""
+        c = self.cameras[i]
+        return None if c.mask_path is None else self.cache.get(c, mask=True)
+
     def image(self, i: int) -> np.ndarray:
         """RGB float32 [H,W,3] in [0,1] of camera i: a new array (the cache keeps uint8)."""
         return self.image_u8(i).astype(np.float32) / 255.0
@@ -171,15 +178,16 @@ class ImageCache:
     def nbytes(self) -> int:
         return self._bytes
 
-    def get(self, cam: Camera) -> np.ndarray:
-        key = str(cam.image_path)
+    def get(self, cam: Camera, mask: bool = False) -> np.ndarray:
+        """The camera's decoded image (or, with `mask`, its mask)."""
+        key = ("mask:" + str(cam.mask_path)) if mask else str(cam.image_path)
         with self._lock:
             if key in self._d:
                 self.hits += 1
                 self._d.move_to_end(key)
                 return self._d[key]
             self.misses += 1
-        img = load_image(cam)
+        img = load_mask(cam) if mask else load_image(cam)
         if img.nbytes > self.budget:          # larger than the whole budget: used, not kept
             return img
         with self._lock:
@@ -195,8 +203,11 @@ class ImageCache:
 def check_image(cam: Camera) -> None:
     """Raise SceneError unless the photo decodes at the size the model says. A JPEG is decoded
     at 1/8 (its whole entropy-coded stream is still read, so truncation and corruption show
-    the same way, in a fraction of the time); other formats as `load_image` reads them."""
+    the same way, in a fraction of the time); other formats as `load_image` reads them. Its mask,
+    if it has one, must be readable and the photo's size."""
     import cv2
+    if cam.mask_path is not None:
+        load_mask(cam)
     w0, h0 = cam.source_size or (cam.width * cam.downscale, cam.height * cam.downscale)
     if cam.image_path.suffix.lower() in (".jpg", ".jpeg"):
         raw = cv2.imread(str(cam.image_path), cv2.IMREAD_REDUCED_COLOR_8 | cv2.IMREAD_IGNORE_ORIENTATION)
@@ -239,6 +250,37 @@ def load_image(cam: Camera) -> np.ndarray:
     return np.ascontiguousarray(raw[:, :, ::-1])
 
 
+def find_mask(masks: Path, name: str) -> Optional[Path]:
+    """The mask of image `name` in a mask folder: COLMAP's layout (`<name>.png`, e.g.
+    DJI_0018.JPG.png) or nerfstudio's (`<name without extension>.png`), same subfolders."""
+    for p in (masks / f"{name}.png", masks / Path(name).with_suffix(".png")):
+        if p.is_file():
+            return p
+    return None
+
+
+def load_mask(cam: Camera) -> np.ndarray:
+    """uint8 [H,W]: 1 where the pixel counts. The mask is a grey or colour image at the photo's
+    stored size (COLMAP's rule: black = leave out); it goes through the same undistortion and
+    downscale as the photo (nearest for the lens, then a training pixel counts when most of it
+    does)."""
+    import cv2
+    w0, h0 = cam.source_size or (cam.width * cam.downscale, cam.height * cam.downscale)
+    raw = cv2.imread(str(cam.mask_path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
+    if raw is None:
+        raise SceneError(f"{cam.mask_path}: mask unreadable")
+    if (raw.shape[1], raw.shape[0]) != (w0, h0):
+        raise SceneError(f"{cam.mask_path}: mask is {raw.shape[1]}x{raw.shape[0]}, its photo "
+                         f"{cam.name} is {w0}x{h0}")
+    m = np.where(raw > 0, 255, 0).astype(np.uint8)
+    if cam.undistort is not None:
+        m1, m2 = cam.undistort.maps(1)
+        m = cv2.remap(m, m1, m2, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    if m.shape[1] != cam.width or m.shape[0] != cam.height:
+        m = cv2.resize(m, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+    return (m >= 128).astype(np.uint8)
+
+
 def _read_model(folder: Path):
     """(cameras, images, points) of a COLMAP model as flat arrays (`core.colmap_bin`). A text
     model is converted by pycolmap into a temporary binary one first."""
@@ -270,16 +312,19 @@ def _read_model(folder: Path):
 
 def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
                distorted: str = "undistort", cache_mb: int = 512, check_images: bool = True,
-               tracks: bool = True) -> Scene:
+               tracks: bool = True, masks: str | Path | None = None) -> Scene:
     """Read a COLMAP model (binary or text) into the scene model. Vectorised: the cost is a
     pass over the files, not a Python call per observation (5M observations load in seconds).
     `tracks=False` (block actors: they train from the plan's anchors) keeps the points but not
-    the observations, whose memory grows with the survey."""
+    the observations, whose memory grows with the survey. `masks`: a folder of per-image masks
+    (`find_mask`); an image without one counts every pixel, as in COLMAP."""
     from .colmap_bin import qvec_to_rotmat
     colmap, images = Path(colmap), Path(images)
     bcams, bims, bpts = _read_model(colmap)
     if not images.is_dir():
         raise SceneError(f"{images}: image folder not found")
+    if masks is not None and not Path(masks).is_dir():
+        raise SceneError(f"{masks}: mask folder (scene.masks) not found")
     reg = [im for im in bims if np.all(np.isfinite(im.qvec)) and np.linalg.norm(im.qvec) > 0]
     if len(reg) == 0:
         raise SceneError(f"{colmap}: the model has no registered images")
@@ -323,7 +368,7 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
         if check_images and not path.is_file():
             missing.append(str(path))
         cams.append(Camera(im.name, Ks, qvec_to_rotmat(im.qvec), np.asarray(im.tvec, float), w, h, path, ud,
-                           downscale, (c.width, c.height)))
+                           downscale, (c.width, c.height), find_mask(Path(masks), im.name) if masks else None))
         models.append(model)
     if missing:
         more = f" (and {len(missing) - 5} more)" if len(missing) > 5 else ""
@@ -377,4 +422,5 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
 
 def scene_from_config(cfg, check_images: bool = True, tracks: bool = True) -> Scene:
     s = cfg.scene
-    return load_scene(s.colmap, s.images, s.downscale, s.distorted, s.image_cache_mb, check_images, tracks)
+    return load_scene(s.colmap, s.images, s.downscale, s.distorted, s.image_cache_mb, check_images, tracks,
+                      s.masks)

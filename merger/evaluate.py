@@ -84,8 +84,9 @@ def mesh_metrics(mesh, gt, region_lo: np.ndarray, region_hi: np.ndarray, n: int 
     return out
 
 
-def image_metrics(render: torch.Tensor, gt: torch.Tensor) -> dict:
-    return {"psnr": psnr(render, gt), "ssim": float(ssim(render.clamp(0, 1), gt))}
+def image_metrics(render: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor | None = None) -> dict:
+    """PSNR and SSIM, over the unmasked pixels when the photo has a mask."""
+    return {"psnr": psnr(render, gt, mask), "ssim": float(ssim(render.clamp(0, 1), gt, mask))}
 
 
 def border_distance(xy: np.ndarray, plan) -> np.ndarray:

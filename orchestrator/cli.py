@@ -140,7 +140,9 @@ def validate(config: Path = typer.Argument(..., help="scene YAML"),
         errors.append(f"{config}: partition.cells: {cells} cells but only {len(scene.cameras)} cameras")
     if errors:
         _fail("\n".join(errors))
-    typer.echo(f"{config}: OK ({len(scene.cameras)} cameras, {len(scene.points)} points)")
+    masks = sum(c.mask_path is not None for c in scene.cameras)
+    typer.echo(f"{config}: OK ({len(scene.cameras)} cameras, {len(scene.points)} points"
+               + (f", masks for {masks} of them" if cfg.scene.masks is not None else "") + ")")
 
 
 @app.command()

@@ -103,7 +103,8 @@ def driver_device(cfg):
 
 
 def render_frames(merged, scene, plan, indices, max_side: int | None = None):
-    """Depth + colour frames of the merged model for TSDF fusion, at most `max_side` pixels wide."""
+    """Depth + colour frames of the merged model for TSDF fusion, at most `max_side` pixels wide,
+    without the pixels the photos' masks leave out."""
     from dataclasses import replace
     from merger.tsdf import Frame
     from worker.train import aligned_views
@@ -119,6 +120,10 @@ def render_frames(merged, scene, plan, indices, max_side: int | None = None):
         out = merged.render(v)
         depth = out.depth[..., 0].cpu().numpy().astype(np.float32)
         depth[out.alpha[..., 0].cpu().numpy() < 0.5] = 0
+        mask = scene.mask_u8(v.index)
+        if mask is not None:         # masked pixels (people, cars, sky) are not fused into the mesh
+            import cv2
+            depth[cv2.resize(mask, (v.width, v.height), interpolation=cv2.INTER_NEAREST) == 0] = 0
         frames.append(Frame(depth, out.image.clamp(0, 1).cpu().numpy(), v.K.cpu().numpy().astype(np.float64),
                             v.viewmat.cpu().numpy().astype(np.float64)))
     return frames
@@ -213,7 +218,7 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
     from planner.align import apply
     from worker.train import aligned_views, level_fn, load_block_model, render_view
     run_dir = Path(run_dir)
-    from worker.device import image_to
+    from worker.device import image_to, mask_to
     dev = driver_device(cfg)
     check_merged(run_dir, plan)
     merged = load_merged(run_dir / "merged" / "model.pt", cfg).to(dev)
@@ -226,7 +231,7 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
             out = merged.render(v)
             gt = image_to(scene.image_u8(v.index), dev)
             name = scene.cameras[v.index].name
-            per[name] = image_metrics(out.image, gt)
+            per[name] = image_metrics(out.image, gt, mask_to(scene.mask_u8(v.index), dev))
             img = (out.image.clamp(0, 1).cpu().numpy()[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
             # the image's own relative path (sub/a.jpg -> renders/sub/a.png): two images with the
             # same file name in different folders keep one render each
@@ -266,7 +271,9 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
         with torch.no_grad():
             for v in vs:
                 _, o = render_view(bm, v, level_fn(plan.lv()))
-                own.append((scene.cameras[v.index].name, image_metrics(o.image, image_to(scene.image_u8(v.index), dev))["psnr"]))
+                own.append((scene.cameras[v.index].name,
+                            image_metrics(o.image, image_to(scene.image_u8(v.index), dev),
+                                          mask_to(scene.mask_u8(v.index), dev))["psnr"]))
     if own:
         m["block_own_psnr"] = float(np.mean([p for _, p in own]))
         m["merged_minus_block_psnr"] = float(np.mean([per[n]["psnr"] - p for n, p in own]))

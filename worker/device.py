@@ -7,7 +7,7 @@ quarter of a float32 one. Checkpoints hold CPU tensors (`to_cpu`) and load anywh
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 import torch
@@ -45,6 +45,13 @@ def image_to(img: np.ndarray, device: torch.device) -> torch.Tensor:
     if t.dtype == torch.uint8:
         return t.float().div_(255.0)
     return t.float()
+
+
+def mask_to(mask: Optional[np.ndarray], device: torch.device) -> Optional[torch.Tensor]:
+    """A uint8 mask [H,W] (1 = the pixel counts) as float32 [H,W,1] on `device`; None stays None."""
+    if mask is None:
+        return None
+    return torch.from_numpy(np.ascontiguousarray(mask)).to(device).float()[..., None]
 
 
 def to_cpu(x: Any) -> Any:

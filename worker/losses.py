@@ -2,6 +2,8 @@
 quantities follow the renderer: x right, y down, z forward, normals facing the camera."""
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -13,9 +15,16 @@ def _gauss1d(size=11, sigma=1.5, dtype=torch.float32):
     return g / g.sum()
 
 
-def ssim(a: Tensor, b: Tensor) -> Tensor:
+def masked_mean(x: Tensor, mask: Optional[Tensor]) -> Tensor:
+    """Mean of `x` [H,W,C] over the pixels where `mask` [H,W,1] is 1 (all pixels without one)."""
+    if mask is None:
+        return x.mean()
+    return (x * mask).sum() / (mask.sum() * x.shape[-1]).clamp_min(1)
+
+
+def ssim(a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> Tensor:
     """Mean SSIM of two [H,W,C] images in [0,1] (11x11 Gaussian window as 3DGS, applied as two
-    separable 1-D convolutions)."""
+    separable 1-D convolutions), over the pixels of `mask` [H,W,1] when given."""
     C = a.shape[-1]
     g = _gauss1d(dtype=a.dtype).to(a.device)
     wx, wy = g.reshape(1, 1, 1, 11).repeat(C, 1, 1, 1), g.reshape(1, 1, 11, 1).repeat(C, 1, 1, 1)
@@ -25,12 +34,13 @@ def ssim(a: Tensor, b: Tensor) -> Tensor:
     sxx, syy, sxy = f(x * x) - mx ** 2, f(y * y) - my ** 2, f(x * y) - mx * my
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx ** 2 + my ** 2 + c1) * (sxx + syy + c2))
-    return s.mean()
+    return masked_mean(s[0].permute(1, 2, 0), mask)
 
 
-def psnr(a: Tensor, b: Tensor) -> float:
-    """PSNR in dB of two images in [0,1]; a host read-back, so only at log and evaluation points."""
-    mse = F.mse_loss(a.clamp(0, 1), b).item()
+def psnr(a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> float:
+    """PSNR in dB of two images in [0,1] (over `mask`'s pixels when given); a host read-back, so
+    only at log and evaluation points."""
+    mse = masked_mean((a.clamp(0, 1) - b) ** 2, mask).item()
     return float(10 * torch.log10(torch.tensor(1.0 / max(mse, 1e-12))))
 
 
@@ -60,23 +70,29 @@ def depth_to_normal(depth: Tensor, K: Tensor) -> Tensor:
     return F.pad(n.permute(2, 0, 1), (1, 1, 1, 1)).permute(1, 2, 0)
 
 
-def edge_weight(gt: Tensor) -> Tensor:
-    """PGSR's (1 - normalised image gradient)^2: trust the normal prior away from image edges."""
+def edge_weight(gt: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+    """PGSR's (1 - normalised image gradient)^2: trust the normal prior away from image edges
+    (normalised over the unmasked pixels: a masked car's edges do not set the scale)."""
     g = gt.mean(-1)
     gx = F.pad((g[:, 2:] - g[:, :-2]).abs(), (1, 1, 0, 0))
     gy = F.pad((g[2:, :] - g[:-2, :]).abs(), (0, 0, 1, 1))
     m = (gx + gy)
+    if mask is not None:
+        m = m * mask[..., 0]
     m = m / m.max().clamp_min(1e-12)
     return ((1 - m).clamp(0, 1) ** 2)[..., None]
 
 
-def local_consistency_loss(normal: Tensor, depth: Tensor, K: Tensor, gt: Tensor, alpha: Tensor) -> Tensor:
-    """|n_rendered - n_from_depth| weighted by the edge term, over covered pixels."""
+def local_consistency_loss(normal: Tensor, depth: Tensor, K: Tensor, gt: Tensor, alpha: Tensor,
+                           mask: Optional[Tensor] = None) -> Tensor:
+    """|n_rendered - n_from_depth| weighted by the edge term, over covered (and unmasked) pixels."""
     n_r = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     n_d = depth_to_normal(depth, K)
     valid = ((alpha > 0.5) & (depth > 0)).to(depth.dtype)
     valid = valid * (n_d.norm(dim=-1, keepdim=True) > 0.5)
-    w = edge_weight(gt) * valid
+    if mask is not None:
+        valid = valid * mask
+    w = edge_weight(gt, mask) * valid
     return (w * (n_r - n_d).abs().sum(-1, keepdim=True)).sum() / valid.sum().clamp_min(1)
 
 
@@ -102,9 +118,11 @@ def _sample(img: Tensor, xy: Tensor) -> Tensor:
     return out[0, :, :, 0].T.reshape(xy.shape[:-1] + (C,))
 
 
-def ncc_errors(gray_r: Tensor, gray_n: Tensor, pix: Tensor, Hm: Tensor, patch: int = 7):
+def ncc_errors(gray_r: Tensor, gray_n: Tensor, pix: Tensor, Hm: Tensor, patch: int = 7,
+               mask_n: Optional[Tensor] = None):
     """1 - NCC of patch x patch windows around reference pixels `pix` [P,2] (integer pixel
-    indices) and their homography warps; also returns whether the warp lands inside."""
+    indices) and their homography warps; also returns whether the warp lands inside (and,
+    with the neighbour's `mask_n` [H,W,1], wholly on its unmasked pixels)."""
     h = patch // 2
     o = torch.arange(-h, h + 1, dtype=Hm.dtype, device=Hm.device)
     oy, ox = torch.meshgrid(o, o, indexing="ij")
@@ -117,6 +135,8 @@ def ncc_errors(gray_r: Tensor, gray_n: Tensor, pix: Tensor, Hm: Tensor, patch: i
     Hh, Ww = gray_n.shape
     inside = ((warped[..., 0] >= 0) & (warped[..., 0] < Ww) & (warped[..., 1] >= 0) & (warped[..., 1] < Hh)
               & (z[..., 0] > 0)).all(1)
+    if mask_n is not None:
+        inside = inside & (_sample(mask_n, warped)[..., 0] > 0.999).all(1)
     nb = _sample(gray_n[..., None], warped)[..., 0]
     rc, nc = ref - ref.mean(1, keepdim=True), nb - nb.mean(1, keepdim=True)
     ncc = (rc * nc).sum(1) / ((rc ** 2).sum(1) * (nc ** 2).sum(1) + 1e-8).sqrt()

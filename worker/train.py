@@ -23,9 +23,10 @@ from core.atomic import write_json
 
 from . import checkpoint as ckpt
 from .appearance import Appearance
+from .coverage import seed_from_projection, seed_from_render
 from .densify import DensifyStats, grow_and_prune
-from .device import describe, image_to, resolve_device
-from .losses import (flatten_loss, local_consistency_loss, ncc_errors, plane_homography, psnr,
+from .device import describe, image_to, mask_to, resolve_device
+from .losses import (flatten_loss, local_consistency_loss, masked_mean, ncc_errors, plane_homography, psnr,
                      relative_pose, reprojection_errors, ssim)
 from .model import AnchorModel
 from .optim import make_optimizer, set_lr
@@ -94,11 +95,14 @@ def _gray(im: torch.Tensor) -> torch.Tensor:
     return 0.299 * im[..., 0] + 0.587 * im[..., 1] + 0.114 * im[..., 2]
 
 
-def multiview_loss(model, ref: View, nbr: View, out_r, level_of, gt_r, gt_n, cfg, gen):
-    """NCC of plane-warped 7x7 patches + forward-backward reprojection error (PGSR).
-    Returns the weighted loss and its terms as tensors (no host read-back)."""
+def multiview_loss(model, ref: View, nbr: View, out_r, level_of, gt_r, gt_n, cfg, gen, mask_r=None, mask_n=None):
+    """NCC of plane-warped 7x7 patches + forward-backward reprojection error (PGSR), sampled at
+    the reference view's covered (and unmasked) pixels. Returns the weighted loss and its terms
+    as tensors (no host read-back)."""
     _, out_n = render_view(model, nbr, level_of)
     valid = (out_r.alpha[..., 0] > 0.5) & (out_r.depth[..., 0] > 0)
+    if mask_r is not None:
+        valid &= mask_r[..., 0] > 0
     ys, xs = torch.nonzero(valid, as_tuple=True)
     if len(ys) < 16:
         zero = out_r.image.sum() * 0
@@ -116,7 +120,7 @@ def multiview_loss(model, ref: View, nbr: View, out_r, level_of, gt_r, gt_n, cfg
     n = N / nn_[:, None]
     d = out_r.plane_dist[pix[:, 1], pix[:, 0], 0] / nn_
     Hm = plane_homography(ref.K, nbr.K, R, t, n, d.clamp_min(1e-6))
-    e, inside = ncc_errors(_gray(gt_r), _gray(gt_n), pix, Hm)
+    e, inside = ncc_errors(_gray(gt_r), _gray(gt_n), pix, Hm, mask_n=mask_n)
     m = inside & geo_ok & (e < 0.9)
     ncc = torch.where(m, w * e, 0.0).sum() / m.sum().clamp_min(1)
     return cfg.lambda_ncc * ncc + cfg.lambda_geo * geo, {"ncc": ncc.detach(), "geo": geo.detach()}
@@ -169,6 +173,8 @@ class BlockTrainer:
         self.d_from, self.d_until = int(self.tc.densify_from * total), int(self.tc.densify_until * total)
         self.local_from, self.mv_from = int(self.tc.local_from * total), int(self.tc.multiview_from * total)
         self.flat_from = int(self.tc.flatten_from * total)
+        longest = max([max(v.width, v.height) for v in self.views] or [1])
+        self.cover_cell = self.tc.coverage_cell or max(4, round(longest / 25))
         self._setup()
 
     # -- state ---------------------------------------------------------------------------------
@@ -202,6 +208,11 @@ class BlockTrainer:
         else:
             with np.load(self.plan_dir / self.block.anchor_file) as z:
                 xyz, lev = torch.from_numpy(z["xyz"]).float(), torch.from_numpy(z["level"].astype(np.int64))
+            self.n_sfm_anchors = len(xyz)
+            if tc.coverage:
+                extra, extra_lev = seed_from_projection(xyz, lev, self.views, self.levels, self.level_of,
+                                                        self.cover_cell, [self.mask(v.index) for v in self.views])
+                xyz, lev = torch.cat([xyz, extra.cpu()]), torch.cat([lev, extra_lev.cpu()])
             voxel = torch.from_numpy(self.levels.voxel(lev.numpy())).float()
             self.model = AnchorModel(xyz, lev, voxel, tc.feat_dim, tc.n_offsets).to(dev)
             self.app = self._new_appearance()
@@ -213,6 +224,10 @@ class BlockTrainer:
     def image(self, index: int) -> torch.Tensor:
         return image_to(self.scene.image_u8(index), self.device)
 
+    def mask(self, index: int) -> Optional[torch.Tensor]:
+        """[H,W,1] 1 where the photo's pixels count, or None (no mask: all of them)."""
+        return mask_to(self.scene.mask_u8(index), self.device)
+
     # -- one iteration ---------------------------------------------------------------------------
     def step(self, it: int) -> dict:
         """One optimisation step; returns the loss terms as device tensors (read at log points)."""
@@ -222,13 +237,16 @@ class BlockTrainer:
             self.order = torch.randperm(len(self.views), generator=self.gen).tolist()
         slot = self.order.pop()
         v = self.views[slot]
-        gt = self.image(v.index)
-        dec, out = render_view(self.model, v, self.level_of)
+        gt, m = self.image(v.index), self.mask(v.index)
+        # a random background each iteration (3DGS's --random_background): a pixel left partly
+        # transparent shows a different colour every time, so only opaque surfaces fit the photo
+        bg = torch.rand(3, generator=self.gen).to(self.device) if tc.random_background else None
+        dec, out = render_view(self.model, v, self.level_of, background=bg)
         out.means2d.retain_grad()
         img = out.image
         img_a = self.app(img, slot) if self.app is not None else img
-        l1 = (img_a - gt).abs().mean()
-        l_ssim = 1 - ssim(img, gt)
+        l1 = masked_mean((img_a - gt).abs(), m)
+        l_ssim = 1 - ssim(img, gt, m)
         loss = l1 + tc.lambda_app_ssim * l_ssim
         lf = flatten_loss(dec.scales) / self.d_ref
         # the decoders are shared by all anchors: flattening from the first iteration can push
@@ -237,14 +255,15 @@ class BlockTrainer:
         loss = loss + tc.lambda_flatten * ramp * lf
         terms = {"l1": l1.detach(), "ssim": l_ssim.detach(), "flatten": lf.detach()}
         if it >= self.local_from and tc.lambda_local > 0:
-            ll = local_consistency_loss(out.normal, out.depth, v.K, gt, out.alpha)
+            ll = local_consistency_loss(out.normal, out.depth, v.K, gt, out.alpha, m)
             loss = loss + tc.lambda_local * ll
             terms["local"] = ll.detach()
         nb = self.nbrs[slot]
         if it >= self.mv_from and (tc.lambda_ncc > 0 or tc.lambda_geo > 0) and nb and it % 2 == 0:
             j = nb[int(torch.randint(len(nb), (1,), generator=self.gen))]
-            lm, mt = multiview_loss(self.model, v, self.views[j], out, self.level_of, gt,
-                                    self.image(self.views[j].index), tc, self.gen)
+            nv = self.views[j]
+            lm, mt = multiview_loss(self.model, v, nv, out, self.level_of, gt, self.image(nv.index), tc, self.gen,
+                                    m, self.mask(nv.index))
             loss = loss + lm
             terms.update(mt)
         loss.backward()
@@ -255,8 +274,11 @@ class BlockTrainer:
         if self.d_from < it < self.d_until and it % tc.densify_every == 0:
             grow_and_prune(self.model, self.opt, self.stats, self.levels, tc.densify_every,
                            tc.grad_threshold, tc.prune_opacity)
+            if tc.coverage and seed_from_render(self.model, self.opt, out, v, self.levels, self.level_of,
+                                                max(4, self.cover_cell // 2), mask=m):
+                self.stats.reset(self.model.num_anchors)
         terms["loss"] = loss.detach()
-        self._last = (img.detach(), gt, len(dec.means))
+        self._last = (img.detach(), gt, m, len(dec.means))
         return terms
 
     # -- callbacks -------------------------------------------------------------------------------
@@ -264,10 +286,10 @@ class BlockTrainer:
         """The only host read-back of the loop: every `log_every` iterations."""
         now = time.perf_counter()
         if self.progress:
-            img, gt, n_gauss = self._last
+            img, gt, m, n_gauss = self._last
             vals = {k: float(v) for k, v in terms.items()}
             self.progress({"event": "progress", "iteration": done, "total": self.total, **vals,
-                           "psnr": psnr(img, gt), "gaussians": int(n_gauss), "anchors": self.model.num_anchors,
+                           "psnr": psnr(img, gt, m), "gaussians": int(n_gauss), "anchors": self.model.num_anchors,
                            "it_per_s": (done - last_log[0]) / max(now - last_log[1], 1e-9)})
         return done, now
 
@@ -312,7 +334,7 @@ class BlockTrainer:
                             self.level_of, self.scene)
         result = {"block_id": self.block_id, "iterations": total, "resumed_from": self.resumed_from,
                   "train_seconds": time.perf_counter() - t0, "anchors": self.model.num_anchors,
-                  "gaussians": int(self._last[2]) if hasattr(self, "_last") else None,
+                  "gaussians": int(self._last[3]) if hasattr(self, "_last") else None,
                   "train_cameras": len(self.views), "test_views": ev["views"], "test_psnr": ev["psnr"],
                   "core_test_psnr": (float(np.mean(ev["psnr_per_view"][:self.n_core_test]))
                                      if self.n_core_test else None),
@@ -335,7 +357,8 @@ def evaluate_views(model, views, level_of, scene) -> dict:
     ps = []
     for v in views:
         _, out = render_view(model, v, level_of)
-        ps.append(psnr(out.image, image_to(scene.image_u8(v.index), out.image.device)))
+        dev = out.image.device
+        ps.append(psnr(out.image, image_to(scene.image_u8(v.index), dev), mask_to(scene.mask_u8(v.index), dev)))
     return {"views": [scene.cameras[v.index].name for v in views], "psnr": float(np.mean(ps)) if ps else None,
             "psnr_per_view": ps}
 

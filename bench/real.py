@@ -44,6 +44,37 @@ def bad_pixels(render: np.ndarray, photo: np.ndarray) -> dict:
             "bad_frac": float((black | flat).mean())}
 
 
+def seen_by_training(scene, plan, test_index: int, train_idx, depth: np.ndarray) -> np.ndarray:
+    """[H,W] bool: the test view's pixels whose surface point some training photo sees (inside its
+    frame). The surface point is the render's depth where it has one, else the ground plane fitted
+    to the SfM points. Pixels no training photo sees are extrapolation: nothing can be learned
+    there, so they are scored apart."""
+    P = scene.points
+    c0 = P.mean(0)
+    n = np.linalg.svd(P - c0, full_matrices=False)[2][2]
+    cam = scene.cameras[test_index]
+    H, W = cam.height, cam.width
+    vv, uu = np.mgrid[0:H, 0:W]
+    d = np.stack([uu + 0.5, vv + 0.5, np.ones_like(uu)], -1).reshape(-1, 3) @ np.linalg.inv(cam.K).T
+    dw = d @ cam.R                                     # world directions with camera z = 1
+    lam = ((c0 - cam.center) @ n) / np.where(np.abs(dw @ n) < 1e-9, 1e-9, dw @ n)
+    z = depth.reshape(-1)
+    lam = np.where(z > 0, z, lam)
+    X = cam.center + lam[:, None] * dw
+    seen = np.zeros(len(X), bool)
+    for j in train_idx:
+        uv, zc = scene.cameras[j].project(X)
+        cj = scene.cameras[j]
+        seen |= (zc > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cj.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cj.height)
+    return seen.reshape(H, W)
+
+
+def psnr_np(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> float | None:
+    if not m.any():
+        return None
+    return float(10 * np.log10(1.0 / max(float(((a[m] - b[m]) ** 2).mean()), 1e-12)))
+
+
 def write_config(path: Path, out: Path, full: bool, iterations: int, sets: list[str]) -> None:
     import yaml
     data = FULL if full else DATA
@@ -59,13 +90,16 @@ def write_config(path: Path, out: Path, full: bool, iterations: int, sets: list[
 
 
 def picture(rows: list[tuple[str, np.ndarray, np.ndarray, dict]], dst: Path) -> None:
-    """Photo | render | render with black (red) and flat (magenta) pixels, one row per view."""
+    """Photo | render | render with black (red) and flat (magenta) pixels and what no training
+    photo sees tinted cyan, one row per view."""
     import cv2
     out = []
     for name, photo, render, bad in rows:
         marked = render.copy()
         marked[bad["black"]] = (0, 0, 1)
         marked[bad["flat"]] = (1, 0, 1)
+        if "seen" in bad:                 # what no training photo sees: tinted cyan
+            marked[~bad["seen"]] = 0.5 * marked[~bad["seen"]] + 0.5 * np.array([0, 1, 1])
         row = np.concatenate([photo, render, marked], 1)
         img = (np.clip(row, 0, 1)[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
         cv2.putText(img, f"{name}  photo | render {bad['psnr']:.2f} dB | black/flat {100 * bad['bad_frac']:.1f} %",
@@ -75,19 +109,20 @@ def picture(rows: list[tuple[str, np.ndarray, np.ndarray, dict]], dst: Path) -> 
     cv2.imwrite(str(dst), np.concatenate(out, 0))
 
 
-def train_psnr(cfg, scene, plan, run: Path) -> float:
+def render_all(cfg, scene, plan, run: Path, indices):
+    """{index: (image [H,W,3] float, depth [H,W] with 0 where alpha < 0.5)} of the merged model."""
     import torch
     from merger.merge import load_merged
-    from worker.device import image_to
-    from worker.losses import psnr
     from worker.train import aligned_views
     merged = load_merged(run / "merged" / "model.pt", cfg)
-    test = set(scene.test_indices(cfg.scene.test_every))
-    ps = []
+    out = {}
     with torch.no_grad():
-        for v in aligned_views(scene, plan.T, [i for i in range(len(scene.cameras)) if i not in test]):
-            ps.append(psnr(merged.render(v).image, image_to(scene.image_u8(v.index), torch.device("cpu"))))
-    return float(np.mean(ps))
+        for v in aligned_views(scene, plan.T, indices):
+            o = merged.render(v)
+            dep = o.depth[..., 0].numpy().copy()
+            dep[o.alpha[..., 0].numpy() < 0.5] = 0
+            out[v.index] = (o.image.clamp(0, 1).numpy(), dep)
+    return out
 
 
 def main(argv=None) -> dict:
@@ -99,6 +134,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--tag", default="brighton")
     ap.add_argument("--out", default="/tmp/giga_real", help="run folders go to OUT/<tag>")
     ap.add_argument("--results", default=str(ROOT / "bench" / "results"))
+    ap.add_argument("--score-only", action="store_true", help="score an existing run folder as it is")
     args = ap.parse_args(argv)
     if args.full and not FULL.is_dir():
         sys.exit(f"{FULL}: not found (the full-resolution flight lives in ../shared beside the checkout)")
@@ -113,31 +149,48 @@ def main(argv=None) -> dict:
     p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(cfg_path), "-q"], cwd=ROOT,
                        capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    if p.returncode != 0:
+    if p.returncode != 0 and args.score_only and (run / "metrics.json").is_file():
+        print(f"(scoring the existing {run}: {(p.stdout + p.stderr).strip().splitlines()[0]})", file=sys.stderr)
+    elif p.returncode != 0:
         sys.exit(f"giga-orchestrate run failed ({p.returncode}):\n{(p.stdout + p.stderr)[-3000:]}")
     m = json.loads((run / "metrics.json").read_text())
     cfg = load_config(cfg_path)
     scene = scene_from_config(cfg)
     plan = Plan.model_validate_json((run / "plan" / "plan.json").read_text())
-    rows, worst = [], []
-    for name, vm in m["views"].items():
-        photo = scene.image(scene.camera_index(name))
-        render = cv2.imread(str(run / "eval" / "renders" / Path(name).with_suffix(".png")))[:, :, ::-1] / 255.0
-        bad = bad_pixels(render.astype(np.float32), photo.astype(np.float32))
-        bad["psnr"] = vm["psnr"]
+    test = scene.test_indices(cfg.scene.test_every)
+    train = [i for i in range(len(scene.cameras)) if i not in set(test)]
+    renders = render_all(cfg, scene, plan, run, range(len(scene.cameras)))
+    rows, lines = [], []
+    for i in test:
+        name = scene.cameras[i].name
+        photo, (render, depth) = scene.image(i), renders[i]
+        bad = bad_pixels(render.astype(np.float32), photo)
+        seen = seen_by_training(scene, plan, i, train, depth)
+        bad["seen"] = seen
+        bad["psnr"] = m["views"][name]["psnr"]
         rows.append((name, photo, render, bad))
-        line = {"case": "brighton_test_view", "tag": args.tag, "view": name, "psnr": round(vm["psnr"], 2),
-                "ssim": round(vm["ssim"], 3), "black_frac": round(bad["black_frac"], 4),
-                "flat_frac": round(bad["flat_frac"], 4)}
-        worst.append(bad["bad_frac"])
+        line = {"case": "brighton_test_view", "tag": args.tag, "view": name, "psnr": round(bad["psnr"], 2),
+                "ssim": round(m["views"][name]["ssim"], 3),
+                "psnr_seen": round(psnr_np(render, photo, seen), 2) if seen.any() else None,
+                "psnr_unseen": round(psnr_np(render, photo, ~seen), 2) if (~seen).any() else None,
+                "unseen_frac": round(float((~seen).mean()), 4),
+                "black_frac": round(bad["black_frac"], 4), "flat_frac": round(bad["flat_frac"], 4),
+                "bad_frac_seen": round(float(((bad["black"] | bad["flat"]) & seen).sum() / max(seen.sum(), 1)), 4)}
+        lines.append(line)
         print(json.dumps(line), flush=True)
     png = Path(args.results) / f"real_{args.tag}.png"
     picture(rows, png)
+    tr = [psnr_np(renders[i][0], scene.image(i), np.ones(renders[i][1].shape, bool)) for i in train]
+    seen_mse = [10 ** (-x["psnr_seen"] / 10) for x in lines if x["psnr_seen"] is not None]
     summary = {"case": "brighton", "tag": args.tag, "full": args.full, "iterations": args.iterations,
                "sets": args.set, "test_psnr": round(m["psnr"], 2), "test_ssim": round(m["ssim"], 3),
-               "min_view_psnr": round(min(v["psnr"] for v in m["views"].values()), 2),
-               "train_psnr": round(train_psnr(cfg, scene, plan, run), 2),
-               "max_bad_frac": round(max(worst), 4), "train_s": m["timings"]["train_s"],
+               "min_view_psnr": round(min(x["psnr"] for x in lines), 2),
+               "test_psnr_seen": round(float(np.mean([x["psnr_seen"] for x in lines if x["psnr_seen"] is not None])), 2),
+               "test_psnr_seen_pooled": round(float(-10 * np.log10(np.mean(seen_mse))), 2),
+               "train_psnr": round(float(np.mean(tr)), 2),
+               "max_bad_frac": round(max(x["black_frac"] + x["flat_frac"] for x in lines), 4),
+               "max_bad_frac_seen": round(max(x["bad_frac_seen"] for x in lines), 4),
+               "train_s": {k: round(v, 1) for k, v in m["timings"]["train_s"].items()},
                "wall_s": round(wall, 1), "gaussians": m["gaussians"], "picture": str(png)}
     print(json.dumps(summary), flush=True)
     return summary

@@ -125,10 +125,10 @@ def seed_from_projection(xyz: Tensor, level: Tensor, views, levels, level_of, ce
 
 @torch.no_grad()
 def seed_from_render(model, opt, out, v, levels, level_of, cell: int = 8, min_alpha: float = 0.5,
-                     mask=None) -> int:
+                     mask=None, max_new: int | None = None) -> int:
     """Anchors for the cells of one rendered view (`out` of `rasterize`) whose mean alpha is below
     `min_alpha` (and that `mask` leaves in), at the depth filled in from the cells that render
-    opaque. Returns how many."""
+    opaque; at most `max_new`, the thinnest cells first. Returns how many."""
     from .optim import replace_rows
     H, W = v.height, v.width
     a = out.alpha.detach()[..., 0]
@@ -147,6 +147,9 @@ def seed_from_render(model, opt, out, v, levels, level_of, cell: int = 8, min_al
     zz = depth[rows, cols]
     good = zz > 0
     rows, cols, zz = rows[good], cols[good], zz[good]
+    if max_new is not None and len(zz) > max_new:
+        first = pa[rows, cols].argsort()[:max_new]
+        rows, cols, zz = rows[first], cols[first], zz[first]
     if len(zz) == 0:
         return 0
     K, vm = v.K.to(a), v.viewmat.to(a)

@@ -274,8 +274,12 @@ class BlockTrainer:
         if self.d_from < it < self.d_until and it % tc.densify_every == 0:
             grow_and_prune(self.model, self.opt, self.stats, self.levels, tc.densify_every,
                            tc.grad_threshold, tc.prune_opacity)
-            if tc.coverage and seed_from_render(self.model, self.opt, out, v, self.levels, self.level_of,
-                                                max(4, self.cover_cell // 2), mask=m):
+            # holes left after the first half of densification get no more seeds: by then what
+            # stays thin is semi-transparent canopy that growth and pruning shape, and seeding it
+            # again only adds anchors (and render time)
+            if tc.coverage and it < (self.d_from + self.d_until) // 2 and seed_from_render(
+                    self.model, self.opt, out, v, self.levels, self.level_of, max(4, self.cover_cell // 2),
+                    mask=m, max_new=max(64, self.model.num_anchors // 20)):
                 self.stats.reset(self.model.num_anchors)
         terms["loss"] = loss.detach()
         self._last = (img.detach(), gt, m, len(dec.means))

@@ -44,7 +44,7 @@ def bad_pixels(render: np.ndarray, photo: np.ndarray) -> dict:
             "bad_frac": float((black | flat).mean())}
 
 
-def seen_by_training(scene, plan, test_index: int, train_idx, depth: np.ndarray) -> np.ndarray:
+def seen_by_training(scene, test_index: int, train_idx, depth: np.ndarray) -> np.ndarray:
     """[H,W] bool: the test view's pixels whose surface point some training photo sees (inside its
     frame). The surface point is the render's depth where it has one, else the ground plane fitted
     to the SfM points. Pixels no training photo sees are extrapolation: nothing can be learned
@@ -75,11 +75,11 @@ def psnr_np(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> float | None:
     return float(10 * np.log10(1.0 / max(float(((a[m] - b[m]) ** 2).mean()), 1e-12)))
 
 
-def write_config(path: Path, out: Path, full: bool, iterations: int, sets: list[str]) -> None:
+def write_config(path: Path, out: Path, full: bool, iterations: int, sets: list[str], downscale: int = 1) -> None:
     import yaml
     data = FULL if full else DATA
     cfg = {"scene": {"colmap": str(data / "sparse" / "0"), "images": str(data / "images"),
-                     "downscale": 4 if full else 2, "test_every": 6},
+                     "downscale": (4 if full else 2) * downscale, "test_every": 6},
            "partition": {"cells": [2, 1]}, "train": {"iterations": iterations}, "cluster": {"workers": 2},
            "output": str(out)}
     for s in sets:
@@ -131,6 +131,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--full", action="store_true", help="the 1600x900 photos in ../shared (downscale 4)")
     ap.add_argument("--iterations", type=int, default=3000)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    ap.add_argument("--smaller", type=int, default=1, help="train at 1/k of the 400x225 size (tests)")
     ap.add_argument("--tag", default="brighton")
     ap.add_argument("--out", default="/tmp/giga_real", help="run folders go to OUT/<tag>")
     ap.add_argument("--results", default=str(ROOT / "bench" / "results"))
@@ -144,7 +145,7 @@ def main(argv=None) -> dict:
     run = Path(args.out) / args.tag
     run.parent.mkdir(parents=True, exist_ok=True)
     cfg_path = run.parent / f"{args.tag}.yaml"
-    write_config(cfg_path, run, args.full, args.iterations, args.set)
+    write_config(cfg_path, run, args.full, args.iterations, args.set, args.smaller)
     t0 = time.perf_counter()
     p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(cfg_path), "-q"], cwd=ROOT,
                        capture_output=True, text=True)
@@ -165,7 +166,7 @@ def main(argv=None) -> dict:
         name = scene.cameras[i].name
         photo, (render, depth) = scene.image(i), renders[i]
         bad = bad_pixels(render.astype(np.float32), photo)
-        seen = seen_by_training(scene, plan, i, train, depth)
+        seen = seen_by_training(scene, i, train, depth)
         bad["seen"] = seen
         bad["psnr"] = m["views"][name]["psnr"]
         rows.append((name, photo, render, bad))

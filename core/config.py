@@ -82,6 +82,9 @@ class TrainCfg(Strict):
     multiview_from: float = Field(0.35, description="fraction of iterations where the multi-view losses start")
     coverage: bool = Field(True, description="seed anchors where the sparse model leaves pixels of training "
                                              "views unexplained (forest, water, grass: few SfM points)")
+    coverage_renders: bool = Field(False, description="also seed, during the first half of densification, "
+                                                      "where a training render stays transparent (more anchors, "
+                                                      "slower: see the README)")
     coverage_cell: Optional[PosInt] = Field(
         None, description="image cell (training pixels) that must hold an anchor before training; render "
                           "seeding uses half of it; default: 1/25 of the training image's long side")

@@ -277,7 +277,7 @@ class BlockTrainer:
             # holes left after the first half of densification get no more seeds: by then what
             # stays thin is semi-transparent canopy that growth and pruning shape, and seeding it
             # again only adds anchors (and render time)
-            if tc.coverage and it < (self.d_from + self.d_until) // 2 and seed_from_render(
+            if tc.coverage and tc.coverage_renders and it < (self.d_from + self.d_until) // 2 and seed_from_render(
                     self.model, self.opt, out, v, self.levels, self.level_of, max(4, self.cover_cell // 2),
                     mask=m, max_new=max(64, self.model.num_anchors // 20)):
                 self.stats.reset(self.model.num_anchors)

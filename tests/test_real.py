@@ -1,0 +1,62 @@
+"""Real photos in the loop: bench/real.py's scoring, and a short run of it on the real flight."""
+import json
+import sys
+
+import numpy as np
+
+from conftest import BRIGHTON, ROOT
+
+sys.path.insert(0, str(ROOT))
+
+
+def test_bad_pixels_finds_holes_and_smears_where_the_photo_has_texture():
+    from bench.real import bad_pixels
+    g = np.random.default_rng(0)
+    photo = np.clip(0.5 + 0.2 * g.standard_normal((60, 80, 3)), 0, 1).astype(np.float32)
+    photo[:, 60:] = 0.02                                   # a dark, flat strip (a shadow): never "bad"
+    assert bad_pixels(photo, photo)["bad_frac"] == 0
+    black = photo.copy()
+    black[:, :20] = 0
+    b = bad_pixels(black, photo)
+    assert abs(b["black_frac"] - 20 / 80) < 0.02 and b["flat_frac"] < 0.02
+    smear = photo.copy()
+    smear[:, 20:40] = photo[:, 20:40].mean((0, 1))
+    f = bad_pixels(smear, photo)
+    assert 0.15 < f["flat_frac"] < 0.3 and f["black_frac"] == 0
+    dark = photo.copy()
+    dark[:, 60:] = 0                                       # black where the photo is black: fine
+    assert bad_pixels(dark, photo)["bad_frac"] == 0
+
+
+def test_seen_by_training_is_what_the_other_photos_frame():
+    from core.scene import load_scene
+    from bench.real import seen_by_training
+    s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=8)
+    H, W = s.cameras[17].height, s.cameras[17].width
+    no_depth = np.zeros((H, W))
+    assert seen_by_training(s, 17, [17], no_depth).all()          # a photo frames itself
+    strip = seen_by_training(s, 17, [16], no_depth)               # its neighbour on the strip
+    assert 0.3 < strip.mean() < 0.95
+    far = seen_by_training(s, 17, [0], no_depth)                  # the far end of the flight
+    assert far.mean() < strip.mean()
+
+
+def test_real_benchmark_short_run(tmp_path):
+    """The benchmark end to end on the real flight at 200x112, 40 iterations: a JSON line per
+    test view and a summary, the picture with one row per test view."""
+    import cv2
+    import io
+    from contextlib import redirect_stdout
+    from bench.real import main
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        summary = main(["--iterations", "40", "--smaller", "2", "--tag", "t", "--out", str(tmp_path / "runs"),
+                        "--results", str(tmp_path / "results")])
+    lines = [json.loads(x) for x in buf.getvalue().splitlines() if x.startswith("{")]
+    views = [x for x in lines if x["case"] == "brighton_test_view"]
+    assert [v["view"] for v in views] == ["DJI_0023.JPG", "DJI_0029.JPG", "DJI_0035.JPG"]
+    for v in views:
+        assert 5 < v["psnr"] < 40 and 0 <= v["black_frac"] <= 1 and 0 <= v["unseen_frac"] < 0.5
+    assert lines[-1] == summary and summary["train_psnr"] > 5 and set(summary["train_s"]) == {"0", "1"}
+    img = cv2.imread(summary["picture"])
+    assert img.shape == (3 * 112, 3 * 200, 3)

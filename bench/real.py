@@ -125,6 +125,45 @@ def render_all(cfg, scene, plan, run: Path, indices):
     return out
 
 
+def appearance_gains(cfg, scene, plan, run: Path) -> dict | None:
+    """Does the appearance model absorb each photo's exposure and white balance? Per block and
+    training photo: the photo's mean colour over the clean render's (the gain the photo shows,
+    per channel) against the mean multiplier the appearance net applies for that photo. Returns
+    the correlation of their logs over all photos and channels (1 = it absorbs them), and the
+    spread of the photos' own gains (how much there is to absorb)."""
+    import torch
+    from worker.appearance import Appearance
+    from worker.checkpoint import load
+    from worker.train import aligned_views, level_fn, load_block_model, render_view
+    if not cfg.train.appearance_dim:
+        return None
+    names = scene._name_to_idx()
+    test = set(scene.test_indices(cfg.scene.test_every))
+    shown, learned = [], []
+    for b in plan.blocks:
+        d = run / "blocks" / str(b.id)
+        model, ck = load_block_model(d, cfg)
+        idx = [names[n] for n in b.cameras]
+        train = [i for i in idx if i not in test] or idx
+        app = Appearance(len(train), cfg.train.appearance_dim)
+        app.load_state_dict(ck["appearance"])
+        with torch.no_grad():
+            for slot, v in enumerate(aligned_views(scene, plan.T, train)):
+                _, o = render_view(model, v, level_fn(plan.lv()))
+                img = o.image.clamp(1e-3, 1)
+                photo = torch.from_numpy(scene.image(v.index))
+                ok = o.alpha[..., 0] > 0.9
+                if ok.sum() < 100:
+                    continue
+                shown.append((photo[ok].mean(0) / img[ok].mean(0)).log().numpy())
+                learned.append((app(img, slot)[ok].mean(0) / img[ok].mean(0)).log().numpy())
+    if not shown:
+        return None
+    a, b = np.concatenate(shown), np.concatenate(learned)
+    return {"gain_log_corr": round(float(np.corrcoef(a, b)[0, 1]), 3),
+            "photo_gain_spread": round(float(np.exp(a.std())), 3), "photos": len(shown)}
+
+
 def main(argv=None) -> dict:
     import cv2
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -192,7 +231,8 @@ def main(argv=None) -> dict:
                "max_bad_frac": round(max(x["black_frac"] + x["flat_frac"] for x in lines), 4),
                "max_bad_frac_seen": round(max(x["bad_frac_seen"] for x in lines), 4),
                "train_s": {k: round(v, 1) for k, v in m["timings"]["train_s"].items()},
-               "wall_s": round(wall, 1), "gaussians": m["gaussians"], "picture": str(png)}
+               "wall_s": round(wall, 1), "gaussians": m["gaussians"], "picture": str(png),
+               "appearance": appearance_gains(cfg, scene, plan, run)}
     print(json.dumps(summary), flush=True)
     return summary
 

@@ -80,7 +80,10 @@ def write_config(path: Path, out: Path, full: bool, iterations: int, sets: list[
     data = FULL if full else DATA
     cfg = {"scene": {"colmap": str(data / "sparse" / "0"), "images": str(data / "images"),
                      "downscale": (4 if full else 2) * downscale, "test_every": 6},
-           "partition": {"cells": [2, 1]}, "train": {"iterations": iterations}, "cluster": {"workers": 2},
+           "partition": {"cells": [2, 1]},
+           # seeding and the random background on, as configs/brighton_beach.yaml has them
+           "train": {"iterations": iterations, "coverage": True, "random_background": True},
+           "cluster": {"workers": 2},
            "output": str(out)}
     for s in sets:
         key, val = s.split("=", 1)
@@ -225,7 +228,7 @@ def main(argv=None) -> dict:
     summary = {"case": "brighton", "tag": args.tag, "full": args.full, "iterations": args.iterations,
                "sets": args.set, "test_psnr": round(m["psnr"], 2), "test_ssim": round(m["ssim"], 3),
                "min_view_psnr": round(min(x["psnr"] for x in lines), 2),
-               "test_psnr_seen": round(float(np.mean([x["psnr_seen"] for x in lines if x["psnr_seen"] is not None])), 2),
+               "test_psnr_seen": round(float(np.mean([10 * np.log10(1 / e) for e in seen_mse])), 2),
                "test_psnr_seen_pooled": round(float(-10 * np.log10(np.mean(seen_mse))), 2),
                "train_psnr": round(float(np.mean(tr)), 2),
                "max_bad_frac": round(max(x["black_frac"] + x["flat_frac"] for x in lines), 4),

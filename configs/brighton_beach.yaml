@@ -9,7 +9,9 @@ scene:
 partition:
   cells: [2, 1]
 train:
-  iterations: 1500
+  iterations: 3000
+  coverage: true            # anchors where SIFT found few points (the forest, the water)
+  random_background: true   # opaque surfaces (see the README, "Real photos")
 cluster:
   workers: 2
 output: ../runs/brighton_beach

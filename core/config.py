@@ -80,16 +80,18 @@ class TrainCfg(Strict):
     lambda_ncc: float = 0.15
     lambda_geo: float = 0.03
     multiview_from: float = Field(0.35, description="fraction of iterations where the multi-view losses start")
-    coverage: bool = Field(True, description="seed anchors where the sparse model leaves pixels of training "
-                                             "views unexplained (forest, water, grass: few SfM points)")
+    coverage: bool = Field(False, description="seed anchors where the sparse model leaves pixels of training "
+                                              "views unexplained (forest, water, grass: few SfM points); on in "
+                                              "configs/brighton_beach.yaml, off by default (see the README)")
     coverage_renders: bool = Field(False, description="also seed, during the first half of densification, "
                                                       "where a training render stays transparent (more anchors, "
                                                       "slower: see the README)")
     coverage_cell: Optional[PosInt] = Field(
         None, description="image cell (training pixels) that must hold an anchor before training; render "
                           "seeding uses half of it; default: 1/25 of the training image's long side")
-    random_background: bool = Field(True, description="composite training renders over a random colour so "
-                                                      "that surfaces become opaque (the photos have no holes)")
+    random_background: bool = Field(False, description="composite training renders over a random colour so "
+                                                       "that surfaces become opaque (the photos have no holes); "
+                                                       "on with `coverage` for real photos")
     densify_from: float = 0.05
     densify_until: float = 0.8
     densify_every: PosInt = 100

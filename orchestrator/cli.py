@@ -295,12 +295,14 @@ def run(config: Path = typer.Argument(..., help="scene YAML"),
 @app.command()
 def demo(fresh: bool = typer.Option(False, "--fresh", help="start the demo run over in a new folder"),
          quiet: bool = typer.Option(False, "--quiet", "-q")):
-    """Create the built-in demo scene on first use, then run the whole pipeline on configs/demo.yaml."""
+    """Create the built-in demo scene on first use, then run the whole pipeline on configs/demo.yaml.
+    The demo's run folder holds only the demo: after an upgrade that changes its settings, its
+    old outputs move to runs/demo/superseded/ and it runs again (no --replan needed)."""
     cfgp = REPO / "configs" / "demo.yaml"
     scene_dir = REPO / ".demo" / "scene"
     if not (scene_dir / "demo.json").exists():
         demo_scene(scene_dir, seed=0)
-    run(cfgp, out=None, set_=[], log_every_s=30.0, fresh=fresh, replan=False, rerun_serve=False, quiet=quiet,
+    run(cfgp, out=None, set_=[], log_every_s=30.0, fresh=fresh, replan=True, rerun_serve=False, quiet=quiet,
         verbose=False)
 
 

@@ -135,7 +135,8 @@ def test_masked_pixels_stay_out_of_the_mesh(tmp_path):
     cfg = load_config(write_config(tmp_path / "c.yaml", d, run,
                                    scene={"downscale": 8, "test_every": 0, "gt_mesh": None},
                                    partition={"cells": [1, 1]},
-                                   train={"iterations": 300, "checkpoint_every": 300, "threads": 2}))
+                                   train={"iterations": 300, "checkpoint_every": 300, "threads": 2,
+                                          "coverage": True, "random_background": True}))
     scene = scene_from_config(cfg)
     plan = stage_plan(cfg, scene, run, quiet=True)
     train_block(run / "plan", 0, scene, cfg, run / "blocks" / "0")

@@ -106,7 +106,8 @@ def test_a_region_without_sfm_points_is_not_black_in_a_held_out_view(tmp_path):
                                        scene={"downscale": 8, "test_every": 6, "gt_mesh": None},
                                        partition={"cells": [1, 1]},
                                        train={"iterations": 300, "checkpoint_every": 300, "log_every": 50,
-                                              "threads": 2, "coverage": coverage, "coverage_cell": 4}))
+                                              "threads": 2, "coverage": coverage, "coverage_cell": 4,
+                                              "random_background": True}))
         scene = scene_from_config(cfg)
         plan = stage_plan(cfg, scene, run, quiet=True)
         train_block(run / "plan", 0, scene, cfg, run / "blocks" / "0")

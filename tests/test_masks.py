@@ -112,7 +112,8 @@ def test_masked_pixels_give_no_gradient(tmp_path):
             cfg = load_config(write_config(tmp_path / f"{name}{use_masks}.yaml", d, run, scene=scene_over,
                                            partition={"cells": [1, 1]},
                                            train={"iterations": 12, "local_from": 0.0, "multiview_from": 0.0,
-                                                  "flatten_from": 0.0, "threads": 1}))
+                                                  "flatten_from": 0.0, "threads": 1, "coverage": True,
+                                                  "random_background": True}))
             scene = scene_from_config(cfg)
             stage_plan(cfg, scene, run, quiet=True)
             t = BlockTrainer(run / "plan", 0, scene, cfg, run / "blocks" / "0")

@@ -104,7 +104,8 @@ def seed_from_projection(xyz: Tensor, level: Tensor, views, levels, level_of, ce
             continue
         ci = (w[inside] // cell).long() * gw + (u[inside] // cell).long()
         zs = torch.zeros(gh * gw, dtype=xyz.dtype, device=xyz.device).scatter_add_(0, ci, z[inside])
-        cnt = torch.zeros(gh * gw, dtype=xyz.dtype, device=xyz.device).scatter_add_(0, ci, torch.ones_like(ci, dtype=xyz.dtype))
+        cnt = torch.zeros(gh * gw, dtype=xyz.dtype, device=xyz.device).scatter_add_(
+            0, ci, torch.ones_like(ci, dtype=xyz.dtype))
         empty = (cnt == 0).reshape(gh, gw)
         if masks is not None and masks[k] is not None:
             empty &= ~_cells_masked(masks[k].to(xyz), cell)

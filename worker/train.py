@@ -208,7 +208,6 @@ class BlockTrainer:
         else:
             with np.load(self.plan_dir / self.block.anchor_file) as z:
                 xyz, lev = torch.from_numpy(z["xyz"]).float(), torch.from_numpy(z["level"].astype(np.int64))
-            self.n_sfm_anchors = len(xyz)
             if tc.coverage:
                 extra, extra_lev = seed_from_projection(xyz, lev, self.views, self.levels, self.level_of,
                                                         self.cover_cell, [self.mask(v.index) for v in self.views])

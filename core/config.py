@@ -26,7 +26,8 @@ class SceneCfg(Strict):
     colmap: Path = Field(description="COLMAP sparse model folder (cameras/images/points3D .bin or .txt)")
     images: Path = Field(description="folder with the images named in the COLMAP model")
     downscale: PosInt = Field(1, description="integer image downscale factor")
-    test_every: NonNegInt = Field(8, description="every k-th image (sorted by name) is held out; 0 = none; "
+    test_every: NonNegInt = Field(8, description="hold out the images whose index in name order is a multiple of k "
+                                                  "(0, k, 2k, ...: the 3DGS / Mip-NeRF 360 convention); 0 = none; "
                                                   "1 is refused (it would hold out every image)")
     masks: Optional[Path] = Field(None, description="optional folder of per-image masks (COLMAP: <name>.png, "
                                   "or nerfstudio: <stem>.png; black = leave the pixel out of every loss "

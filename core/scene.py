@@ -140,9 +140,11 @@ class Scene:
         return self.image_u8(i).astype(np.float32) / 255.0
 
     def test_indices(self, every: int) -> list[int]:
+        """Held-out images: index % every == 0 in name order, the 3DGS / Mip-NeRF 360 convention
+        that published numbers use (the first image is always a test view)."""
         if every <= 0:
             return []
-        return [i for i in range(len(self.cameras)) if i % every == every - 1]
+        return [i for i in range(len(self.cameras)) if i % every == 0]
 
     def bbox(self):
         allp = np.concatenate([self.points, np.stack([c.center for c in self.cameras])]) \

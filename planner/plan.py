@@ -33,6 +33,7 @@ class LevelsModel(BaseModel):
     fork: int
     d_min: float
     d_max: float
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)   # the lattice origin (0 in older plans)
 
 
 class Block(BaseModel):
@@ -74,16 +75,18 @@ def camera_set(scene, T: np.ndarray) -> CameraSet:
 
 
 def assign(cams: CameraSet, xyz, level, levels: Levels, anchor_cell, n_cells, progress=None):
-    """-> assigned [C, n_cells] bool, train [n_cells, A] bool (expansion with the floored level rule)."""
+    """-> assigned [C, n_cells] bool, train [n_cells, A] bool: a cell trains the anchors its cameras
+    render, by the level rule training uses (Euclidean distance, rounded)."""
     grid = AnchorGrid(xyz, levels.voxel(level))
     scale = buffer_scale(cams, xyz, levels.v0)
     assigned = np.zeros((len(cams), n_cells), bool)
     train = np.zeros((n_cells, len(xyz)), bool)
-    for c, idx, z in visible_anchors(cams, grid, scale):
+    centers = cams.centers
+    for c, idx, _ in visible_anchors(cams, grid, scale):
         if len(idx):
             cells_seen = np.unique(anchor_cell[idx])
             assigned[c, cells_seen] = True
-            lod = idx[level[idx] <= levels.level_for(z, floor=True)]
+            lod = idx[level[idx] <= levels.level_for(np.linalg.norm(xyz[idx] - centers[c], axis=1))]
             for k in cells_seen:
                 train[k, lod] = True
         if progress:

@@ -84,7 +84,7 @@ def test_a_region_without_sfm_points_is_not_black_in_a_held_out_view(tmp_path):
     d = tmp_path / "s"
     shutil.copytree(BRIGHTON, d)
     full = load_scene(d / "sparse" / "0", d / "images", downscale=8)
-    held = 17                                        # test_every 6 holds out 5, 11, 17
+    held = 12                                        # test_every 6 holds out 0, 6, 12
     cam = full.cameras[held]
     uv, z = cam.project(full.points)
     hole = (z > 0) & (uv[:, 0] >= -5) & (uv[:, 0] < cam.width / 2) & (uv[:, 1] >= -5) & (uv[:, 1] < cam.height + 5)

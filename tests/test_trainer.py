@@ -160,3 +160,41 @@ def test_raising_iterations_continues_and_stop_request_checkpoints(tiny_run, tmp
     assert r3["resumed_from"] == r2["stopped_at"] and r3["iterations"] == n + 20
     assert r1["config_hash"] == r3["config_hash"]      # iterations are not part of the train identity
     assert not list(out.glob(".*.tmp"))
+
+
+def test_densify_grows_on_the_planner_lattice_without_duplicates():
+    """Anchors built by the planner from a point cloud whose minimum is off the 0-anchored grid;
+    every offset of every anchor pushed to a large gradient: growth at the same level must find
+    the planner's own voxels occupied (no near-duplicates), and every anchor, grown or planned,
+    sits on one lattice per level."""
+    from planner.anchors import build_anchors, derive_levels
+    rng = np.random.default_rng(3)
+    pts = rng.uniform([3.37, -7.71, 0.13], [23.37, 12.29, 4.13], (4000, 3))
+    lv = derive_levels(pts, np.full(len(pts), 20.0), K=3, v0=2.0)
+    assert lv.origin == tuple(pts.min(0))
+    xyz, level = build_anchors(pts, lv)
+    m = AnchorModel(torch.tensor(xyz, dtype=torch.float32), torch.tensor(level),
+                    torch.from_numpy(lv.voxel(level)).float(), feat_dim=8, n_offsets=4)
+    with torch.no_grad():                  # offsets within a quarter voxel of their anchor
+        m.offsets.copy_(torch.from_numpy(rng.uniform(-0.25, 0.25, m.offsets.shape)).float())
+        m.scaling[:, :3] = torch.log(torch.from_numpy(lv.voxel(level)).float())[:, None]
+    opt = make_optimizer(m, None)
+    A = m.num_anchors
+    st = DensifyStats(A, 4)
+    st.denom[:] = 100; st.anchor_denom[:] = 100; st.opacity[:] = 50
+    st.grad[:] = 100 * 1.0                                   # every offset far above threshold
+    info = grow_and_prune(m, opt, st, lv, every=100, grad_threshold=2e-4, prune_opacity=0.005, min_anchors=1)
+    assert info["grown"] > 0                                 # the next level's voxels grow
+    new_level = m.level[A:]
+    assert (new_level >= 1).all()                            # nothing new at the parents' own level
+    for l in range(lv.K):
+        k = lv.keys(m.xyz[m.level == l].double(), l)
+        assert len(torch.unique(k, dim=0)) == len(k), f"duplicate anchors at level {l}"
+        on_grid = lv.centres(k, l).double()
+        assert torch.allclose(on_grid, m.xyz[m.level == l].double(), atol=1e-4), f"off-lattice anchor at level {l}"
+
+
+def test_planner_and_training_use_one_level_rule():
+    lv = Levels(K=5, v0=4.0, fork=2, d_min=5.0, d_max=160.0)
+    d = np.geomspace(1.0, 400.0, 2001)
+    assert np.array_equal(lv.level_for(d), level_fn(lv)(torch.from_numpy(d)).numpy())

@@ -68,10 +68,9 @@ def snap_new(xyz: Tensor, level: Tensor, existing_xyz: Tensor, existing_level: T
     from .densify import _not_in
     keep_xyz, keep_lev = [], []
     for l in level.unique().tolist():
-        v = levels.v0 / levels.fork ** l
-        keys = torch.unique(torch.floor(xyz[level == l] / v).long(), dim=0)
-        fresh = _not_in(keys, torch.floor(existing_xyz[existing_level == l] / v).long())
-        keep_xyz.append((keys[fresh].to(xyz.dtype) + 0.5) * v)
+        keys = torch.unique(levels.keys(xyz[level == l], l), dim=0)
+        fresh = _not_in(keys, levels.keys(existing_xyz[existing_level == l], l))
+        keep_xyz.append(levels.centres(keys[fresh], l).to(xyz.dtype))
         keep_lev.append(torch.full((int(fresh.sum()),), l, dtype=torch.long, device=xyz.device))
     if not keep_xyz:
         return xyz[:0], level[:0]

@@ -71,7 +71,7 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
     sc = torch.exp(model.scaling.data)
     pos = model.xyz[:, None] + model.offsets.data * sc[:, None, :3]          # [A,n,3]
     new_xyz, new_lev, new_feat = [], [], []
-    existing = {l: torch.floor(model.xyz[lev == l] / (v0 / fork ** l)).long() for l in range(K)}
+    existing = {l: levels.keys(model.xyz[lev == l], l) for l in range(K)}   # the planner's lattice
     for dl, mult in ((0, 1.0), (1, 2.0)):
         thr = grad_threshold * mult * (fork ** (0.2 * lev.float()))
         cand = mean_grad > thr[:, None]
@@ -81,9 +81,8 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
         tl = (lev[a_idx] + dl).clamp(max=K - 1)
         for l in tl.unique().tolist():
             sel = tl == l
-            v = v0 / fork ** l
             p = pos[a_idx[sel], o_idx[sel]]
-            keys = torch.floor(p / v).long()
+            keys = levels.keys(p, l)
             uk, inv = torch.unique(keys, dim=0, return_inverse=True)
             first = torch.full((len(uk),), len(inv), dtype=torch.long, device=inv.device).scatter_reduce(
                 0, inv, torch.arange(len(inv), device=inv.device), "amin")
@@ -91,7 +90,7 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
             if not fresh.any():
                 continue
             existing[l] = torch.cat([existing[l], uk[fresh]])
-            new_xyz.append((uk[fresh].float() + 0.5) * v)
+            new_xyz.append(levels.centres(uk[fresh], l))
             new_lev.append(torch.full((int(fresh.sum()),), l, dtype=torch.long, device=uk.device))
             new_feat.append(model.anchor_feat.data[a_idx[sel][first[fresh]]])
     grown = 0

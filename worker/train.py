@@ -77,6 +77,7 @@ def neighbours(views: list[View], max_angle: float = 30.0, k: int = 8) -> list[l
 
 
 def level_fn(levels):
+    """`planner.anchors.Levels.level_for` on tensors: the level a camera at distance d renders."""
     def f(d: torch.Tensor) -> torch.Tensor:
         x = torch.round(torch.log2(levels.d_max / d.clamp_min(1e-9)) / math.log2(levels.fork))
         return x.clamp(0, levels.K - 1).long()

@@ -113,6 +113,11 @@ class MergeCfg(Strict):
         640, description="TSDF depth frames are rendered at most this many pixels on their long side "
                          "(meshing time grows with it); null = the training resolution")
     min_component_fraction: float = Field(0.01, ge=0, le=1, description="cleaned mesh drops smaller components")
+    sh_degree: int = Field(3, ge=0, le=3, description="SH degree of merged/gaussians.ply: view-dependent colour "
+                           "fitted per Gaussian over the training cameras' directions (0 = one colour)")
+    lod: Literal["auto", "finest"] = Field(
+        "auto", description="levels of detail in merged/gaussians.ply: auto = per place, the levels the "
+                            "training cameras render there; finest = every level (as the closest camera)")
 
 
 class ClusterCfg(Strict):

@@ -1,6 +1,7 @@
-"""Standard 3D Gaussian Splatting PLY (x y z nx ny nz f_dc_0..2 f_rest_0..44 opacity scale_0..2
+"""Standard 3D Gaussian Splatting PLY (x y z nx ny nz f_dc_0..2 f_rest_* opacity scale_0..2
 rot_0..3), as the common splat viewers read it: opacity as a logit, scales as logs, rotation as
-a (w, x, y, z) quaternion, colour as the degree-0 SH coefficient, in the input's world frame."""
+a (w, x, y, z) quaternion, colour as SH coefficients of degree 0..3 (the number of f_rest
+properties, 3 * ((d+1)^2 - 1), tells a viewer the degree), in the input's world frame."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,10 +9,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-SH_C0 = 0.28209479177387814
-N_REST = 45
-FIELDS = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"] + [f"f_rest_{i}" for i in range(N_REST)]
-          + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"])
+from .sh import C0 as SH_C0
+
+
+def fields(n_rest: int) -> list[str]:
+    """Property names in the order of 3DGS's own PLY: f_rest holds the higher SH coefficients
+    channel by channel (all of red, then green, then blue), as its loader reshapes them."""
+    return (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"] + [f"f_rest_{i}" for i in range(n_rest)]
+            + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"])
 
 
 def _rotmat_to_quat(R: np.ndarray) -> np.ndarray:
@@ -39,23 +44,34 @@ def to_world(g: dict, T: np.ndarray) -> dict:
     host = lambda x: x.detach().cpu().double()
     means = host(g["means"]).numpy() @ Ti[:3, :3].T + Ti[:3, 3]
     R = Ti[:3, :3] @ quat_to_rotmat(host(g["quats"])).numpy()
-    return {"means": means, "quats": _rotmat_to_quat(R), "scales": host(g["scales"]).numpy(),
-            "opacities": host(g["opacities"]).numpy(), "colors": host(g["colors"]).numpy()}
+    out = {"means": means, "quats": _rotmat_to_quat(R), "scales": host(g["scales"]).numpy(),
+           "opacities": host(g["opacities"]).numpy()}
+    if "sh" in g:                      # fitted on world-frame directions already (merger/export.py)
+        out["sh"] = host(g["sh"]).numpy()
+    else:
+        out["colors"] = host(g["colors"]).numpy()
+    return out
 
 
-def write_ply(path: Path, g: dict) -> int:
+def write_ply(path: Path, g: dict, durable: bool = False) -> int:
+    """`g`: means, quats, scales, opacities and either `sh` [N, B, 3] or `colors` [N, 3] (DC only)."""
     n = len(g["means"])
-    arr = np.zeros((n, len(FIELDS)), np.float32)
+    sh = g["sh"] if "sh" in g else ((np.asarray(g["colors"]) - 0.5) / SH_C0)[:, None, :]
+    n_rest = 3 * (sh.shape[1] - 1)
+    names = fields(n_rest)
+    arr = np.zeros((n, len(names)), np.float32)
     arr[:, 0:3] = g["means"]
-    arr[:, 6:9] = (g["colors"] - 0.5) / SH_C0
+    arr[:, 6:9] = sh[:, 0]
+    arr[:, 9:9 + n_rest] = np.transpose(sh[:, 1:], (0, 2, 1)).reshape(n, n_rest)   # channel-major
     op = np.clip(g["opacities"], 1e-6, 1 - 1e-6)
-    arr[:, 9 + N_REST] = np.log(op / (1 - op))
-    arr[:, 10 + N_REST:13 + N_REST] = np.log(np.maximum(g["scales"], 1e-12))
-    arr[:, 13 + N_REST:17 + N_REST] = g["quats"]
+    arr[:, 9 + n_rest] = np.log(op / (1 - op))
+    arr[:, 10 + n_rest:13 + n_rest] = np.log(np.maximum(g["scales"], 1e-12))
+    arr[:, 13 + n_rest:17 + n_rest] = g["quats"]
     header = "ply\nformat binary_little_endian 1.0\nelement vertex %d\n" % n
-    header += "".join(f"property float {f}\n" for f in FIELDS) + "end_header\n"
+    header += "".join(f"property float {f}\n" for f in names) + "end_header\n"
     from core.atomic import write_bytes
-    write_bytes(path, [header.encode(), np.ascontiguousarray(arr, "<f4")], durable=False)   # inside an atomic_dir
+    # atomic either way; not fsynced by default, as it is written inside an atomic_dir that is
+    write_bytes(path, [header.encode(), np.ascontiguousarray(arr, "<f4")], durable=durable)
     return n
 
 
@@ -78,14 +94,11 @@ def read_ply(path: Path, max_points: int | None = None) -> dict:
     arr = np.array(arr)
     col = {p: arr[:, i] for i, p in enumerate(props)}
     st = lambda *k: np.stack([col[x] for x in k], -1).astype(np.float64)
-    return {"means": st("x", "y", "z"), "colors": st("f_dc_0", "f_dc_1", "f_dc_2") * SH_C0 + 0.5,
+    n_rest = sum(p.startswith("f_rest_") for p in props)
+    dc = st("f_dc_0", "f_dc_1", "f_dc_2")
+    rest = st(*[f"f_rest_{i}" for i in range(n_rest)]).reshape(len(dc), 3, n_rest // 3) if n_rest \
+        else np.zeros((len(dc), 3, 0))
+    return {"means": st("x", "y", "z"), "colors": dc * SH_C0 + 0.5,
+            "sh": np.concatenate([dc[:, None, :], np.transpose(rest, (0, 2, 1))], 1),
             "opacities": 1 / (1 + np.exp(-col["opacity"].astype(np.float64))),
             "scales": np.exp(st("scale_0", "scale_1", "scale_2")), "quats": st("rot_0", "rot_1", "rot_2", "rot_3")}
-
-
-def neutral_gaussians(merged) -> dict:
-    """Decode every anchor for export: the view direction straight down (a nadir view from above,
-    the common aerial viewpoint) and the finest LOD (all levels, as for the closest camera)."""
-    down = lambda xyz: xyz + xyz.new_tensor([0.0, 0.0, 1.0])   # camera above: direction = -z
-    with torch.no_grad():
-        return merged.decode(None, direction_from=down)

@@ -390,6 +390,46 @@ def eval_cmd(run_dir: Path = typer.Argument(..., help="run folder with a merged 
 
 
 @app.command()
+def export(run_dir: Path = typer.Argument(..., help="run folder with a merged model"),
+           sh_degree: int = typer.Option(3, "--sh-degree", min=0, max=3,
+                                         help="SH degree of the view-dependent colour (0 = one colour per splat)"),
+           lod: str = typer.Option("auto", "--lod", help="auto: per place the levels of detail the training "
+                                   "cameras render there; finest: every level (bigger, as seen up close)"),
+           crop: Optional[tuple[float, float, float, float]] = typer.Option(
+               None, "--crop", help="XMIN YMIN XMAX YMAX on the plan's ground plane (the frame of "
+               "plan/partition.png and the cell bounds in plan.json); default: everything"),
+           out: Optional[Path] = typer.Option(None, "--out", help="PLY to write (default RUN_DIR/export/gaussians.ply)"),
+           config: Optional[Path] = typer.Option(None, help="scene YAML (default: the one the run used)")):
+    """Write the merged model as a standard 3D Gaussian Splatting PLY for splat viewers
+    (SuperSplat, gsplat, the 3DGS viewer), in the COLMAP model's world frame. Colour is fitted
+    as spherical harmonics over the directions the training cameras see each splat from; `run`
+    writes merged/gaussians.ply the same way (merge.sh_degree, merge.lod)."""
+    from orchestrator.stages import driver_device, write_splats
+    from planner.plan import load_plan
+    from merger.merge import MergedModelError, load_merged
+    if lod not in ("auto", "finest"):
+        _fail(f"--lod: expected auto or finest, got {lod!r}")
+    if crop is not None and not (crop[0] < crop[2] and crop[1] < crop[3]):
+        _fail(f"--crop: expected XMIN YMIN XMAX YMAX with XMIN < XMAX and YMIN < YMAX, got {' '.join(map(str, crop))}")
+    if config is None:
+        config = run_config(run_dir)
+    cfg, scene = _load(config, check_images=False)
+    model = run_dir / "merged" / "model.pt"
+    if not model.is_file():
+        _fail(f"{model}: no merged model; run `giga-orchestrate run` first")
+    try:
+        merged = load_merged(model, cfg).to(driver_device(cfg))
+    except MergedModelError as e:
+        _fail(str(e))
+    out = out or run_dir / "export" / "gaussians.ply"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    n = write_splats(out, merged, scene, cfg, load_plan(run_dir), sh_degree, lod, crop, durable=True)
+    if n == 0:
+        typer.echo(f"warning: no splats in {out} (is --crop outside the scene? see plan/partition.png)", err=True)
+    typer.echo(f"wrote {n} splats (SH degree {sh_degree}, LoD {lod}) to {out}")
+
+
+@app.command()
 def view(run_dir: Path = typer.Argument(..., help="run folder"),
          web: bool = typer.Option(True, help="web viewer on 127.0.0.1 (else the native viewer)")):
     """Open the run's rerun recording (RUN_DIR/run.rrd), served on 127.0.0.1 only."""

@@ -129,11 +129,27 @@ def render_frames(merged, scene, plan, indices, max_side: int | None = None):
     return frames
 
 
+def training_indices(scene, cfg) -> list[int]:
+    test = set(scene.test_indices(cfg.scene.test_every))
+    return [i for i in range(len(scene.cameras)) if i not in test]
+
+
+def write_splats(path: Path, merged, scene, cfg, plan, sh_degree: int, lod: str, crop=None,
+                 durable: bool = False) -> int:
+    """The merged model as a standard 3DGS PLY (merger/export.py): SH fitted over the training
+    cameras, the levels of detail they render; `crop` on the plan's ground plane."""
+    from merger.export import cameras_of, export_merged
+    from merger.ply import to_world, write_ply
+    from worker.train import aligned_views
+    cams = cameras_of(aligned_views(scene, plan.T, training_indices(scene, cfg), merged.device))
+    splats = export_merged(merged, cams, plan.T, sh_degree, lod, crop)
+    return write_ply(path, to_world(splats, plan.T), durable=durable)
+
+
 def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: bool = False, journal=None) -> Path:
     """Prune + stitch -> merged/model.pt, gaussians.ply; TSDF -> mesh.ply, mesh_clean.ply. All or nothing."""
     import open3d as o3d
     from merger.merge import merge_blocks, save_merged
-    from merger.ply import neutral_gaussians, to_world, write_ply
     from merger.tsdf import clean, fuse_stream
     run_dir = Path(run_dir)
     out = run_dir / "merged"
@@ -148,8 +164,8 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
     train_idx = list(range(len(scene.cameras)))
     with atomic_dir(out) as tmp:
         save_merged(tmp / "model.pt", merged, plan)
-        n_ply = write_ply(tmp / "gaussians.ply", to_world(neutral_gaussians(merged), plan.T))
         merged.to(driver_device(cfg))
+        n_ply = write_splats(tmp / "gaussians.ply", merged, scene, cfg, plan, cfg.merge.sh_degree, cfg.merge.lod)
         t1 = time.perf_counter()
         with Progress(transient=True, disable=quiet) as prog:
             task = prog.add_task("meshing: surface extent", total=len(train_idx))
@@ -171,6 +187,7 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
         info = {"hash": h, "sources": sources, "anchors": merged.num_anchors, "gaussians": n_ply,
                 "anchors_per_block": {str(i): m.num_anchors for i, m in merged.blocks},
                 "mesh_triangles": len(mesh.triangles), "clean_triangles": len(cm.triangles),
+                "sh_degree": cfg.merge.sh_degree, "lod": cfg.merge.lod,
                 "tsdf": st, "merge_seconds": t1 - t0, "mesh_seconds": time.perf_counter() - t1,
                 "frame": "input world frame (the COLMAP model's)"}
         write_json(tmp / "merge.json", info)
@@ -209,6 +226,22 @@ def _merge_up_to_date(out: Path, h: str, sources: dict) -> bool:
     return True
 
 
+def ply_metrics(path: Path, scene, indices, dev) -> dict:
+    """Test views of the exported PLY through a plain 3DGS render (world frame, SH colour, no
+    decoder): what a splat viewer shows, scored like the model."""
+    from merger.evaluate import image_metrics
+    from merger.export import render_splats
+    from merger.ply import read_ply
+    from worker.device import image_to, mask_to
+    g = read_ply(path)
+    out = {}
+    for i in indices:
+        c = scene.cameras[i]
+        img = render_splats(g, c.viewmat, c.K, c.width, c.height, dev).image
+        out[c.name] = image_metrics(img, image_to(scene.image_u8(i), dev), mask_to(scene.mask_u8(i), dev))
+    return out
+
+
 def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
     import cv2
     import open3d as o3d
@@ -243,6 +276,9 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
     if per:
         m["psnr"] = float(np.mean([x["psnr"] for x in per.values()]))
         m["ssim"] = float(np.mean([x["ssim"] for x in per.values()]))
+        ply = ply_metrics(run_dir / "merged" / "gaussians.ply", scene, test, dev)
+        m["ply_psnr"] = float(np.mean([x["psnr"] for x in ply.values()]))
+        m["ply_ssim"] = float(np.mean([x["ssim"] for x in ply.values()]))
         xy = np.stack([v.center[:2].cpu().numpy() for v in views])
         bd = border_distance(xy, plan)
         cell = np.median([abs(b.bounds.max[0] - b.bounds.min[0]) for b in plan.blocks

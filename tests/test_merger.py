@@ -50,30 +50,39 @@ def test_merge_is_exact_union_of_core_anchors(trained):
     assert len(allxyz) == len(set(allxyz))                  # no anchor kept by two blocks
 
 
-def test_ply_export_renders_like_the_model(trained, tmp_path):
+def test_exported_ply_in_a_plain_3dgs_render_scores_like_the_model(trained, tmp_path):
+    """The PLY as a splat viewer reads it (header names, logit opacity, log scales, SH on world
+    directions from the camera centre), rendered with no decoder from the held-out views: as
+    good as the model's own renders (issue 16: within 0.3 dB). `make demo` measures the same at
+    a size where the levels of detail matter (README)."""
+    from merger.export import render_splats
     from merger.merge import merge_blocks
-    from merger.ply import neutral_gaussians, read_ply, to_world, write_ply
-    from worker.render import rasterize
+    from merger.ply import read_ply
+    from orchestrator.stages import write_splats
+    from worker.losses import psnr
+    from worker.train import aligned_views
     cfg, scene, plan = trained
     merged = merge_blocks(cfg.output, cfg, plan)
-    g = neutral_gaussians(merged)
-    write_ply(tmp_path / "g.ply", to_world(g, plan.T))
-    head = (tmp_path / "g.ply").read_bytes()[:2000].decode(errors="ignore")
-    for f in ("f_dc_0", "f_rest_44", "opacity", "scale_2", "rot_3", "nx"):
-        assert f"property float {f}" in head
-    back = read_ply(tmp_path / "g.ply")
-    cam = scene.cameras[2]
-    vm_w = torch.tensor(cam.viewmat, dtype=torch.float32)
-    K = torch.tensor(cam.K, dtype=torch.float32)
-    t = lambda a: torch.tensor(a, dtype=torch.float32)
-    ply_img = rasterize(t(back["means"]), t(back["quats"]), t(back["scales"]), t(back["opacities"]), t(back["colors"]),
-                        vm_w, K, cam.width, cam.height).image
-    vm_al = torch.tensor(cam.viewmat @ np.linalg.inv(plan.T), dtype=torch.float32)
-    model_img = rasterize(g["means"], g["quats"], g["scales"], g["opacities"], g["colors"], vm_al, K,
-                          cam.width, cam.height).image
-    assert model_img.abs().sum() > 0
-    rel = ((ply_img - model_img).norm() / model_img.norm()).item()
-    assert rel < 1e-3
+    test = scene.test_indices(cfg.scene.test_every)
+    assert test
+    gt = {i: torch.from_numpy(scene.image(i)) for i in test}
+    model = np.mean([psnr(merged.render(v).image, gt[v.index]) for v in aligned_views(scene, plan.T, test)])
+    res = {}
+    for deg, lod in ((3, "auto"), (0, "auto"), (3, "finest")):
+        path = tmp_path / f"{deg}{lod}.ply"
+        n = write_splats(path, merged, scene, cfg, plan, deg, lod)
+        head = path.read_bytes()[:3000].decode(errors="ignore")
+        n_rest = 3 * ((deg + 1) ** 2 - 1)
+        assert f"element vertex {n}" in head and ("property float f_rest_%d" % (n_rest - 1) in head) == (deg > 0)
+        assert "property float f_rest_%d" % n_rest not in head
+        g = read_ply(path)
+        ps = [psnr(render_splats(g, scene.cameras[i].viewmat, scene.cameras[i].K, scene.cameras[i].width,
+                                 scene.cameras[i].height).image, gt[i]) for i in test]
+        res[(deg, lod)] = (n, float(np.mean(ps)))
+    assert res[(3, "auto")][1] > model - 0.3, (model, res)
+    assert res[(0, "auto")][1] > model - 0.3, (model, res)
+    if plan.levels.K > 1:
+        assert res[(3, "finest")][0] > res[(3, "auto")][0], res
 
 
 def gt_frames(scene_dir):

@@ -63,11 +63,19 @@ class AnchorModel(nn.Module):
         keep &= (z > 0.01) & (u > -mw) & (u < width + mw) & (v > -mh) & (v < height + mh)
         return torch.nonzero(keep)[:, 0]
 
-    def decode(self, idx: Tensor, cam_center: Tensor) -> Decoded:
-        xyz, feat = self.xyz[idx], self.anchor_feat[idx]
-        dirs = xyz - cam_center
+    def _mlp_input(self, idx: Tensor, cam_center: Tensor) -> Tensor:
+        """Anchor feature + unit view direction (camera -> anchor): what every decoder sees."""
+        dirs = self.xyz[idx] - cam_center
         dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        h = torch.cat([feat, dirs], -1)
+        return torch.cat([self.anchor_feat[idx], dirs], -1)
+
+    def view_colors(self, idx: Tensor, cam_center: Tensor) -> Tensor:
+        """[A, n, 3] colour of every offset (kept or not) seen from `cam_center` (SH fitting)."""
+        return torch.sigmoid(self.mlp_color(self._mlp_input(idx, cam_center))).reshape(-1, self.n_offsets, 3)
+
+    def decode(self, idx: Tensor, cam_center: Tensor) -> Decoded:
+        xyz = self.xyz[idx]
+        h = self._mlp_input(idx, cam_center)
         n = self.n_offsets
         op = torch.tanh(self.mlp_opacity(h))                     # [A,n]
         mask = op > 0

@@ -1,0 +1,82 @@
+"""Export conventions a splat viewer depends on: the SH basis (against gsplat's own PyTorch
+reference), the PLY's f_rest layout (as 3DGS's loader reshapes it), and the SH fit recovering a
+known view-dependent colour."""
+import numpy as np
+import pytest
+import torch
+
+
+@pytest.mark.parametrize("degree", [0, 1, 2, 3])
+def test_sh_basis_matches_gsplat_reference(degree):
+    from gsplat.cuda._torch_impl import _spherical_harmonics
+    from merger.sh import eval_sh, n_coeffs
+    g = torch.Generator().manual_seed(degree)
+    dirs = torch.randn(500, 3, generator=g, dtype=torch.float64) * 3
+    coeffs = torch.randn(500, n_coeffs(degree), 3, generator=g, dtype=torch.float64)
+    ref = (_spherical_harmonics(degree, dirs, coeffs) + 0.5).clamp_min(0)
+    assert torch.allclose(eval_sh(coeffs, dirs), ref, atol=1e-10)
+
+
+def test_ply_sh_layout_is_what_3dgs_loads(tmp_path):
+    """3DGS's loader: f_dc_0..2 is band 0; f_rest_* sorted by index, reshaped (N, 3, B-1): all
+    red coefficients first. Read here by property name from the raw file, as it does."""
+    from merger.ply import read_ply, write_ply
+    rng = np.random.default_rng(0)
+    N, B = 7, 16
+    sh = rng.normal(size=(N, B, 3))
+    g = {"means": rng.normal(size=(N, 3)), "quats": np.tile([1.0, 0, 0, 0], (N, 1)),
+         "scales": np.full((N, 3), 0.1), "opacities": np.full(N, 0.5), "sh": sh}
+    write_ply(tmp_path / "a.ply", g)
+    raw = (tmp_path / "a.ply").read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    props = [l.split()[-1].decode() for l in raw[:end].splitlines() if l.startswith(b"property")]
+    assert len([p for p in props if p.startswith("f_rest_")]) == 45
+    arr = np.frombuffer(raw[end:], "<f4").reshape(N, len(props))
+    col = {p: arr[:, i] for i, p in enumerate(props)}
+    extra = np.stack([col[f"f_rest_{i}"] for i in range(45)], 1).reshape(N, 3, B - 1)
+    assert np.allclose(extra.transpose(0, 2, 1), sh[:, 1:], atol=1e-6)
+    assert np.allclose(np.stack([col[f"f_dc_{i}"] for i in range(3)], 1), sh[:, 0], atol=1e-6)
+    assert np.allclose(read_ply(tmp_path / "a.ply")["sh"], sh, atol=1e-6)
+
+
+class _ToyModel:
+    """One anchor, two offsets, colour a known degree-1 function of the view direction."""
+    n_offsets = 2
+
+    def __init__(self, true_sh):
+        self.xyz = torch.zeros(1, 3)
+        self.true = true_sh                                  # [2, 4, 3]
+
+    def view_colors(self, idx, cam_center):
+        from merger.sh import eval_sh
+        d = (self.xyz[idx] - cam_center).expand(len(idx), 3)
+        return torch.stack([eval_sh(self.true[k][None].expand(len(idx), -1, -1), d) for k in range(2)], 1)
+
+
+def test_sh_fit_recovers_a_view_dependent_colour():
+    from merger.export import Camera, fit_sh
+    from merger.sh import eval_sh
+    g = torch.Generator().manual_seed(1)
+    true = torch.randn(2, 4, 3, generator=g) * 0.1
+    true[:, 0] = 0.2
+    m = _ToyModel(true)
+    cams = []
+    for k in range(24):                                   # cameras on a cone above the anchor
+        a = 2 * np.pi * k / 24
+        c = torch.tensor([10 * np.cos(a), 10 * np.sin(a), 15.0 + 3 * np.sin(3 * a)], dtype=torch.float32)
+        cams.append(Camera(c, torch.eye(4), torch.eye(3), 1, 1))
+    import merger.export as ex
+    see_all = lambda xyz, cam: torch.ones(len(xyz), dtype=torch.bool)
+    orig, ex._sees = ex._sees, see_all
+    try:
+        # R_world: a 90 degree turn about z between the model's frame and the world's
+        R = torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+        fitted = fit_sh(m, torch.tensor([0]), cams, torch.tensor([[0.0, 0, -1]]), R, 1, ridge=1e-6)[0]
+    finally:
+        ex._sees = orig
+    # colours the fit predicts on world directions equal the model's for new model-frame views
+    for c in (torch.tensor([3.0, -4, 12]), torch.tensor([-6.0, 2, 14])):
+        d_model = -c[None]
+        want = m.view_colors(torch.tensor([0]), c)[0]
+        got = torch.stack([eval_sh(fitted[k][None], d_model @ R.T) for k in range(2)])[:, 0]
+        assert torch.allclose(got, want, atol=1e-3), (got, want)

@@ -1,5 +1,6 @@
 """Evaluation: test-view renders (appearance off) with PSNR / SSIM, mesh precision / recall /
-F-score / Chamfer against a ground-truth mesh (CityGaussian V2 protocol), and a seam metric."""
+F-score / Chamfer against a ground-truth mesh (CityGaussian V2 protocol), overall and for walls
+and for roofs + ground apart, and a seam metric."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,15 +9,39 @@ import torch
 from worker.losses import psnr, ssim
 
 
-def sample_mesh(mesh, n: int, seed: int = 0) -> np.ndarray:
+def sample_mesh(mesh, n: int, seed: int = 0, faces: bool = False):
+    """n points uniform over the surface (area-weighted); with `faces`, also each one's triangle."""
     V = np.asarray(mesh.vertices); F = np.asarray(mesh.triangles)
     if len(F) == 0:
-        return np.zeros((0, 3))
+        return (np.zeros((0, 3)), np.zeros(0, np.int64)) if faces else np.zeros((0, 3))
     a = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
     rng = np.random.default_rng(seed)
     t = rng.choice(len(F), n, p=a / a.sum())
     b = rng.dirichlet([1, 1, 1], n)
-    return (V[F[t]] * b[:, :, None]).sum(1)
+    p = (V[F[t]] * b[:, :, None]).sum(1)
+    return (p, t) if faces else p
+
+
+# a face is a wall when its normal is within 20 degrees of horizontal, a roof or ground within
+# 25 degrees of vertical (the frame's z is up: the plan's aligned frame)
+WALL_MAX_NZ, FLAT_MIN_NZ = float(np.sin(np.radians(20))), float(np.cos(np.radians(25)))
+
+
+def face_classes(mesh) -> np.ndarray:
+    """Per triangle: 0 wall, 1 roof / ground, 2 slope (neither)."""
+    V = np.asarray(mesh.vertices); F = np.asarray(mesh.triangles)
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    nz = np.abs(n[:, 2]) / np.maximum(np.linalg.norm(n, axis=1), 1e-300)
+    return np.where(nz <= WALL_MAX_NZ, 0, np.where(nz >= FLAT_MIN_NZ, 1, 2))
+
+
+def _closest_face(mesh, pts: np.ndarray) -> np.ndarray:
+    import open3d as o3d
+    if len(pts) == 0:
+        return np.zeros(0, np.int64)
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    return rs.compute_closest_points(o3d.core.Tensor(pts.astype(np.float32)))["primitive_ids"].numpy().astype(np.int64)
 
 
 def _dist_to_mesh(mesh, pts: np.ndarray) -> np.ndarray:
@@ -62,11 +87,13 @@ def mesh_metrics(mesh, gt, region_lo: np.ndarray, region_hi: np.ndarray, n: int 
                  cams=None) -> dict:
     """Both meshes in the same frame; GT samples are cropped to the observed region (box) and,
     given `cams` [(K, viewmat, w, h)], to what the cameras see."""
-    g = sample_mesh(gt, n * 4, seed)
-    g = g[np.all((g >= region_lo) & (g <= region_hi), 1)]
+    g, gf = sample_mesh(gt, n * 4, seed, faces=True)
+    inside = np.all((g >= region_lo) & (g <= region_hi), 1)
+    g, gf = g[inside], gf[inside]
     if cams is not None:
-        g = g[visible_from(gt, g, cams)]
-    g = g[:n]
+        vis = visible_from(gt, g, cams)
+        g, gf = g[vis], gf[vis]
+    g, gf = g[:n], gf[:n]
     p = sample_mesh(mesh, n, seed + 1)
     p = p[np.all((p >= region_lo) & (p <= region_hi), 1)]
     d_pg = _dist_to_mesh(gt, p)          # precision: predicted -> GT
@@ -81,6 +108,18 @@ def mesh_metrics(mesh, gt, region_lo: np.ndarray, region_hi: np.ndarray, n: int 
         out[f"precision@{name}"], out[f"recall@{name}"] = P, R
         out[f"fscore@{name}"] = 2 * P * R / (P + R) if P + R > 0 else 0.0
         out[f"threshold@{name}"] = t
+    # walls and roofs / ground apart (at tau): recall over the GT samples of the class, precision
+    # over the predicted samples whose nearest GT face is of the class
+    cls = face_classes(gt)
+    g_cls, p_cls = cls[gf], cls[_closest_face(gt, p)] if len(p) else np.zeros(0, np.int64)
+    for k, name in ((0, "walls"), (1, "flat")):
+        gm, pm = g_cls == k, p_cls == k
+        R = float((d_gp[gm] < tau).mean()) if gm.any() else None
+        P = float((d_pg[pm] < tau).mean()) if pm.any() else None
+        out[f"recall@tau_{name}"], out[f"precision@tau_{name}"] = R, P
+        out[f"fscore@tau_{name}"] = 2 * P * R / (P + R) if P is not None and R is not None and P + R > 0 else (
+            0.0 if P is not None and R is not None else None)
+        out[f"n_gt_{name}"] = int(gm.sum())
     return out
 
 

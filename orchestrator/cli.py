@@ -235,11 +235,18 @@ def _summary(out: dict):
     if m.get("psnr") is not None:
         typer.echo(f"test views      PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f} "
                    f"({len(m['views'])} views, renders in {rd / 'eval' / 'renders'})")
+        if m.get("ply_psnr") is not None:
+            typer.echo(f"exported PLY    PSNR {m['ply_psnr']:.2f} dB, SSIM {m['ply_ssim']:.3f} (the same views "
+                       f"through a plain 3DGS render of gaussians.ply, as a splat viewer shows it)")
     if "mesh" in m:
         mm = m["mesh"]
         ch = f"{mm['chamfer']:.3f}" if mm.get("chamfer") is not None else "n/a"
         typer.echo(f"mesh vs GT      F-score {mm['fscore@tau']:.3f} at tau={mm['tau']:.3f} "
                    f"(P {mm['precision@tau']:.3f}, R {mm['recall@tau']:.3f}), Chamfer {ch}")
+        f3 = lambda x: "n/a" if x is None else f"{x:.3f}"
+        typer.echo(f"  walls         F {f3(mm.get('fscore@tau_walls'))} (P {f3(mm.get('precision@tau_walls'))}, "
+                   f"R {f3(mm.get('recall@tau_walls'))});  roofs + ground F {f3(mm.get('fscore@tau_flat'))} "
+                   f"(P {f3(mm.get('precision@tau_flat'))}, R {f3(mm.get('recall@tau_flat'))})")
     typer.echo(f"metrics         {rd / 'metrics.json'}")
 
 

@@ -80,3 +80,24 @@ def test_sh_fit_recovers_a_view_dependent_colour():
         want = m.view_colors(torch.tensor([0]), c)[0]
         got = torch.stack([eval_sh(fitted[k][None], d_model @ R.T) for k in range(2)])[:, 0]
         assert torch.allclose(got, want, atol=1e-3), (got, want)
+
+
+def test_mesh_metrics_score_walls_and_roofs_apart():
+    """A box on the ground as ground truth; a reconstruction with roof and ground but no walls:
+    the flat faces are recalled, the walls are not, and the overall figure hides it."""
+    import open3d as o3d
+    from merger.evaluate import face_classes, mesh_metrics
+    ground = o3d.geometry.TriangleMesh.create_box(40, 40, 0.01).translate((-20, -20, -0.01))
+    box = o3d.geometry.TriangleMesh.create_box(10, 10, 10).translate((-5, -5, 0))
+    gt = ground + box
+    cls = face_classes(box)
+    assert (cls == 0).sum() == 8 and (cls == 1).sum() == 4           # 4 walls, top and bottom
+    roof = o3d.geometry.TriangleMesh.create_box(10, 10, 0.01).translate((-5, -5, 10))
+    pred = ground + roof
+    m = mesh_metrics(pred, gt, np.array([-19.0, -19, -1]), np.array([19.0, 19, 11]), n=20000)
+    assert m["n_gt_walls"] > 1000 and m["n_gt_flat"] > 1000
+    assert m["recall@tau_walls"] < 0.15                            # only samples at the edges
+    assert m["recall@tau_flat"] > 0.9 and m["precision@tau_flat"] > 0.9
+    assert m["recall@tau"] > m["recall@tau_walls"] + 0.5
+    full = mesh_metrics(gt, gt, np.array([-19.0, -19, -1]), np.array([19.0, 19, 11]), n=20000)
+    assert full["fscore@tau_walls"] > 0.95 and full["fscore@tau_flat"] > 0.95

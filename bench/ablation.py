@@ -1,84 +1,120 @@
-"""Geometry-loss ablation and block quality (issue 5): the demo scene as one block, trained on
-the CPU with the demo config, with and without the local (depth-normal) and multi-view (NCC +
-reprojection) losses. Test views, appearance off: PSNR, median absolute depth error (also as a
-fraction of the scene's depth range) and median normal error against the ground-truth mesh.
-One JSON line per variant. `--iterations N` overrides the demo's iteration count."""
+"""Ablation (issue 16): the demo run (configs/demo.yaml: 2x2 blocks, 1,000 iterations, CPU)
+once in full and once with each component switched off, every run through the CLI into its own
+folder. One JSON line per variant: test PSNR / SSIM of the model and of the exported PLY, median
+depth and normal error of the test renders against the ground-truth mesh (all pixels, and wall
+pixels), mesh F-score at tau overall / walls / roofs + ground, Gaussians, wall time.
+
+    .venv/bin/python bench/ablation.py                      # every variant (about 10 min each)
+    .venv/bin/python bench/ablation.py --only full no_local --out /tmp/abl
+    .venv/bin/python bench/ablation.py --only full --set train.lambda_local=0.05 --tag local005
+
+Finished variants are reused from their run folders (delete one to train it again)."""
+from __future__ import annotations
+
 import argparse
 import json
+import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+VARIANTS = {
+    "full": [],
+    "no_appearance": ["train.appearance_dim=0"],
+    "no_flatten": ["train.lambda_flatten=0"],
+    "no_local": ["train.lambda_local=0"],
+    "no_multiview": ["train.lambda_ncc=0", "train.lambda_geo=0"],
+    "one_lod": None,          # one level at the full run's finest voxel: filled in from its plan
+}
 
-def main():
+
+def geometry(run: Path) -> dict:
+    """Median depth / normal error of the merged model's test renders against ray-cast ground
+    truth, over all covered pixels and over wall pixels (GT normal within 20 deg of horizontal)."""
     import open3d as o3d
+    import torch
     from core.config import load_config
-    from core.demo_scene import DemoSpec, write_demo_scene
     from core.scene import scene_from_config
-    from merger.evaluate import geometry_errors
+    from merger.evaluate import WALL_MAX_NZ
+    from merger.merge import load_merged
     from merger.tsdf import raycast_depth
-    from orchestrator.stages import stage_plan
-    from worker.checkpoint import load
-    from worker.losses import psnr
-    from worker.model import AnchorModel
-    from worker.train import aligned_views, level_fn, render_view, train_block
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--iterations", type=int, default=None)
-    ap.add_argument("--out", default="/tmp/giga_ablation")
-    args = ap.parse_args()
-    if not (ROOT / ".demo/scene/demo.json").exists():
-        write_demo_scene(ROOT / ".demo/scene", DemoSpec())
-    cfg = load_config(ROOT / "configs" / "demo.yaml")
-    cfg.partition.cells = (1, 1)
-    if args.iterations:
-        cfg.train.iterations = args.iterations
-    torch.set_num_threads(2)
-    out = Path(args.out)
-    cfg.output = out
-    scene = scene_from_config(cfg)
-    plan = stage_plan(cfg, scene, out, quiet=True)
+    from planner.plan import load_plan
+    from worker.train import aligned_views
+    cfg = load_config(run / "config.yaml")
+    scene, plan = scene_from_config(cfg, check_images=False), load_plan(run)
+    merged = load_merged(run / "merged" / "model.pt", cfg)
     gt = o3d.io.read_triangle_mesh(str(cfg.scene.gt_mesh))
     gt.transform(plan.T)
     rs = o3d.t.geometry.RaycastingScene()
     rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(gt))
-    views = aligned_views(scene, plan.T, scene.test_indices(cfg.scene.test_every))
-    gts = [raycast_depth(rs, v.K.numpy().astype(np.float64), v.viewmat.numpy().astype(np.float64), v.width, v.height)
-           for v in views]
-    allz = np.concatenate([z[z > 0] for z, _ in gts])
-    depth_range = float(np.percentile(allz, 99) - np.percentile(allz, 1))
-    for name, over in (("with_geometry_losses", {}),
-                       ("without_geometry_losses", {"lambda_local": 0.0, "lambda_ncc": 0.0, "lambda_geo": 0.0})):
-        c = cfg.model_copy(deep=True)
-        for k, v in over.items():
-            setattr(c.train, k, v)
+    de, ne, dw, nw = [], [], [], []
+    with torch.no_grad():
+        for v in aligned_views(scene, plan.T, scene.test_indices(cfg.scene.test_every)):
+            vm = v.viewmat.numpy().astype(np.float64)
+            z, n = raycast_depth(rs, v.K.numpy().astype(np.float64), vm, v.width, v.height)
+            out = merged.render(v)
+            d, a = out.depth[..., 0].numpy(), out.alpha[..., 0].numpy()
+            nr = out.normal.numpy()
+            nr = nr / np.maximum(np.linalg.norm(nr, axis=-1, keepdims=True), 1e-12)
+            ok = (z > 0) & (a > 0.5) & (d > 0)
+            wall = ok & (np.abs((n @ vm[:3, :3])[..., 2]) <= WALL_MAX_NZ)     # GT normal in the aligned frame
+            err = np.abs(d - z)
+            ang = np.degrees(np.arccos(np.clip((nr * n).sum(-1), -1, 1)))
+            de.append(err[ok]); ne.append(ang[ok]); dw.append(err[wall]); nw.append(ang[wall])
+    med = lambda x: round(float(np.median(np.concatenate(x))), 4) if sum(map(len, x)) else None
+    return {"depth_err_m": med(de), "normal_err_deg": med(ne), "wall_depth_err_m": med(dw),
+            "wall_normal_err_deg": med(nw)}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", nargs="*", default=None, help=f"variants to run (of {', '.join(VARIANTS)})")
+    ap.add_argument("--set", dest="sets", action="append", default=[], help="extra --set for every variant")
+    ap.add_argument("--tag", default="", help="suffix of the run folders (for experiments with --set)")
+    ap.add_argument("--out", type=Path, default=Path("/tmp/giga_ablation"))
+    ap.add_argument("--results", type=Path, default=None, help="append the JSON lines to this file")
+    a = ap.parse_args()
+    names = a.only or list(VARIANTS)
+    for name in names:
+        if name not in VARIANTS:
+            sys.exit(f"--only: unknown variant {name!r} (known: {', '.join(VARIANTS)})")
+    cli = [sys.executable, "-m", "orchestrator.cli"]
+    subprocess.run(cli + ["demo-scene", str(ROOT / ".demo" / "scene")], cwd=ROOT, check=True,
+                   capture_output=True) if not (ROOT / ".demo/scene/demo.json").exists() else None
+    for name in names:
+        sets = VARIANTS[name]
+        if sets is None:           # one level of detail, as fine as the full run's finest
+            full = a.out / f"full{a.tag}"
+            if not (full / "plan" / "plan.json").is_file():
+                subprocess.run(cli + ["plan", str(ROOT / "configs" / "demo.yaml"), "--out", str(full)]
+                               + sum((["--set", s] for s in a.sets), []), cwd=ROOT, check=True, capture_output=True)
+            lv = json.loads((full / "plan" / "plan.json").read_text())["levels"]
+            sets = ["partition.levels=1", f"partition.v0={lv['v0'] / lv['fork'] ** (lv['K'] - 1)}"]
+        run = a.out / f"{name}{a.tag}"
         t0 = time.perf_counter()
-        folder = out / name
-        if (folder / "ckpt.pt").exists() and not (folder / "result.json").exists():
-            (folder / "ckpt.pt").unlink()
-        if not (folder / "result.json").exists():
-            train_block(out / "plan", 0, scene, c, folder)
-        secs = time.perf_counter() - t0
-        ck = load(folder / "ckpt.pt")
-        model = AnchorModel.from_state(ck["model"], c.train.feat_dim, c.train.n_offsets)
-        lf = level_fn(plan.lv())
-        ps, de, ne = [], [], []
-        with torch.no_grad():
-            for v, (z, n) in zip(views, gts):
-                _, o = render_view(model, v, lf)
-                ps.append(psnr(o.image, torch.from_numpy(scene.image(v.index))))
-                g = geometry_errors(o, z, n)
-                de.append(g["depth_abs"]); ne.append(g["normal_deg"])
-        print(json.dumps({"bench": "ablation", "variant": name, "iterations": c.train.iterations,
-                          "test_psnr": round(float(np.mean(ps)), 2), "depth_abs_m": round(float(np.median(de)), 4),
-                          "depth_err_pct_of_range": round(100 * float(np.median(de)) / depth_range, 3),
-                          "normal_err_deg": round(float(np.median(ne)), 2), "depth_range_m": round(depth_range, 2),
-                          "train_seconds": round(secs, 1), "anchors": model.num_anchors}), flush=True)
+        p = subprocess.run(cli + ["run", str(ROOT / "configs" / "demo.yaml"), "--out", str(run), "-q"]
+                           + sum((["--set", s] for s in sets + a.sets), []), cwd=ROOT, capture_output=True, text=True)
+        if p.returncode != 0:
+            sys.exit(f"{name}: run failed (exit {p.returncode}):\n{p.stdout[-2000:]}{p.stderr[-2000:]}")
+        m = json.loads((run / "metrics.json").read_text())
+        mm = m.get("mesh", {})
+        r3 = lambda x: None if x is None else round(x, 3)
+        row = {"bench": "ablation", "variant": name, "set": sets + a.sets, "iterations": 1000,
+               "psnr": r3(m.get("psnr")), "ssim": r3(m.get("ssim")), "ply_psnr": r3(m.get("ply_psnr")),
+               **geometry(run),
+               "fscore": r3(mm.get("fscore@tau")), "fscore_walls": r3(mm.get("fscore@tau_walls")),
+               "recall_walls": r3(mm.get("recall@tau_walls")), "fscore_flat": r3(mm.get("fscore@tau_flat")),
+               "tau_m": r3(mm.get("tau")), "gaussians": m.get("gaussians"),
+               "seconds": round(time.perf_counter() - t0, 1), "run": str(run)}
+        print(json.dumps(row), flush=True)
+        if a.results:
+            with open(a.results, "a") as f:
+                f.write(json.dumps(row) + "\n")
 
 
 if __name__ == "__main__":

@@ -81,6 +81,8 @@ class TrainCfg(Strict):
     lambda_ncc: float = 0.15
     lambda_geo: float = 0.03
     multiview_from: float = Field(0.35, description="fraction of iterations where the multi-view losses start")
+    multiview_every: PosInt = Field(2, description="multi-view losses every k-th iteration")
+    multiview_pixels: PosInt = Field(2048, description="reference pixels sampled for the multi-view losses")
     coverage: bool = Field(False, description="seed anchors where the sparse model leaves pixels of training "
                                               "views unexplained (forest, water, grass: few SfM points); on in "
                                               "configs/brighton_beach.yaml, off by default (see the README)")

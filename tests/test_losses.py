@@ -90,3 +90,23 @@ def test_reprojection_error_zero_for_consistent_depths():
     assert err.max() < 1e-4
     err2 = reprojection_errors(d_ref, d_nbr * 1.1, pix, K, K, R, t)
     assert err2.median() > 0.3          # ~ 10% of the 4.8 px disparity
+
+
+def test_weighted_geo_discounts_occlusion_and_has_the_right_gradient():
+    from worker.losses import weighted_geo
+    err = torch.full((100,), 0.2, dtype=torch.float64)
+    ok = torch.ones(100, dtype=torch.bool)
+    assert torch.isclose(weighted_geo(err, ok), torch.tensor(0.2, dtype=torch.float64))   # constant: the mean
+    err2 = err.clone(); err2[:10] = 0.9                 # 10 % occluded pixels
+    plain = torch.where(ok, err2, 0.0).sum() / 100
+    w = weighted_geo(err2, ok)
+    assert 0.2 < w < plain                              # pulled towards the consistent pixels
+    ok2 = ok.clone(); ok2[:10] = False
+    assert torch.isclose(weighted_geo(err2, ok2), torch.tensor(0.2, dtype=torch.float64))
+    assert weighted_geo(err2, torch.zeros_like(ok)) == 0            # nothing kept: 0, not NaN
+    x = (torch.rand(50, dtype=torch.float64) * 0.9).requires_grad_()
+    keep = torch.rand(50) > 0.3
+    # the weights are constants: d/dx sum(w x) / sum(w) = w / sum(w)
+    weighted_geo(x, keep).backward()
+    wt = torch.where(keep, torch.exp(-x.detach()), torch.zeros(()).double())
+    assert torch.allclose(x.grad, wt / wt.sum())

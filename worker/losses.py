@@ -96,6 +96,14 @@ def local_consistency_loss(normal: Tensor, depth: Tensor, K: Tensor, gt: Tensor,
     return (w * (n_r - n_d).abs().sum(-1, keepdim=True)).sum() / valid.sum().clamp_min(1)
 
 
+def weighted_geo(err: Tensor, ok: Tensor) -> Tensor:
+    """PGSR's multi-view geometric term: forward-backward reprojection errors weighted by
+    exp(-error) (detached), over the pixels `ok` keeps; a large error is most likely occlusion in
+    the neighbour, which the weight discounts. Masked sums, no data-dependent branch."""
+    w = torch.where(ok, torch.exp(-err).detach(), 0.0)
+    return (w * torch.where(ok, err, 0.0)).sum() / w.sum().clamp_min(1e-6)
+
+
 def relative_pose(vm_ref: Tensor, vm_nbr: Tensor):
     """R, t mapping reference-camera coordinates to neighbour-camera coordinates."""
     M = vm_nbr @ torch.linalg.inv(vm_ref)

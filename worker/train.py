@@ -27,7 +27,7 @@ from .coverage import seed_from_projection, seed_from_render
 from .densify import DensifyStats, grow_and_prune
 from .device import describe, image_to, mask_to, resolve_device
 from .losses import (flatten_loss, local_consistency_loss, masked_mean, ncc_errors, plane_homography, psnr,
-                     relative_pose, reprojection_errors, ssim)
+                     relative_pose, reprojection_errors, ssim, weighted_geo)
 from .model import AnchorModel
 from .optim import make_optimizer, set_lr
 from .render import rasterize
@@ -108,14 +108,13 @@ def multiview_loss(model, ref: View, nbr: View, out_r, level_of, gt_r, gt_n, cfg
     if len(ys) < 16:
         zero = out_r.image.sum() * 0
         return zero, {}
-    pick = torch.randperm(len(ys), generator=gen)[:2048].to(ys.device)
+    pick = torch.randperm(len(ys), generator=gen)[:cfg.multiview_pixels].to(ys.device)
     pix = torch.stack([xs[pick], ys[pick]], -1)
     R, t = relative_pose(ref.viewmat, nbr.viewmat)
     err = reprojection_errors(out_r.depth, out_n.depth, pix, ref.K, nbr.K, R, t)
     geo_ok = err < 1.0
     w = torch.exp(-err).detach()
-    # masked means without a data-dependent branch: empty masks give 0
-    geo = torch.where(geo_ok, err, 0.0).sum() / geo_ok.sum().clamp_min(1)
+    geo = weighted_geo(err, geo_ok)
     N = out_r.normal[pix[:, 1], pix[:, 0]]
     nn_ = N.norm(dim=-1).clamp_min(1e-9)
     n = N / nn_[:, None]
@@ -259,7 +258,7 @@ class BlockTrainer:
             loss = loss + tc.lambda_local * ll
             terms["local"] = ll.detach()
         nb = self.nbrs[slot]
-        if it >= self.mv_from and (tc.lambda_ncc > 0 or tc.lambda_geo > 0) and nb and it % 2 == 0:
+        if it >= self.mv_from and (tc.lambda_ncc > 0 or tc.lambda_geo > 0) and nb and it % tc.multiview_every == 0:
             j = nb[int(torch.randint(len(nb), (1,), generator=self.gen))]
             nv = self.views[j]
             lm, mt = multiview_loss(self.model, v, nv, out, self.level_of, gt, self.image(nv.index), tc, self.gen,

@@ -198,3 +198,27 @@ def test_planner_and_training_use_one_level_rule():
     lv = Levels(K=5, v0=4.0, fork=2, d_min=5.0, d_max=160.0)
     d = np.geomspace(1.0, 400.0, 2001)
     assert np.array_equal(lv.level_for(d), level_fn(lv)(torch.from_numpy(d)).numpy())
+
+
+def test_growth_stops_at_the_anchor_cap_keeping_the_largest_gradients():
+    m = model_at([[0.5, 0.5, 0.5], [5.5, 0.5, 0.5], [9.5, 9.5, 0.5]], [0, 0, 0])
+    with torch.no_grad():          # each anchor's offsets reach 4 new level-0 voxels along x
+        for k in range(4):
+            m.offsets[:, k] = torch.tensor([k + 1.0, 0, 0])
+    opt = make_optimizer(m, None)
+    one = Levels(K=1, v0=1.0, fork=2, d_min=5.0, d_max=40.0)        # level 0 only: no finer candidates
+
+    def stats(scale):
+        st = DensifyStats(m.num_anchors, 4)
+        st.denom[:] = 100; st.anchor_denom[:] = 100; st.opacity[:] = 50
+        st.grad[:] = 100 * 1e-3 * scale
+        return st
+    g = torch.zeros(3, 4); g[1] = torch.tensor([1.0, 2.0, 3.0, 4.0]); g[0] = 0.5; g[2] = 0.6
+    info = grow_and_prune(m, opt, stats(g), one, every=100, grad_threshold=2e-4, prune_opacity=0.005,
+                          min_anchors=1, max_anchors=5)
+    assert info["grown"] == 2 and m.num_anchors == 5
+    new = sorted(tuple(x) for x in m.xyz[3:].tolist())
+    assert new == [(8.5, 0.5, 0.5), (9.5, 0.5, 0.5)]        # anchor 1's two largest gradients
+    info = grow_and_prune(m, opt, stats(torch.ones(5, 4)), one, every=100, grad_threshold=2e-4,
+                          prune_opacity=0.005, min_anchors=1, max_anchors=5)
+    assert info["grown"] == 0 and m.num_anchors == 5         # full: nothing grows

@@ -61,8 +61,9 @@ def _not_in(keys: torch.Tensor, existing: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_threshold: float,
-                   prune_opacity: float, min_anchors: int = 16) -> dict:
-    """One densification step. Returns counts of grown and pruned anchors."""
+                   prune_opacity: float, min_anchors: int = 16, max_anchors: int | None = None) -> dict:
+    """One densification step. Returns counts of grown and pruned anchors. With `max_anchors`,
+    growth fills only the room left below it, with the candidates of largest gradient."""
     K, fork, v0 = levels.K, levels.fork, levels.v0
     A = model.num_anchors
     ok = stats.denom > every * 0.4
@@ -70,7 +71,7 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
     lev = model.level
     sc = torch.exp(model.scaling.data)
     pos = model.xyz[:, None] + model.offsets.data * sc[:, None, :3]          # [A,n,3]
-    new_xyz, new_lev, new_feat = [], [], []
+    new_xyz, new_lev, new_feat, new_score = [], [], [], []
     existing = {l: levels.keys(model.xyz[lev == l], l) for l in range(K)}   # the planner's lattice
     for dl, mult in ((0, 1.0), (1, 2.0)):
         thr = grad_threshold * mult * (fork ** (0.2 * lev.float()))
@@ -93,9 +94,15 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
             new_xyz.append(levels.centres(uk[fresh], l))
             new_lev.append(torch.full((int(fresh.sum()),), l, dtype=torch.long, device=uk.device))
             new_feat.append(model.anchor_feat.data[a_idx[sel][first[fresh]]])
+            new_score.append(mean_grad[a_idx[sel][first[fresh]], o_idx[sel][first[fresh]]])
     grown = 0
     if new_xyz:
         xyz, lv, ft = torch.cat(new_xyz), torch.cat(new_lev), torch.cat(new_feat)
+        room = len(xyz) if max_anchors is None else max(0, max_anchors - A)
+        if room < len(xyz):
+            top = torch.argsort(torch.cat(new_score), descending=True)[:room]
+            xyz, lv, ft = xyz[top], lv[top], ft[top]
+    if new_xyz and len(xyz):
         rows = model.extend(xyz, lv, ft, v0 / fork ** lv.float())
         replace_rows(opt, model, None, rows)
         grown = len(xyz)

@@ -158,6 +158,8 @@ class BlockTrainer:
         core = [names[n] for n in self.block.core_cameras if names[n] in test]
         self.test_idx = core + [i for i in cam_idx if i in test and i not in core]
         self.n_core_test = len(core)
+        # memory per block stays bounded however long it trains (issue 12)
+        self.max_anchors = self.tc.max_anchors or max(1024, 4 * self.block.train_anchors)
         views = aligned_views(scene, self.plan.T, train_idx)
         self.nbrs = neighbours(views)
         self.views = [v.to(self.device) for v in views]
@@ -272,7 +274,7 @@ class BlockTrainer:
         self.opt.zero_grad(set_to_none=True)
         if self.d_from < it < self.d_until and it % tc.densify_every == 0:
             grow_and_prune(self.model, self.opt, self.stats, self.levels, tc.densify_every,
-                           tc.grad_threshold, tc.prune_opacity)
+                           tc.grad_threshold, tc.prune_opacity, max_anchors=self.max_anchors)
             # holes left after the first half of densification get no more seeds: by then what
             # stays thin is semi-transparent canopy that growth and pruning shape, and seeding it
             # again only adds anchors (and render time)

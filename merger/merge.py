@@ -40,18 +40,12 @@ class Merged:
         self.blocks = [(i, m.to(device)) for i, m in self.blocks]
         return self
 
-    def decode(self, center: torch.Tensor, viewmat=None, K=None, width=None, height=None, level_of=None,
-               direction_from=None):
-        """Decoded Gaussians of all blocks for a camera; with `viewmat=None`, every anchor of every
-        level, seen from the per-anchor points `direction_from(xyz)`."""
+    def decode(self, center: torch.Tensor, viewmat, K, width: int, height: int, level_of):
+        """Decoded Gaussians of all blocks for a camera (each block with its own decoders)."""
         parts = []
         for _, m in self.blocks:
-            if viewmat is not None:
-                idx = m.visible_anchors(center, viewmat, K, width, height, level_of)
-            else:
-                idx = torch.arange(m.num_anchors, device=m.xyz.device)   # every anchor, every level
-            dec = m.decode(idx, center if direction_from is None else direction_from(m.xyz[idx]))
-            parts.append(dec)
+            idx = m.visible_anchors(center, viewmat, K, width, height, level_of)
+            parts.append(m.decode(idx, center))
         cat = lambda k: torch.cat([getattr(p, k) for p in parts]) if parts else torch.zeros(0)
         return {k: cat(k) for k in ("means", "quats", "scales", "opacities", "colors")}
 

@@ -76,6 +76,9 @@ class TrainCfg(Strict):
     lambda_app_ssim: float = 0.25
     lambda_flatten: float = 100.0
     flatten_from: float = Field(0.1, description="fraction of iterations where the flatten loss starts (then ramps over as long again)")
+    lambda_normal_prior: float = Field(0.05, description="weight of the SfM surface-normal prior on the "
+                                       "Gaussians' flat axis (fades to 0 at normal_prior_until); 0 = off")
+    normal_prior_until: float = Field(0.5, gt=0, le=1, description="fraction of iterations where the prior ends")
     lambda_local: float = 0.015
     local_from: float = Field(0.25, description="fraction of iterations where the local loss starts")
     lambda_ncc: float = 0.15

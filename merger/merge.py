@@ -60,8 +60,9 @@ def prune_to_cell(model: AnchorModel, bounds) -> AnchorModel:
     cell = (tuple(bounds.min), tuple(bounds.max))
     keep = torch.from_numpy(in_cell(model.xyz[:, :2].cpu().numpy().astype(np.float64), cell)).to(model.xyz.device)
     state = {k: v for k, v in model.state_dict().items()}
-    for k in ("xyz", "level", "anchor_feat", "scaling", "offsets"):
-        state[k] = state[k][keep]
+    for k in ("xyz", "level", "normal", "anchor_feat", "scaling", "offsets"):
+        if k in state:
+            state[k] = state[k][keep]
     return AnchorModel.from_state(state, model.feat_dim, model.n_offsets)
 
 

@@ -69,3 +69,23 @@ def build_anchors(points: np.ndarray, levels: Levels):
         xyz.append(levels.centres(u, i))
         lev.append(np.full(len(u), i, np.int8))
     return np.concatenate(xyz), np.concatenate(lev)
+
+
+def anchor_normals(xyz: np.ndarray, points: np.ndarray, k: int = 16, max_flatness: float = 0.1) -> np.ndarray:
+    """[A,3] unit surface normals of the SfM points around each anchor (PCA of its k nearest
+    points), zero where they are not planar (smallest / middle eigenvalue above `max_flatness`:
+    an edge, a corner, foliage). Training uses them as an orientation prior: a wall's Gaussians
+    otherwise start, like everything the shared decoders make, as flat discs lying horizontally."""
+    import open3d as o3d
+    if len(points) < k or len(xyz) == 0:
+        return np.zeros((len(xyz), 3), np.float32)
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points.astype(np.float32)))
+    nns.knn_index()
+    idx, _ = nns.knn_search(o3d.core.Tensor(xyz.astype(np.float32)), k)
+    nb = points[idx.numpy().astype(np.int64)]                      # [A,k,3]
+    c = nb - nb.mean(1, keepdims=True)
+    w, v = np.linalg.eigh(np.einsum("aki,akj->aij", c, c))          # ascending eigenvalues
+    n = v[:, :, 0]
+    n = n * np.where(n[:, 2:3] < 0, -1.0, 1.0)                       # a sign convention only
+    flat = w[:, 0] / np.maximum(w[:, 1], 1e-300)
+    return np.where((flat <= max_flatness)[:, None], n, 0.0).astype(np.float32)

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict
 from core.atomic import atomic_dir
 
 from . import align as al
-from .anchors import Levels, build_anchors, derive_levels, point_camera_distances
+from .anchors import Levels, anchor_normals, build_anchors, derive_levels, point_camera_distances
 from .cells import cell_of, split_cells
 from .visibility import AnchorGrid, CameraSet, buffer_scale, visible_anchors
 
@@ -106,6 +106,7 @@ def make_plan(scene, pcfg, config_hash: str = "", progress: Callable | None = No
     d = point_camera_distances(pts, scene.track_offsets, scene.track_cams, cc)
     levels = derive_levels(pts, d, pcfg.levels, pcfg.v0, pcfg.fork, pcfg.base_layer, pcfg.min_voxel)
     xyz, level = build_anchors(pts, levels)
+    normal = anchor_normals(xyz, pts)
     t2 = time.perf_counter()
     m, n = pcfg.cells
     cells, cam_label = split_cells(cc[:, :2], m, n)
@@ -121,7 +122,8 @@ def make_plan(scene, pcfg, config_hash: str = "", progress: Callable | None = No
         # core cameras always train their own cell, even where they see none of its anchors
         cam_idx = sorted(set(np.where(assigned[:, k])[0]) | set(np.where(cam_label == k)[0]))
         sel = np.where(tr)[0]
-        arrays.append({"xyz": xyz[sel].astype(np.float32), "level": level[sel], "core": core[sel]})
+        arrays.append({"xyz": xyz[sel].astype(np.float32), "level": level[sel], "core": core[sel],
+                       "normal": normal[sel]})
         blocks.append(Block(id=k, bounds=Bounds(min=cell[0], max=cell[1]), core_cameras=core_cams,
                             cameras=[names[i] for i in cam_idx], core_anchors=int(core.sum()),
                             train_anchors=int(len(sel)), anchor_file=f"blocks/{k}.npz"))

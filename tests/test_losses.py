@@ -110,3 +110,27 @@ def test_weighted_geo_discounts_occlusion_and_has_the_right_gradient():
     weighted_geo(x, keep).backward()
     wt = torch.where(keep, torch.exp(-x.detach()), torch.zeros(()).double())
     assert torch.allclose(x.grad, wt / wt.sum())
+
+
+def test_normal_prior_loss_is_zero_on_the_surface_and_turns_a_disc_towards_it():
+    from worker.losses import gaussian_normals, normal_prior_loss
+    prior = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)       # a wall; no prior
+    scales = torch.tensor([[1.0, 1.0, 0.01], [1.0, 1.0, 0.01]], dtype=torch.float64)   # flat along local z
+    s = math.sqrt(0.5)
+    wall = torch.tensor([[s, s, 0, 0], [1.0, 0, 0, 0]], dtype=torch.float64)            # x by 90 deg: z -> -y
+    assert torch.allclose(gaussian_normals(wall, scales)[0].abs(), prior[0])
+    assert normal_prior_loss(wall, scales, prior).abs() < 1e-12
+    flat = torch.tensor([[1.0, 0, 0, 0], [1.0, 0, 0, 0]], dtype=torch.float64)          # lying horizontal
+    assert torch.isclose(normal_prior_loss(flat, scales, prior), torch.tensor(1.0, dtype=torch.float64))
+    q = torch.tensor([[0.9, 0.3, 0.1, 0.05], [0.7, 0.1, 0.2, 0.3]], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: normal_prior_loss(x, scales, prior), (q,))
+    # a few gradient steps turn the horizontal disc towards the wall; the one without a prior stays
+    q = flat.clone().requires_grad_()
+    q.data[0] = torch.tensor([0.99, 0.1, 0.0, 0.0], dtype=torch.float64)
+    before = normal_prior_loss(q, scales, prior).item()
+    for _ in range(50):
+        q.grad = None
+        normal_prior_loss(q, scales, prior).backward()
+        q.data -= 0.2 * q.grad
+    assert normal_prior_loss(q, scales, prior).item() < 0.1 * before
+    assert torch.equal(q.data[1], flat[1])

@@ -155,3 +155,13 @@ def test_assignment_matches_brute_force_zbuffer():
     for c, idx, z in visible_anchors(cs, grid, buffer_scale(cs, xyz, 0.5)):
         want = np.zeros(len(cells), bool); want[np.unique(lab[idx])] = True
         assert np.array_equal(want, assigned[c])
+
+
+def test_anchor_normals_of_ground_wall_and_corner():
+    from planner.anchors import anchor_normals
+    rng = np.random.default_rng(0)
+    ground = np.c_[rng.uniform(0, 10, (3000, 2)), rng.normal(0, 0.01, 3000)]
+    wall = np.c_[rng.uniform(0, 10, 2000), rng.normal(5, 0.01, 2000), rng.uniform(0, 5, 2000)]
+    n = anchor_normals(np.array([[5, 2, 0.0], [2, 5, 2.5], [5, 5, 0.0]]), np.r_[ground, wall])
+    assert abs(n[0, 2]) > 0.99 and abs(n[1, 1]) > 0.99          # ground faces up, the wall along y
+    assert np.allclose(n[2], 0)                                  # the corner is not one plane: no prior

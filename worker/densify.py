@@ -71,7 +71,7 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
     lev = model.level
     sc = torch.exp(model.scaling.data)
     pos = model.xyz[:, None] + model.offsets.data * sc[:, None, :3]          # [A,n,3]
-    new_xyz, new_lev, new_feat, new_score = [], [], [], []
+    new_xyz, new_lev, new_feat, new_score, new_normal = [], [], [], [], []
     existing = {l: levels.keys(model.xyz[lev == l], l) for l in range(K)}   # the planner's lattice
     for dl, mult in ((0, 1.0), (1, 2.0)):
         thr = grad_threshold * mult * (fork ** (0.2 * lev.float()))
@@ -95,15 +95,16 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
             new_lev.append(torch.full((int(fresh.sum()),), l, dtype=torch.long, device=uk.device))
             new_feat.append(model.anchor_feat.data[a_idx[sel][first[fresh]]])
             new_score.append(mean_grad[a_idx[sel][first[fresh]], o_idx[sel][first[fresh]]])
+            new_normal.append(model.normal[a_idx[sel][first[fresh]]])          # the parent's surface
     grown = 0
     if new_xyz:
-        xyz, lv, ft = torch.cat(new_xyz), torch.cat(new_lev), torch.cat(new_feat)
+        xyz, lv, ft, nr = torch.cat(new_xyz), torch.cat(new_lev), torch.cat(new_feat), torch.cat(new_normal)
         room = len(xyz) if max_anchors is None else max(0, max_anchors - A)
         if room < len(xyz):
             top = torch.argsort(torch.cat(new_score), descending=True)[:room]
-            xyz, lv, ft = xyz[top], lv[top], ft[top]
+            xyz, lv, ft, nr = xyz[top], lv[top], ft[top], nr[top]
     if new_xyz and len(xyz):
-        rows = model.extend(xyz, lv, ft, v0 / fork ** lv.float())
+        rows = model.extend(xyz, lv, ft, v0 / fork ** lv.float(), nr)
         replace_rows(opt, model, None, rows)
         grown = len(xyz)
     # prune: anchors seen often enough whose mean opacity stayed low
@@ -116,8 +117,7 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
     pruned = int(low.sum())
     if pruned:
         keep = ~low
-        model.xyz = model.xyz[keep]
-        model.level = model.level[keep]
+        model.keep_anchors(keep)
         replace_rows(opt, model, keep, None)
     stats.reset(model.num_anchors)
     return {"grown": grown, "pruned": pruned, "anchors": model.num_anchors}

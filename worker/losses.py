@@ -96,6 +96,22 @@ def local_consistency_loss(normal: Tensor, depth: Tensor, K: Tensor, gt: Tensor,
     return (w * (n_r - n_d).abs().sum(-1, keepdim=True)).sum() / valid.sum().clamp_min(1)
 
 
+def gaussian_normals(quats: Tensor, scales: Tensor) -> Tensor:
+    """[N,3] unit normal of each Gaussian: the rotation's axis of its smallest scale."""
+    from .render import quat_to_rotmat
+    R = quat_to_rotmat(quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12))
+    ax = scales.detach().argmin(-1)
+    return R.gather(2, ax[:, None, None].expand(-1, 3, 1))[..., 0]
+
+
+def normal_prior_loss(quats: Tensor, scales: Tensor, prior: Tensor) -> Tensor:
+    """Mean 1 - |n . prior| over the Gaussians whose anchor has a prior normal (|prior| = 1; 0 =
+    none): orients each Gaussian's flat axis along the SfM surface, either side of it."""
+    known = prior.norm(dim=-1) > 0.5
+    e = 1 - (gaussian_normals(quats, scales) * prior).sum(-1).abs()
+    return torch.where(known, e, 0.0).sum() / known.sum().clamp_min(1)
+
+
 def weighted_geo(err: Tensor, ok: Tensor) -> Tensor:
     """PGSR's multi-view geometric term: forward-backward reprojection errors weighted by
     exp(-error) (detached), over the pixels `ok` keeps; a large error is most likely occlusion in

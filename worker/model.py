@@ -30,12 +30,16 @@ class Decoded:
 
 
 class AnchorModel(nn.Module):
-    def __init__(self, xyz: Tensor, level: Tensor, voxel: Tensor, feat_dim: int = 32, n_offsets: int = 10):
+    def __init__(self, xyz: Tensor, level: Tensor, voxel: Tensor, feat_dim: int = 32, n_offsets: int = 10,
+                 normal: Tensor | None = None):
         super().__init__()
         A = len(xyz)
         self.n_offsets, self.feat_dim = n_offsets, feat_dim
         self.register_buffer("xyz", xyz.float())
         self.register_buffer("level", level.long())
+        # the SfM surface normal around each anchor (planner.anchors.anchor_normals; 0 = none),
+        # an orientation prior for its Gaussians
+        self.register_buffer("normal", torch.zeros(A, 3) if normal is None else normal.float())
         self.anchor_feat = nn.Parameter(torch.zeros(A, feat_dim))
         self.scaling = nn.Parameter(torch.log(voxel.float())[:, None].repeat(1, 6))
         self.offsets = nn.Parameter(torch.zeros(A, n_offsets, 3))
@@ -90,17 +94,26 @@ class AnchorModel(nn.Module):
         return Decoded(means[mask], quats[mask], scales[mask], op[mask], col[mask], aidx[mask], mask, idx, op.detach())
 
     @torch.no_grad()
-    def extend(self, xyz: Tensor, level: Tensor, feat: Tensor, voxel: Tensor) -> dict:
+    def extend(self, xyz: Tensor, level: Tensor, feat: Tensor, voxel: Tensor, normal: Tensor | None = None) -> dict:
         """Append anchors; returns the new rows of each anchor parameter (for the optimizer)."""
         A = len(xyz)
         new = {"anchor_feat": feat.clone(), "scaling": torch.log(voxel)[:, None].repeat(1, 6),
                "offsets": torch.zeros(A, self.n_offsets, 3, device=self.xyz.device)}
         self.xyz = torch.cat([self.xyz, xyz.to(self.xyz)])
         self.level = torch.cat([self.level, level.to(self.level)])
+        self.normal = torch.cat([self.normal, torch.zeros_like(xyz).to(self.normal) if normal is None
+                                 else normal.to(self.normal)])
         return new
+
+    @torch.no_grad()
+    def keep_anchors(self, keep: Tensor) -> None:
+        """Drop the buffers of pruned anchors (parameters: `optim.replace_rows`)."""
+        self.xyz, self.level, self.normal = self.xyz[keep], self.level[keep], self.normal[keep]
 
     @classmethod
     def from_state(cls, state: dict, feat_dim: int, n_offsets: int) -> "AnchorModel":
+        state = dict(state)
+        state.setdefault("normal", torch.zeros(len(state["xyz"]), 3))     # models from before the prior
         m = cls(state["xyz"], state["level"], torch.ones(len(state["xyz"])), feat_dim, n_offsets)
         m.load_state_dict(state)
         return m

@@ -26,7 +26,8 @@ from .appearance import Appearance
 from .coverage import seed_from_projection, seed_from_render
 from .densify import DensifyStats, grow_and_prune
 from .device import describe, image_to, mask_to, resolve_device
-from .losses import (flatten_loss, local_consistency_loss, masked_mean, ncc_errors, plane_homography, psnr,
+from .losses import (flatten_loss, local_consistency_loss, masked_mean, ncc_errors, normal_prior_loss,
+                     plane_homography, psnr,
                      relative_pose, reprojection_errors, ssim, weighted_geo)
 from .model import AnchorModel
 from .optim import make_optimizer, set_lr
@@ -174,6 +175,7 @@ class BlockTrainer:
         self.total = total
         self.d_from, self.d_until = int(self.tc.densify_from * total), int(self.tc.densify_until * total)
         self.local_from, self.mv_from = int(self.tc.local_from * total), int(self.tc.multiview_from * total)
+        self.prior_until = max(1, int(self.tc.normal_prior_until * total))
         self.flat_from = int(self.tc.flatten_from * total)
         longest = max([max(v.width, v.height) for v in self.views] or [1])
         self.cover_cell = self.tc.coverage_cell or max(4, round(longest / 25))
@@ -210,12 +212,14 @@ class BlockTrainer:
         else:
             with np.load(self.plan_dir / self.block.anchor_file) as z:
                 xyz, lev = torch.from_numpy(z["xyz"]).float(), torch.from_numpy(z["level"].astype(np.int64))
+                normal = torch.from_numpy(z["normal"]).float() if "normal" in z.files else torch.zeros(len(xyz), 3)
             if tc.coverage:
                 extra, extra_lev = seed_from_projection(xyz, lev, self.views, self.levels, self.level_of,
                                                         self.cover_cell, [self.mask(v.index) for v in self.views])
                 xyz, lev = torch.cat([xyz, extra.cpu()]), torch.cat([lev, extra_lev.cpu()])
+                normal = torch.cat([normal, torch.zeros(len(extra), 3)])
             voxel = torch.from_numpy(self.levels.voxel(lev.numpy())).float()
-            self.model = AnchorModel(xyz, lev, voxel, tc.feat_dim, tc.n_offsets).to(dev)
+            self.model = AnchorModel(xyz, lev, voxel, tc.feat_dim, tc.n_offsets, normal).to(dev)
             self.app = self._new_appearance()
             self.opt = make_optimizer(self.model, self.app)
             self.stats = DensifyStats(self.model.num_anchors, tc.n_offsets, dev)
@@ -255,6 +259,12 @@ class BlockTrainer:
         ramp = min(1.0, max(0.0, (it - self.flat_from) / max(1, self.flat_from)))
         loss = loss + tc.lambda_flatten * ramp * lf
         terms = {"l1": l1.detach(), "ssim": l_ssim.detach(), "flatten": lf.detach()}
+        if tc.lambda_normal_prior > 0 and it < self.prior_until:
+            # the SfM surface orients the Gaussians early (walls would stay horizontal discs),
+            # fading out so that the photos and the multi-view losses have the last word
+            lp = normal_prior_loss(dec.quats, dec.scales, self.model.normal[dec.anchor_idx])
+            loss = loss + tc.lambda_normal_prior * (1 - it / self.prior_until) * lp
+            terms["normal_prior"] = lp.detach()
         if it >= self.local_from and tc.lambda_local > 0:
             ll = local_consistency_loss(out.normal, out.depth, v.K, gt, out.alpha, m)
             loss = loss + tc.lambda_local * ll

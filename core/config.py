@@ -112,7 +112,8 @@ class TrainCfg(Strict):
 
 class MergeCfg(Strict):
     voxel: Optional[PosFloat] = Field(None, description="TSDF voxel size; default from the scene")
-    trunc_voxels: PosFloat = 4.0
+    trunc_voxels: PosFloat = Field(10.0, description="TSDF truncation in voxels: a wider band fuses walls that "
+                                   "depth renders place a few decimetres off (demo: wall recall 0.31 at 4, 0.54 at 10)")
     max_depth: Optional[PosFloat] = None
     memory_budget_mb: PosInt = Field(1500, description="RAM for merging and TSDF fusion (the process, "
                                      "frames and grid); the fusion tiles the ground to stay within it")

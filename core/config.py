@@ -79,8 +79,9 @@ class TrainCfg(Strict):
     lambda_normal_prior: float = Field(0.05, description="weight of the SfM surface-normal prior on the "
                                        "Gaussians' flat axis (fades to 0 at normal_prior_until); 0 = off")
     normal_prior_until: float = Field(0.5, gt=0, le=1, description="fraction of iterations where the prior ends")
-    lambda_local: float = 0.015
-    local_from: float = Field(0.25, description="fraction of iterations where the local loss starts")
+    lambda_local: float = Field(0.1, description="weight of the local depth-normal consistency loss (PGSR's "
+                                "0.015 left the demo's walls as horizontal discs: wall normals 69 deg off)")
+    local_from: float = Field(0.1, description="fraction of iterations where the local loss starts")
     lambda_ncc: float = 0.15
     lambda_geo: float = 0.03
     multiview_from: float = Field(0.35, description="fraction of iterations where the multi-view losses start")

@@ -8,8 +8,9 @@ import torch
 from worker.coverage import fill_depth, nearest, seed_from_projection, snap_new
 
 
-class Levels:
-    K, fork, v0, d_min, d_max = 2, 2, 0.5, 8.0, 12.0
+from planner.anchors import Levels as _Levels
+
+Levels = _Levels(K=2, v0=0.5, fork=2, d_min=8.0, d_max=12.0)      # lattice origin 0
 
 
 def nadir_view(width=160, height=120, f=100.0, height_m=10.0):

@@ -54,7 +54,7 @@ def test_real_benchmark_short_run(tmp_path):
                         "--results", str(tmp_path / "results")])
     lines = [json.loads(x) for x in buf.getvalue().splitlines() if x.startswith("{")]
     views = [x for x in lines if x["case"] == "brighton_test_view"]
-    assert [v["view"] for v in views] == ["DJI_0023.JPG", "DJI_0029.JPG", "DJI_0035.JPG"]
+    assert [v["view"] for v in views] == ["DJI_0018.JPG", "DJI_0024.JPG", "DJI_0030.JPG"]   # index % 6 == 0
     for v in views:
         assert 5 < v["psnr"] < 40 and 0 <= v["black_frac"] <= 1 and 0 <= v["unseen_frac"] < 0.5
     assert lines[-1] == summary and summary["train_psnr"] > 5 and set(summary["train_s"]) == {"0", "1"}

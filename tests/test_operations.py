@@ -72,9 +72,10 @@ def test_renders_of_same_named_images_in_subfolders_are_kept(done_run):
     base, _, _ = done_run
     renders = sorted(str(p.relative_to(base / "run" / "eval" / "renders"))
                      for p in (base / "run" / "eval" / "renders").rglob("*.png"))
-    assert renders == ["a/01.png", "a/03.png", "a/05.png", "b/01.png", "b/03.png", "b/05.png"]
+    # test_every 2 holds out images 0, 2, ..., 12 in name order: a/00, a/02, a/04, b/00, ..., b/06
+    assert renders == ["a/00.png", "a/02.png", "a/04.png", "b/00.png", "b/02.png", "b/04.png", "b/06.png"]
     m = json.loads((base / "run" / "metrics.json").read_text())
-    assert len(m["views"]) == 6
+    assert len(m["views"]) == 7
 
 
 def test_no_result_edits_and_moved_data_keep_work_and_raising_iterations_continues(done_run, tmp_path):

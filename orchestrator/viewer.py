@@ -50,7 +50,9 @@ def _raise(signum, frame):
 def wait_then_stop(p: subprocess.Popen) -> None:
     """Wait for the server; on Ctrl-C, SIGTERM, SIGHUP or any error stop its whole process group
     (it runs in a session of its own, so nothing else would)."""
-    old = {s: signal.signal(s, _raise) for s in (signal.SIGTERM, signal.SIGHUP)}
+    # SIGINT too: a process started in the background by a shell inherits SIGINT ignored, and
+    # Python then never raises KeyboardInterrupt
+    old = {s: signal.signal(s, _raise) for s in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT)}
     try:
         p.wait()
     except (KeyboardInterrupt, _Stopped):

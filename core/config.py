@@ -116,11 +116,15 @@ class MergeCfg(Strict):
     trunc_voxels: PosFloat = Field(10.0, description="TSDF truncation in voxels: a wider band fuses walls that "
                                    "depth renders place a few decimetres off (demo: wall recall 0.31 at 4, 0.54 at 10)")
     max_depth: Optional[PosFloat] = None
+    min_weight: PosFloat = Field(2.0, description="the mesh keeps surface that at least this many depth frames "
+                                 "saw (Open3D's default 3 dropped the survey's edges: demo F-score 0.865 at 3, "
+                                 "0.884 at 2, 0.889 at 1)")
     memory_budget_mb: PosInt = Field(1500, description="RAM for merging and TSDF fusion (the process, "
                                      "frames and grid); the fusion tiles the ground to stay within it")
     frame_max_side: Optional[PosInt] = Field(
-        640, description="TSDF depth frames are rendered at most this many pixels on their long side "
-                         "(meshing time grows with it); null = the training resolution")
+        640, description="TSDF depth frames are rendered so that one pixel covers one voxel at the median "
+                         "depth (coarser pixels fragment the fused surface), at most this many pixels on "
+                         "their long side (meshing time grows with it); null = no cap")
     min_component_fraction: float = Field(0.01, ge=0, le=1, description="cleaned mesh drops smaller components")
     sh_degree: int = Field(3, ge=0, le=3, description="SH degree of merged/gaussians.ply: view-dependent colour "
                            "fitted per Gaussian over the training cameras' directions (0 = one colour)")

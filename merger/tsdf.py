@@ -41,6 +41,31 @@ def _points(f: Frame, step: int = 2) -> np.ndarray:
     return (Xc - f.viewmat[:3, 3]) @ Ri.T
 
 
+def pixel_footprint(points: np.ndarray, cams, sample: int = 20000, seed: int = 0) -> float:
+    """Median over cameras [(K, viewmat, w, h)] of the size one pixel covers at the median depth
+    of the points in front of it: the spacing of a frame's depth samples on the surface."""
+    if len(points) > sample:
+        points = points[np.random.default_rng(seed).choice(len(points), sample, replace=False)]
+    sizes = []
+    for K, vm, _, _ in cams:
+        z = points @ vm[2, :3] + vm[2, 3]
+        z = z[z > 0]
+        if len(z):
+            sizes.append(float(np.median(z)) / float(np.sqrt(K[0, 0] * K[1, 1])))
+    if not sizes:
+        raise ValueError("no SfM point lies in front of any camera")
+    return float(np.median(sizes))
+
+
+def frame_scale(footprint: float, voxel: float) -> float:
+    """How much to resize depth frames so that one pixel covers one voxel at the median depth.
+    Pixels coarser than the voxels fragment the fused surface even with exact depth (Open3D
+    allocates and fills the blocks the depth samples reach): on the demo's ground-truth frames a
+    pixel of 1.9 voxels gives recall 0.89 at tau, one of 0.95 voxels 0.95, one of 3.8 voxels 0.26
+    (Open3D's weight threshold 3)."""
+    return footprint / voxel
+
+
 def block_bytes(voxel: float) -> float:
     return BLOCK_RES ** 3 * BYTES_PER_VOXEL * HASH_OVERHEAD
 
@@ -75,7 +100,7 @@ def plan_tiles(all_pts: np.ndarray, voxel: float, trunc: float, budget_mb: float
     return tiles, max_blocks
 
 
-def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max):
+def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max, min_weight: float = 3.0):
     import open3d as o3d
     import open3d.core as o3c
     dev = o3c.Device("CPU:0")
@@ -116,7 +141,7 @@ def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max):
         integrated += 1
     if used == 0 or integrated == 0:
         return None, used
-    mesh = vbg.extract_triangle_mesh().to_legacy()
+    mesh = vbg.extract_triangle_mesh(weight_threshold=float(min_weight)).to_legacy()
     V = np.asarray(mesh.vertices); F = np.asarray(mesh.triangles)
     C = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.zeros_like(V)
     if len(F) == 0:
@@ -153,13 +178,14 @@ def _rss_mb() -> float:
     return psutil.Process().memory_info().rss / 2 ** 20
 
 
-def fuse(frames: list[Frame], voxel: float, trunc: float, budget_mb: float, depth_max: float, progress=None):
+def fuse(frames: list[Frame], voxel: float, trunc: float, budget_mb: float, depth_max: float, progress=None,
+         min_weight: float = 3.0):
     """`fuse_stream` over frames already in memory (tests, small scenes)."""
-    return fuse_stream(lambda i: frames[i], len(frames), voxel, trunc, budget_mb, depth_max, progress)
+    return fuse_stream(lambda i: frames[i], len(frames), voxel, trunc, budget_mb, depth_max, progress, min_weight)
 
 
 def fuse_stream(frame: Callable[[int], Frame], n: int, voxel: float, trunc: float, budget_mb: float,
-                depth_max: float, progress=None):
+                depth_max: float, progress=None, min_weight: float = 3.0):
     """-> (Open3D mesh in the aligned frame, stats). Frames are made on demand (`frame(i)`, a
     render) and never all held: a first pass keeps only each frame's ground box and the set of
     voxel blocks the surface touches (which grows with the surface, not with the number of
@@ -208,7 +234,7 @@ def fuse_stream(frame: Callable[[int], Frame], n: int, voxel: float, trunc: floa
                           (boxes[:, 1] <= b[1] + margin) & (boxes[:, 3] >= a[1] - margin))[0]
         renders += len([i for i in near if int(i) not in kept])
         part, used = fuse_tile((frame(int(i)) for i in near), a, b, voxel, trunc,
-                               max(1024, min(max_blocks, int(need * 1.5) + 1024)), depth_max)
+                               max(1024, min(max_blocks, int(need * 1.5) + 1024)), depth_max, min_weight)
         if part is not None and len(part[1]):
             parts.append(part)
         if progress:

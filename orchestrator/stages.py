@@ -102,16 +102,16 @@ def driver_device(cfg):
     return resolve_device("cpu" if cfg.train.device == "cpu" else "auto")
 
 
-def render_frames(merged, scene, plan, indices, max_side: int | None = None):
-    """Depth + colour frames of the merged model for TSDF fusion, at most `max_side` pixels wide,
-    without the pixels the photos' masks leave out."""
+def render_frames(merged, scene, plan, indices, max_side: int | None = None, scale: float = 1.0):
+    """Depth + colour frames of the merged model for TSDF fusion, resized by `scale` (at most
+    `max_side` pixels wide), without the pixels the photos' masks leave out."""
     from dataclasses import replace
     from merger.tsdf import Frame
     from worker.train import aligned_views
     frames = []
     for v in aligned_views(scene, plan.T, indices, merged.device):
-        s = min(1.0, max_side / max(v.width, v.height)) if max_side else 1.0
-        if s < 1.0:
+        s = min(scale, max_side / max(v.width, v.height)) if max_side else scale
+        if s != 1.0:
             w, h = max(1, round(v.width * s)), max(1, round(v.height * s))
             K = v.K.clone()
             K[0] *= w / v.width
@@ -150,7 +150,9 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
     """Prune + stitch -> merged/model.pt, gaussians.ply; TSDF -> mesh.ply, mesh_clean.ply. All or nothing."""
     import open3d as o3d
     from merger.merge import merge_blocks, save_merged
-    from merger.tsdf import clean, fuse_stream
+    from merger.tsdf import clean, frame_scale, fuse_stream, pixel_footprint
+    from planner.align import apply
+    from worker.train import aligned_views
     run_dir = Path(run_dir)
     out = run_dir / "merged"
     h = merge_hash(cfg)
@@ -172,10 +174,13 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
             voxel = default_voxel(plan, cfg)
             trunc = cfg.merge.trunc_voxels * voxel
             depth_max = cfg.merge.max_depth or plan.levels.d_max * 1.5
+            cams = [(v.K.numpy().astype(np.float64), v.viewmat.numpy().astype(np.float64), v.width, v.height)
+                    for v in aligned_views(scene, plan.T, train_idx)]
+            scale = frame_scale(pixel_footprint(apply(plan.T, scene.points), cams), voxel)
             # frames are rendered when fusion asks for them, one at a time (bounded memory)
             mesh, st = fuse_stream(lambda i: render_frames(merged, scene, plan, [train_idx[i]],
-                                                           cfg.merge.frame_max_side)[0], len(train_idx),
-                                   voxel, trunc, cfg.merge.memory_budget_mb, depth_max,
+                                                           cfg.merge.frame_max_side, scale)[0], len(train_idx),
+                                   voxel, trunc, cfg.merge.memory_budget_mb, depth_max, min_weight=cfg.merge.min_weight,
                                    progress=lambda i, n, what: prog.update(task, description=what, completed=i,
                                                                            total=n))
         Ti = np.linalg.inv(plan.T)
@@ -188,7 +193,7 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
                 "anchors_per_block": {str(i): m.num_anchors for i, m in merged.blocks},
                 "mesh_triangles": len(mesh.triangles), "clean_triangles": len(cm.triangles),
                 "sh_degree": cfg.merge.sh_degree, "lod": cfg.merge.lod,
-                "tsdf": st, "merge_seconds": t1 - t0, "mesh_seconds": time.perf_counter() - t1,
+                "tsdf": {**st, "frame_scale": scale}, "merge_seconds": t1 - t0, "mesh_seconds": time.perf_counter() - t1,
                 "frame": "input world frame (the COLMAP model's)"}
         write_json(tmp / "merge.json", info)
     return out

@@ -116,6 +116,51 @@ def test_tiled_tsdf_equals_single_grid(tiny_scene):
     assert abs(e1 - e2) <= 0.01 * max(1, len(np.asarray(one.triangles)))
 
 
+def test_pixel_footprint_of_a_nadir_camera():
+    from merger.tsdf import frame_scale, pixel_footprint
+    h, f = 40.0, 200.0
+    vm = np.diag([1.0, -1.0, -1.0, 1.0]); vm[2, 3] = h           # at (0, 0, h) looking down -z
+    K = np.array([[f, 0, 32], [0, f, 24], [0, 0, 1.0]])
+    pts = np.random.default_rng(0).uniform(-10, 10, (5000, 3)) * [1, 1, 0]
+    assert abs(pixel_footprint(pts, [(K, vm, 64, 48)]) - h / f) < 1e-9
+    assert abs(frame_scale(h / f, voxel=0.1) - 2.0) < 1e-9
+
+
+def test_depth_pixels_coarser_than_voxels_fragment_the_fusion(tiny_scene):
+    """Exact depth of the ground-truth mesh, fused at a voxel half a pixel's footprint: at the
+    photos' resolution the surface comes out full of holes; frames resized by `frame_scale` (one
+    pixel a voxel) recover it. Why `stage_merge` resizes its depth frames."""
+    import open3d as o3d
+    from types import SimpleNamespace
+    from core.scene import load_scene
+    from merger.evaluate import _dist_to_mesh, sample_mesh, visible_from
+    from merger.tsdf import clean, frame_scale, frames_from_mesh, fuse, pixel_footprint
+    s = load_scene(tiny_scene / "sparse" / "0", tiny_scene / "images")
+    gt = o3d.io.read_triangle_mesh(str(tiny_scene / "gt_mesh.ply"))
+    cams = [(c.K, c.viewmat, c.width, c.height) for c in s.cameras]
+    fp = pixel_footprint(s.points, cams)
+    voxel = fp / 2
+    lo, hi = np.quantile(s.points, 0.05, 0), np.quantile(s.points, 0.95, 0)
+    g = sample_mesh(gt, 40000)
+    g = g[np.all((g[:, :2] >= lo[:2]) & (g[:, :2] <= hi[:2]), 1)]
+    g = g[visible_from(gt, g, cams)]
+
+    def recall(scale, min_weight=1.0):
+        cs = []
+        for c in s.cameras:
+            w, h = round(c.width * scale), round(c.height * scale)
+            K = c.K.copy(); K[0] *= w / c.width; K[1] *= h / c.height
+            cs.append(SimpleNamespace(K=K, viewmat=c.viewmat, width=w, height=h))
+        mesh, _ = fuse(frames_from_mesh(gt, cs), voxel, 10 * voxel, budget_mb=2000, depth_max=200,
+                       min_weight=min_weight)
+        return float((_dist_to_mesh(clean(mesh, 0.01), g) < 0.75 * voxel).mean())
+    assert frame_scale(fp, voxel) == pytest.approx(2.0)
+    native, resized = recall(1.0), recall(frame_scale(fp, voxel))
+    assert resized > 0.8 and resized > native + 0.08, (native, resized)
+    # and surface fewer frames saw than `min_weight` is left out (13 photos: much is seen by < 3)
+    assert recall(frame_scale(fp, voxel), min_weight=3.0) < resized - 0.1
+
+
 def test_bad_block_inputs_keep_the_old_merge(trained, tmp_path):
     from merger.merge import MergeError, merge_blocks
     from orchestrator.stages import stage_merge

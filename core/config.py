@@ -117,7 +117,7 @@ class MergeCfg(Strict):
                                    "depth renders place a few decimetres off (demo: wall recall 0.31 at 4, 0.54 at 10)")
     max_depth: Optional[PosFloat] = None
     min_weight: PosFloat = Field(2.0, description="the mesh keeps surface that at least this many depth frames "
-                                 "saw (Open3D's default 3 dropped the survey's edges: demo F-score 0.865 at 3, "
+                                 "saw (Open3D's default 3 dropped the survey's edges: demo F-score 0.864 at 3, "
                                  "0.884 at 2, 0.889 at 1)")
     memory_budget_mb: PosInt = Field(1500, description="RAM for merging and TSDF fusion (the process, "
                                      "frames and grid); the fusion tiles the ground to stay within it")

@@ -222,3 +222,26 @@ def test_growth_stops_at_the_anchor_cap_keeping_the_largest_gradients():
     info = grow_and_prune(m, opt, stats(torch.ones(5, 4)), one, every=100, grad_threshold=2e-4,
                           prune_opacity=0.005, min_anchors=1, max_anchors=5)
     assert info["grown"] == 0 and m.num_anchors == 5         # full: nothing grows
+
+
+def test_appearance_starts_as_identity_and_keeps_a_bounded_positive_gain():
+    """The appearance net multiplies the render by a per-pixel gain. Unbounded (1 + net) and
+    trained at lr 0.05, it went negative on a poorly covered block, which turned every colour
+    gradient around: the block's opacities died (test PSNR 10.5 dB). The gain is now
+    exp(log 2 * tanh(net / log 2)): 1 at the start, always in [1/2, 2]."""
+    from worker.appearance import Appearance
+    torch.manual_seed(0)
+    app = Appearance(3, dim=4, down=4)
+    img = torch.rand(16, 24, 3)
+    assert torch.allclose(app(img, 1), img, atol=1e-6)
+    with torch.no_grad():
+        for p in app.parameters():
+            p.normal_(0, 30.0)                                  # far beyond anything training reaches
+    gain = app(img, 2) / img.clamp_min(1e-6)
+    ok = img > 1e-3
+    assert gain[ok].min() >= 0.5 - 1e-4 and gain[ok].max() <= 2.0 + 1e-4
+    assert (gain[ok] < 0.9).any() and (gain[ok] > 1.1).any()   # and it does move
+    # d(I_a)/d(I) keeps the sign of the identity: the scene's colour gradients are never reversed
+    img.requires_grad_(True)
+    app(img, 2).sum().backward()
+    assert (img.grad > 0).float().mean() > 0.99

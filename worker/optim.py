@@ -8,7 +8,7 @@ from torch import nn
 # name -> (start lr, end lr); end None = constant
 LR = {"anchor_feat": (0.0075, None), "scaling": (0.007, None), "offsets": (0.01, 1e-4),
       "mlp_opacity": (0.002, 2e-5), "mlp_cov": (0.004, 4e-5), "mlp_color": (0.008, 5e-5),
-      "appearance": (0.05, 5e-4)}
+      "appearance": (0.002, 2e-4)}
 
 
 def make_optimizer(model, appearance) -> torch.optim.Adam:

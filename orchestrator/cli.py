@@ -308,7 +308,7 @@ def demo(fresh: bool = typer.Option(False, "--fresh", help="start the demo run o
     cfgp = REPO / "configs" / "demo.yaml"
     scene_dir = REPO / ".demo" / "scene"
     if not (scene_dir / "demo.json").exists():
-        demo_scene(scene_dir, seed=0)
+        demo_scene(scene_dir, seed=0, cameras=0, size="4000x3000")   # called as a function: every option given
     run(cfgp, out=None, set_=[], log_every_s=30.0, fresh=fresh, replan=True, rerun_serve=False, quiet=quiet,
         verbose=False)
 

@@ -125,3 +125,24 @@ def test_reject_distortion_when_asked():
     from core.scene import SceneError, load_scene
     with pytest.raises(SceneError, match="SIMPLE_RADIAL"):
         load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", distorted="reject")
+
+
+def test_demo_on_a_fresh_clone_writes_the_small_scene_then_runs(tmp_path, monkeypatch):
+    """`giga-orchestrate demo` calls the `demo-scene` and `run` commands as functions: an option
+    it leaves out arrives as typer's OptionInfo (truthy), which once sent a fresh clone's demo
+    into the 2,000-photo survey path and failed. The run itself is the part stubbed here (the
+    pipeline is tested elsewhere); the scene is written for real."""
+    import orchestrator.cli as cli
+    from typer.models import OptionInfo
+    (tmp_path / "configs").mkdir()
+    shutil.copy(ROOT / "configs" / "demo.yaml", tmp_path / "configs" / "demo.yaml")
+    monkeypatch.setattr(cli, "REPO", tmp_path)
+    calls = []
+    monkeypatch.setattr(cli, "run", lambda *a, **kw: calls.append((a, kw)))
+    r = CliRunner().invoke(app, ["demo", "-q"])
+    assert r.exit_code == 0, r.output
+    meta = json.loads((tmp_path / ".demo" / "scene" / "demo.json").read_text())
+    assert len(list((tmp_path / ".demo" / "scene" / "images").iterdir())) == 37, meta
+    (a, kw), = calls
+    assert a[0] == tmp_path / "configs" / "demo.yaml"
+    assert not any(isinstance(v, OptionInfo) for v in [*a, *kw.values()]), kw

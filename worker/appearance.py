@@ -23,7 +23,9 @@ class Appearance(nn.Module):
         nn.init.zeros_(self.net[-1].bias)
 
     def forward(self, image: Tensor, index: int) -> Tensor:
-        """image [H,W,3] -> I_a [H,W,3]; starts as the identity (multiplier 1)."""
+        """image [H,W,3] -> I_a [H,W,3]; starts as the identity (multiplier 1). The gain stays in
+        [1/max_gain, max_gain]: an unbounded one went negative on a poorly started block and
+        reversed every colour gradient to the scene (its opacities died)."""
         H, W, _ = image.shape
         x = image.permute(2, 0, 1)[None]
         small = F.interpolate(x, size=(max(1, H // self.down), max(1, W // self.down)), mode="area")

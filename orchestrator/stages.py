@@ -129,6 +129,12 @@ def render_frames(merged, scene, plan, indices, max_side: int | None = None, sca
     return frames
 
 
+def camera_tuples(views) -> list[tuple]:
+    """[(K, viewmat, width, height)] in float64 numpy: the camera form of the mesh code."""
+    return [(v.K.cpu().numpy().astype(np.float64), v.viewmat.cpu().numpy().astype(np.float64), v.width, v.height)
+            for v in views]
+
+
 def training_indices(scene, cfg) -> list[int]:
     test = set(scene.test_indices(cfg.scene.test_every))
     return [i for i in range(len(scene.cameras)) if i not in test]
@@ -174,8 +180,7 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
             voxel = default_voxel(plan, cfg)
             trunc = cfg.merge.trunc_voxels * voxel
             depth_max = cfg.merge.max_depth or plan.levels.d_max * 1.5
-            cams = [(v.K.numpy().astype(np.float64), v.viewmat.numpy().astype(np.float64), v.width, v.height)
-                    for v in aligned_views(scene, plan.T, train_idx)]
+            cams = camera_tuples(aligned_views(scene, plan.T, train_idx))
             scale = frame_scale(pixel_footprint(apply(plan.T, scene.points), cams), voxel)
             # frames are rendered when fusion asks for them, one at a time (bounded memory)
             mesh, st = fuse_stream(lambda i: render_frames(merged, scene, plan, [train_idx[i]],
@@ -334,8 +339,7 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
         lo = np.maximum(np.quantile(pts, 0.01, 0), cc.min(0))
         hi = np.minimum(np.quantile(pts, 0.99, 0), cc.max(0))
         lo[2], hi[2] = -np.inf, np.inf
-        cams = [(v.K.numpy().astype(np.float64), v.viewmat.numpy().astype(np.float64), v.width, v.height)
-                for v in aligned_views(scene, plan.T, range(len(scene.cameras)))]
+        cams = camera_tuples(aligned_views(scene, plan.T, range(len(scene.cameras))))
         m["mesh"] = mesh_metrics(mesh, gt, lo, hi, cams=cams)
     write_json(run_dir / "metrics.json", m)
     return m

@@ -163,8 +163,12 @@ def appearance_gains(cfg, scene, plan, run: Path) -> dict | None:
     if not shown:
         return None
     a, b = np.concatenate(shown), np.concatenate(learned)
+    # the photos' mean gain over the clean render, per channel: 1 = renders without appearance
+    # (test views, the PLY) show the photos' average exposure
+    bias = np.exp(np.stack(shown).mean(0))
     return {"gain_log_corr": round(float(np.corrcoef(a, b)[0, 1]), 3),
-            "photo_gain_spread": round(float(np.exp(a.std())), 3), "photos": len(shown)}
+            "photo_gain_spread": round(float(np.exp(a.std())), 3), "photos": len(shown),
+            "photo_over_render": [round(float(x), 3) for x in bias]}
 
 
 def main(argv=None) -> dict:

@@ -74,7 +74,13 @@ class TrainCfg(Strict):
     appearance_dim: NonNegInt = 32
     lambda_dssim: float = 0.2
     lambda_app_ssim: float = 0.25
+    lambda_appearance_drift: float = Field(1.0, ge=0, description="weight that keeps the photos' mean "
+                                           "appearance gain at 1, so that renders without appearance "
+                                           "match their average exposure (0 = free)")
     lambda_flatten: float = 100.0
+    lambda_needle: float = Field(0.0, ge=0, description="weight of the needle loss: Gaussians longer "
+                                 "than needle_ratio times their width (spikes in new views)")
+    needle_ratio: float = Field(3.0, gt=1, description="largest over middle scale that is free")
     flatten_from: float = Field(0.1, description="fraction of iterations where the flatten loss starts (then ramps over as long again)")
     lambda_normal_prior: float = Field(0.05, description="weight of the SfM surface-normal prior on the "
                                        "Gaussians' flat axis (fades to 0 at normal_prior_until); 0 = off")

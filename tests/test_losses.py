@@ -134,3 +134,16 @@ def test_normal_prior_loss_is_zero_on_the_surface_and_turns_a_disc_towards_it():
         q.data -= 0.2 * q.grad
     assert normal_prior_loss(q, scales, prior).item() < 0.1 * before
     assert torch.equal(q.data[1], flat[1])
+
+
+def test_needle_loss_spares_discs_and_shortens_needles():
+    from worker.losses import needle_loss
+    s = torch.tensor([[1.0, 1.0, 1e-4],      # a flat disc: free, however thin
+                      [2.0, 1.0, 1.0],       # within the ratio: free
+                      [12.0, 1.0, 1e-4]],    # a needle 12x longer than wide: log(12 / 3) over
+                     dtype=torch.float64)
+    assert torch.isclose(needle_loss(s, 3.0), torch.tensor(math.log(4.0) / 3, dtype=torch.float64))
+    x = torch.tensor([[5.0, 0.7, 0.01], [0.3, 4.0, 0.2]], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: needle_loss(t, 3.0), (x,))
+    needle_loss(x, 3.0).backward()
+    assert x.grad[0, 0] > 0 and x.grad[0, 1] < 0 and x.grad[0, 2] == 0   # shorter, wider, thickness free

@@ -245,3 +245,41 @@ def test_appearance_starts_as_identity_and_keeps_a_bounded_positive_gain():
     img.requires_grad_(True)
     app(img, 2).sum().backward()
     assert (img.grad > 0).float().mean() > 0.99
+
+
+def test_appearance_drift_pins_the_photos_mean_gain_to_one():
+    """Colours and gains are defined up to a common factor. Photos of one scene dimmed to 0.8,
+    0.85 and 0.9 are fitted by the scene's colours and the appearance gains together; unpinned,
+    the gains take part of the dimming and the scene's colours stay too bright (a render without
+    appearance, as test views and the PLY are, is off by that much), pinned the gains average 1
+    and the colours move to the photos' mean, fitting the photos as well as before."""
+    from torch import nn
+    from worker.appearance import Appearance
+    torch.manual_seed(0)
+    base = torch.rand(16, 16, 3) * 0.5 + 0.25
+    photos = [base * g for g in (0.8, 0.85, 0.9)]
+
+    def fit(weight: float):
+        torch.manual_seed(1)
+        app = Appearance(3, dim=4, down=4)
+        colour = nn.Parameter(base.clone())                    # the scene, started at the undimmed colours
+        opt = torch.optim.Adam([{"params": app.parameters(), "lr": 0.03}, {"params": [colour], "lr": 0.01}])
+        for it in range(600):
+            i = it % 3
+            lg = app.log_gain(colour, i)
+            loss = (app.apply(colour, lg) - photos[i]).abs().mean()
+            if weight:
+                loss = loss + weight * app.drift(lg, i)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            err = sum(float((app(colour, i) - photos[i]).abs().mean()) for i in range(3))
+            gain = float(torch.exp(torch.stack([app.log_gain(colour, i).mean() for i in range(3)]).mean()))
+            return err, gain, float((colour / base).mean())
+
+    err_free, g_free, c_free = fit(0.0)
+    err_pinned, g_pinned, c_pinned = fit(1.0)
+    assert g_free < 0.95 and c_free > 0.9                     # the gains took the dimming
+    assert abs(g_pinned - 1) < 0.01 and abs(c_pinned - 0.85) < 0.01
+    assert err_pinned < err_free + 0.002                      # and the photos fit as well

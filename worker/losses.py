@@ -2,6 +2,7 @@
 quantities follow the renderer: x right, y down, z forward, normals facing the camera."""
 from __future__ import annotations
 
+import math
 from typing import Optional
 
 import torch
@@ -49,6 +50,18 @@ def flatten_loss(scales: Tensor) -> Tensor:
     if len(scales) == 0:
         return scales.sum()
     return scales.min(dim=-1).values.mean()
+
+
+def needle_loss(scales: Tensor, max_ratio: float) -> Tensor:
+    """Mean excess of log(largest / middle scale) over log(max_ratio). Flat discs (two large
+    axes) are what the flatten loss and the mesh want; needles (one large axis) are what few
+    nadir photos of a canopy leave: thin enough to fit every training view, they show as
+    spikes from any other (at 3,000 iterations on Brighton, 1 % of the Gaussians were 180x
+    longer than wide)."""
+    if len(scales) == 0:
+        return scales.sum()
+    s = scales.sort(dim=-1).values
+    return torch.relu(torch.log(s[:, 2] / s[:, 1].clamp_min(1e-12)) - math.log(max_ratio)).mean()
 
 
 def pixel_rays(K: Tensor, H: int, W: int) -> Tensor:

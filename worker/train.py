@@ -26,9 +26,9 @@ from .appearance import Appearance
 from .coverage import seed_from_projection, seed_from_render
 from .densify import DensifyStats, grow_and_prune
 from .device import describe, image_to, mask_to, resolve_device
-from .losses import (flatten_loss, local_consistency_loss, masked_mean, ncc_errors, normal_prior_loss,
-                     plane_homography, psnr,
-                     relative_pose, reprojection_errors, ssim, weighted_geo)
+from .losses import (flatten_loss, local_consistency_loss, masked_mean, ncc_errors, needle_loss,
+                     normal_prior_loss, plane_homography, psnr, relative_pose, reprojection_errors, ssim,
+                     weighted_geo)
 from .model import AnchorModel
 from .optim import make_optimizer, set_lr
 from .render import rasterize
@@ -249,16 +249,25 @@ class BlockTrainer:
         dec, out = render_view(self.model, v, self.level_of, background=bg)
         out.means2d.retain_grad()
         img = out.image
-        img_a = self.app(img, slot) if self.app is not None else img
+        lg = self.app.log_gain(img, slot) if self.app is not None else None
+        img_a = self.app.apply(img, lg) if lg is not None else img
         l1 = masked_mean((img_a - gt).abs(), m)
         l_ssim = 1 - ssim(img, gt, m)
         loss = l1 + tc.lambda_app_ssim * l_ssim
+        if lg is not None and tc.lambda_appearance_drift > 0:
+            # the photos' mean gain is pinned to 1: views rendered without appearance (test views,
+            # the merged model, its PLY) then show the photos' average exposure in every block
+            loss = loss + tc.lambda_appearance_drift * self.app.drift(lg, slot)
         lf = flatten_loss(dec.scales) / self.d_ref
         # the decoders are shared by all anchors: flattening from the first iteration can push
         # every anchor's opacity below zero before colours fit, so it starts late and ramps in
         ramp = min(1.0, max(0.0, (it - self.flat_from) / max(1, self.flat_from)))
         loss = loss + tc.lambda_flatten * ramp * lf
         terms = {"l1": l1.detach(), "ssim": l_ssim.detach(), "flatten": lf.detach()}
+        if tc.lambda_needle > 0:
+            ln = needle_loss(dec.scales, tc.needle_ratio)
+            loss = loss + tc.lambda_needle * ln
+            terms["needle"] = ln.detach()
         if tc.lambda_normal_prior > 0 and it < self.prior_until:
             # the SfM surface orients the Gaussians early (walls would stay horizontal discs),
             # fading out so that the photos and the multi-view losses have the last word

@@ -81,8 +81,7 @@ def write_config(path: Path, out: Path, full: bool, iterations: int, sets: list[
     cfg = {"scene": {"colmap": str(data / "sparse" / "0"), "images": str(data / "images"),
                      "downscale": (4 if full else 2) * downscale, "test_every": 6},
            "partition": {"cells": [2, 1]},
-           # seeding and the random background on, as configs/brighton_beach.yaml has them
-           "train": {"iterations": iterations, "coverage": True, "random_background": True},
+           "train": {"iterations": iterations},
            "cluster": {"workers": 2},
            "output": str(out)}
     for s in sets:

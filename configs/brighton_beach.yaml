@@ -10,8 +10,6 @@ partition:
   cells: [2, 1]
 train:
   iterations: 3000
-  coverage: true            # anchors where SIFT found few points (the forest, the water)
-  random_background: true   # opaque surfaces (see the README, "Real photos")
 cluster:
   workers: 2
 output: ../runs/brighton_beach

@@ -78,7 +78,7 @@ class TrainCfg(Strict):
                                            "appearance gain at 1, so that renders without appearance "
                                            "match their average exposure (0 = free)")
     lambda_flatten: float = 100.0
-    lambda_needle: float = Field(0.0, ge=0, description="weight of the needle loss: Gaussians longer "
+    lambda_needle: float = Field(0.5, ge=0, description="weight of the needle loss: Gaussians longer "
                                  "than needle_ratio times their width (spikes in new views)")
     needle_ratio: float = Field(3.0, gt=1, description="largest over middle scale that is free")
     flatten_from: float = Field(0.1, description="fraction of iterations where the flatten loss starts (then ramps over as long again)")
@@ -93,18 +93,16 @@ class TrainCfg(Strict):
     multiview_from: float = Field(0.35, description="fraction of iterations where the multi-view losses start")
     multiview_every: PosInt = Field(2, description="multi-view losses every k-th iteration")
     multiview_pixels: PosInt = Field(2048, description="reference pixels sampled for the multi-view losses")
-    coverage: bool = Field(False, description="seed anchors where the sparse model leaves pixels of training "
-                                              "views unexplained (forest, water, grass: few SfM points); on in "
-                                              "configs/brighton_beach.yaml, off by default (see the README)")
+    coverage: bool = Field(True, description="seed anchors where the sparse model leaves pixels of training "
+                                             "views unexplained (forest, water, grass: few SfM points)")
     coverage_renders: bool = Field(False, description="also seed, during the first half of densification, "
                                                       "where a training render stays transparent (more anchors, "
                                                       "slower: see the README)")
     coverage_cell: Optional[PosInt] = Field(
         None, description="image cell (training pixels) that must hold an anchor before training; render "
                           "seeding uses half of it; default: 1/25 of the training image's long side")
-    random_background: bool = Field(False, description="composite training renders over a random colour so "
-                                                       "that surfaces become opaque (the photos have no holes); "
-                                                       "on with `coverage` for real photos")
+    random_background: bool = Field(True, description="composite training renders over a random colour so "
+                                                      "that surfaces become opaque (the photos have no holes)")
     densify_from: float = 0.05
     densify_until: float = 0.8
     densify_every: PosInt = 100

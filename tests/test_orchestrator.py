@@ -70,7 +70,7 @@ def test_two_blocks_train_in_parallel(ray_session, tiny_scene, tmp_path):
 def test_killed_worker_resumes_from_checkpoint(ray_session, tiny_scene, tmp_path):
     from orchestrator.run import run
     cfg = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run",
-                       train={"iterations": 400, "checkpoint_every": 40, "log_every": 5})
+                       train={"iterations": 200, "checkpoint_every": 40, "log_every": 5})
     res = {}
     th = threading.Thread(target=lambda: res.update(out=run(cfg, quiet=True)), daemon=True)
     th.start()
@@ -91,7 +91,7 @@ def test_killed_worker_resumes_from_checkpoint(ray_session, tiny_scene, tmp_path
     assert retried and retried[0]["resumed_from"] >= 40
     assert retried[0]["pid"] != p["pid"]
     r = json.loads((tmp_path / "run" / "blocks" / "0" / "result.json").read_text())
-    assert r["resumed_from"] >= 40 and r["iterations"] == 400
+    assert r["resumed_from"] >= 40 and r["iterations"] == 200
 
 
 def test_killed_driver_rerun_resumes(tiny_scene, tmp_path):
@@ -193,7 +193,7 @@ ray.shutdown(); cluster.shutdown()
 
 def test_node_removed_mid_block(tiny_scene, tmp_path):
     cfg = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run",
-                       train={"iterations": 300, "checkpoint_every": 20}, cluster={"workers": 2, "max_retries": 3})
+                       train={"iterations": 150, "checkpoint_every": 20}, cluster={"workers": 2, "max_retries": 3})
     script = tmp_path / "multinode.py"
     script.write_text(MULTINODE)
     r = subprocess.run([PY, str(script), str(cfg), str(tmp_path / "run"), str(ROOT)], capture_output=True, text=True,

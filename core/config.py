@@ -95,6 +95,9 @@ class TrainCfg(Strict):
     multiview_pixels: PosInt = Field(2048, description="reference pixels sampled for the multi-view losses")
     coverage: bool = Field(True, description="seed anchors where the sparse model leaves pixels of training "
                                              "views unexplained (forest, water, grass: few SfM points)")
+    coverage_sweep: bool = Field(True, description="place seeded anchors at the depth where the training "
+                                 "photo agrees best with its neighbours (plane sweep), not at the filled-in "
+                                 "depth of the anchors around (a canopy stands above the ground around it)")
     coverage_renders: bool = Field(False, description="also seed, during the first half of densification, "
                                                       "where a training render stays transparent (more anchors, "
                                                       "slower: see the README)")

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from worker.coverage import fill_depth, nearest, seed_from_projection, snap_new
+from worker.coverage import fill_depth, nearest, seed_from_projection, snap_new, sweep_depth
 
 
 from planner.anchors import Levels as _Levels
@@ -13,15 +13,72 @@ from planner.anchors import Levels as _Levels
 Levels = _Levels(K=2, v0=0.5, fork=2, d_min=8.0, d_max=12.0)      # lattice origin 0
 
 
-def nadir_view(width=160, height=120, f=100.0, height_m=10.0):
+def nadir_view(width=160, height=120, f=100.0, height_m=10.0, x=0.0, index=0):
     from worker.train import View
     R = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
-    c = torch.tensor([0.0, 0.0, height_m])
+    c = torch.tensor([x, 0.0, height_m])
     vm = torch.eye(4)
     vm[:3, :3] = R
     vm[:3, 3] = -R @ c
     K = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
-    return View(0, vm, K, c, width, height)
+    return View(index, vm, K, c, width, height)
+
+
+def plane_photo(v, h: float, seed: int = 0, contrast: float = 0.06) -> torch.Tensor:
+    """Grey image [H,W] of nadir view `v` looking at a horizontal plane z = h whose texture is a
+    sum of sinusoids in world x, y (the same texture from every camera)."""
+    H, W = v.height, v.width
+    f, cx, cy = v.K[0, 0], v.K[0, 2], v.K[1, 2]
+    vv, uu = torch.meshgrid(torch.arange(H) + 0.5, torch.arange(W) + 0.5, indexing="ij")
+    s = v.center[2] - h
+    X, Y = v.center[0] + s * (uu - cx) / f, v.center[1] - s * (vv - cy) / f
+    a = torch.rand(8, 3, generator=torch.Generator().manual_seed(seed))
+    img = torch.full((H, W), 0.5)
+    for fr, ang, ph in a:
+        k = 3 + 5 * fr
+        img = img + contrast * torch.sin(k * (X * torch.cos(6.283 * ang) + Y * torch.sin(6.283 * ang)) + 6.283 * ph)
+    return img
+
+
+def test_sweep_depth_finds_a_canopy_above_the_filled_in_ground():
+    """Filled-in depth 10 (the ground), photos of a textured plane at depth 7.75: the sweep moves
+    the cells that the neighbour sees to the plane; without texture, or against a photo of
+    something else, they keep the depth they had."""
+    ref, nb = nadir_view(), nadir_view(x=2.0, index=1)
+    gw, gh = 160 // 16, 120 // 16
+    rows, cols = (t.reshape(-1) for t in torch.meshgrid(torch.arange(gh), torch.arange(gw), indexing="ij"))
+    z0 = torch.full((len(rows),), 10.0)
+    z, sure = sweep_depth(z0, cols, rows, 16, ref, plane_photo(ref, 2.25), [(nb, plane_photo(nb, 2.25))])
+    # the neighbour, 2 m to the right, sees the cells whose plane point is inside its frame at every
+    # depth tried: the left columns leave it (u < 0 there)
+    moved = z != 10.0
+    assert torch.equal(moved, sure)
+    assert moved.float().mean() > 0.6, moved.reshape(gh, gw)
+    assert ((z[moved] - 7.75).abs() / 7.75).max() < 0.02
+    assert (moved.reshape(gh, gw)[:, :2] == False).all()      # noqa: E712  (those the neighbour cannot see)
+    flat = torch.full((120, 160), 0.5)
+    assert torch.equal(sweep_depth(z0, cols, rows, 16, ref, flat, [(nb, flat)])[0], z0)
+    other, _ = sweep_depth(z0, cols, rows, 16, ref, plane_photo(ref, 2.25), [(nb, plane_photo(nb, 2.25, seed=5))])
+    assert (other == 10.0).float().mean() > 0.9
+    assert torch.equal(sweep_depth(z0, cols, rows, 16, ref, plane_photo(ref, 2.25), [])[0], z0)
+
+
+def test_projection_seeding_with_photos_puts_the_new_anchors_on_the_canopy():
+    """Anchors on the ground (z = 0) on the left; both photos show a canopy at z = 2.25 (a voxel
+    centre): without the photos the new anchors sit at the ground's depth, with them on the canopy."""
+    from worker.train import level_fn
+    torch.manual_seed(0)
+    views = [nadir_view(), nadir_view(x=2.0, index=1)]
+    xy = torch.rand(3000, 2) * torch.tensor([8.0, 12.0]) - torch.tensor([8.0, 6.0])
+    xyz, lev = snap_new(torch.cat([xy, torch.zeros(3000, 1)], 1), torch.zeros(3000, dtype=torch.long),
+                        torch.zeros(0, 3), torch.zeros(0, dtype=torch.long), Levels)
+    photos = [plane_photo(v, 2.25) for v in views]
+    plain, _ = seed_from_projection(xyz, lev, views, Levels, level_fn(Levels), cell=16)
+    swept, _ = seed_from_projection(xyz, lev, views, Levels, level_fn(Levels), cell=16,
+                                    photo=lambda k: photos[k], nbrs=[[1], [0]])
+    assert plain[:, 2].abs().max() < 0.5 + 1e-6
+    on_canopy = (swept[:, 2] - 2.25).abs() < 0.25 + 1e-6
+    assert len(swept) > 0.8 * len(plain) and on_canopy.float().mean() > 0.6, swept[:, 2]
 
 
 def test_fill_depth_keeps_values_and_fills_holes_from_neighbours():

@@ -7,7 +7,10 @@ forest rendered black). Two seedings fill them:
 
 - `seed_from_projection` (before training): each training view is cut into coarse cells; a cell
   that no anchor projects into gets one anchor on its centre's ray, at the depth filled in from
-  the anchors that do project (normalised convolution that widens until every cell has a value).
+  the anchors that do project (normalised convolution that widens until every cell has a value),
+  then moved along that ray to where the training photo agrees best with its neighbours
+  (`sweep_depth`): the filled-in depth is the ground's around a forest, while the canopy stands
+  metres above it, and anchors do not move.
 - `seed_from_render` (at densification steps): cells of the current view whose rendered alpha
   stays low get anchors at the depth filled in from the rendered depth around them.
 
@@ -89,10 +92,76 @@ def _cells_masked(mask, cell: int) -> Tensor:
     return F.avg_pool2d(mask[..., 0][None, None], cell, ceil_mode=True)[0, 0] < 0.5
 
 
+def _sample(gray: Tensor, u: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+    """Bilinear samples of `gray` [H,W] at pixel coordinates (u, v) (pixel centres at +0.5), and
+    whether each lies inside the image."""
+    H, W = gray.shape
+    inside = (u >= 0.5) & (u <= W - 0.5) & (v >= 0.5) & (v <= H - 0.5)
+    g = torch.stack([u / W * 2 - 1, v / H * 2 - 1], -1).reshape(1, -1, 1, 2).to(gray.dtype)
+    s = F.grid_sample(gray[None, None], g, mode="bilinear", align_corners=False, padding_mode="border")
+    return s.reshape(u.shape), inside
+
+
+def _ncc(a: Tensor, b: Tensor, dim: int = -1) -> Tensor:
+    a = a - a.mean(dim, keepdim=True)
+    b = b - b.mean(dim, keepdim=True)
+    return (a * b).sum(dim) / ((a * a).sum(dim) * (b * b).sum(dim)).clamp_min(1e-12).sqrt()
+
+
 @torch.no_grad()
-def seed_from_projection(xyz: Tensor, level: Tensor, views, levels, level_of, cell: int = 16, masks=None):
+def sweep_depth(z: Tensor, cols: Tensor, rows: Tensor, cell: int, ref, ref_gray: Tensor, others,
+                ratios: Tensor | None = None, samples: int = 8, window: float = 2.0, min_ncc: float = 0.6,
+                min_std: float = 0.02) -> tuple[Tensor, Tensor]:
+    """Depths [M] of the cells (cols, rows) of view `ref` moved along their rays to where the
+    photo agrees best with the neighbouring photos (plane sweep, MVS-style), and which moved:
+    for each depth z * ratio, a samples x samples grid over the window x cell patch centred on
+    the cell, read from `ref_gray` [H,W], is compared by NCC with
+    what each of `others` ((view, gray) pairs) sees at the same 3-D points; the best mean NCC
+    wins where it reaches `min_ncc` and beats the given depth's. Cells without texture (std
+    below `min_std`), or that the other photos do not see whole at every depth tried, keep `z`."""
+    if len(z) == 0 or not others:
+        return z, torch.zeros_like(z, dtype=torch.bool)
+    ratios = torch.linspace(0.6, 1.3, 41) if ratios is None else ratios
+    ratios = torch.cat([ratios, torch.ones(1)]).to(z)            # the last one: the depth as given
+    K, vm = ref.K.to(z), ref.viewmat.to(z)
+    H, W = ref_gray.shape
+    side = min(window * cell, W - 1.0, H - 1.0)       # the patch: centred on the cell, moved inside the image
+    o = (torch.arange(samples, dtype=z.dtype, device=z.device) + 0.5) * (side / samples) - side / 2
+    cu = ((cols.to(z) + 0.5) * cell).clamp(side / 2 + 0.5, W - side / 2 - 0.5)
+    cv = ((rows.to(z) + 0.5) * cell).clamp(side / 2 + 0.5, H - side / 2 - 0.5)
+    u = (cu[:, None, None] + o[None, None, :]).expand(-1, samples, -1).reshape(len(z), -1)
+    v = (cv[:, None, None] + o[None, :, None]).expand(-1, -1, samples).reshape(len(z), -1)
+    a, _ = _sample(ref_gray.to(z), u, v)                                     # [M,S]
+    d = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1) @ vm[:3, :3]
+    c = -vm[:3, :3].T @ vm[:3, 3]
+    score = torch.zeros(len(ratios), len(z), dtype=z.dtype, device=z.device)
+    count = torch.zeros_like(score)
+    for view, gray in others:
+        Kn, vn = view.K.to(z), view.viewmat.to(z)
+        for i, r in enumerate(ratios):
+            X = c + (z * r)[:, None, None] * d                                  # [M,S,3]
+            pu, pv, pz = _project(X.reshape(-1, 3), Kn, vn)
+            b, inside = _sample(gray.to(z), pu.reshape(u.shape), pv.reshape(u.shape))
+            ok = inside.all(-1) & (pz.reshape(u.shape) > 0).all(-1)
+            score[i] += torch.where(ok, _ncc(a, b), torch.zeros_like(z))
+            count[i] += ok.to(z.dtype)
+    # only cells that the same photos see whole at every depth tried: where a candidate's patch
+    # leaves a photo, the comparison would be between different evidence
+    fair = (count == count.amax(0)).all(0) & (count[-1] > 0)
+    score = score / count.clamp_min(1)
+    best, arg = score[:-1].max(0)
+    take = fair & (best >= min_ncc) & (best > score[-1]) & (a.std(-1) >= min_std)
+    return torch.where(take, z * ratios[arg], z), take
+
+
+@torch.no_grad()
+def seed_from_projection(xyz: Tensor, level: Tensor, views, levels, level_of, cell: int = 16, masks=None,
+                         photo=None, nbrs=None):
     """-> (new xyz [M,3], new levels [M]) for the cells of the training `views` that no anchor
-    of (xyz, level) projects into (and that their `masks`, [H,W,1] or None each, leave in)."""
+    of (xyz, level) projects into (and that their `masks`, [H,W,1] or None each, leave in).
+    With `photo` (k -> the k-th view's grey image [H,W]) and `nbrs` (k -> indices of its
+    neighbouring views, nearest first), each new anchor's depth is refined by `sweep_depth`
+    against the two nearest neighbours."""
     new_x, new_l = [], []
     for k, v in enumerate(views):
         K, vm = v.K.to(xyz), v.viewmat.to(xyz)
@@ -113,6 +182,14 @@ def seed_from_projection(xyz: Tensor, level: Tensor, views, levels, level_of, ce
         depth = fill_depth((zs / cnt.clamp_min(1)).reshape(gh, gw), (cnt > 0).to(xyz.dtype).reshape(gh, gw))
         rows, cols = torch.nonzero(empty, as_tuple=True)
         zz = depth[rows, cols]
+        if photo is not None and nbrs is not None and nbrs[k]:
+            zs_, sure = sweep_depth(zz, cols, rows, cell, v, photo(k), [(views[j], photo(j)) for j in nbrs[k][:2]])
+            # the cells the sweep could not settle take the ratio of the settled ones around them
+            # (anchored cells count with ratio 1): a canopy's height carries into its flat spots
+            ratio, w = torch.ones(gh, gw, dtype=xyz.dtype, device=xyz.device), (~empty).to(xyz.dtype)
+            ratio[rows, cols] = zs_ / zz
+            w[rows, cols] = sure.to(xyz.dtype)
+            zz = zz * fill_depth(ratio * w, w)[rows, cols]
         c, d = cell_rays(K, vm, cols, rows, cell)
         p = c + zz[:, None] * d
         lv = level_for(zz, K, cell, levels, level_of((p - c).norm(dim=-1)))

@@ -214,8 +214,12 @@ class BlockTrainer:
                 xyz, lev = torch.from_numpy(z["xyz"]).float(), torch.from_numpy(z["level"].astype(np.int64))
                 normal = torch.from_numpy(z["normal"]).float() if "normal" in z.files else torch.zeros(len(xyz), 3)
             if tc.coverage:
-                extra, extra_lev = seed_from_projection(xyz, lev, self.views, self.levels, self.level_of,
-                                                        self.cover_cell, [self.mask(v.index) for v in self.views])
+                sweep = tc.coverage_sweep and len(self.views) > 1
+                extra, extra_lev = seed_from_projection(
+                    xyz, lev, self.views, self.levels, self.level_of, self.cover_cell,
+                    [self.mask(v.index) for v in self.views],
+                    photo=(lambda k: _gray(self.image(self.views[k].index))) if sweep else None,
+                    nbrs=self.nbrs if sweep else None)
                 xyz, lev = torch.cat([xyz, extra.cpu()]), torch.cat([lev, extra_lev.cpu()])
                 normal = torch.cat([normal, torch.zeros(len(extra), 3)])
             voxel = torch.from_numpy(self.levels.voxel(lev.numpy())).float()

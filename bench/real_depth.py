@@ -1,0 +1,95 @@
+"""Is the model's surface at the right depth where a held-out photo sees it? (issue 13)
+
+For each test view of a finished `bench/real.py` run: its nearest training photo is warped into
+it through the model's rendered depth, and through an oracle depth — per 31x31 window, the
+depth in 0.6-1.4x the model's at which the warp matches the test photo best. If the model's
+depth were right, the oracle would gain little (on grass and road it gains about 0.6 dB, what
+picking among 41 depths buys anywhere); a large gain and a median correction far from 1 say the
+surface sits at the wrong height. Prints one JSON line per view.
+
+    .venv/bin/python bench/real_depth.py /tmp/giga_real/brighton"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def psnr(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> float:
+    return float(-10 * np.log10(((a - b) ** 2).mean(-1)[m].mean()))
+
+
+def warp(src: np.ndarray, src_view, rays_w: np.ndarray, centre: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """`src` [H,W,3] seen at the points centre + depth * rays_w of another view (-1 outside)."""
+    import cv2
+    M, K = src_view.viewmat.numpy(), src_view.K.numpy()
+    p = (centre + rays_w * depth[..., None]) @ M[:3, :3].T + M[:3, 3]
+    p = p @ K.T
+    u = (p[..., 0] / p[..., 2] - 0.5).astype(np.float32)
+    v = (p[..., 1] / p[..., 2] - 0.5).astype(np.float32)
+    return cv2.remap(src, u, v, cv2.INTER_LINEAR, borderValue=(-1, -1, -1))
+
+
+def main(argv=None):
+    import cv2
+    import torch
+    from core.config import load_config
+    from core.scene import scene_from_config
+    from merger.merge import load_merged
+    from planner.plan import load_plan
+    from worker.train import aligned_views
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", type=Path, help="a run folder of bench/real.py (or giga-orchestrate run)")
+    ap.add_argument("--window", type=int, default=31)
+    ap.add_argument("--data", type=Path, help="read the flight from DATA/sparse/0 and DATA/images instead "
+                                              "of where the run's config says (a run made in another checkout)")
+    a = ap.parse_args(argv)
+    cfg = load_config(a.run / "config.yaml")
+    if a.data:
+        cfg.scene.colmap, cfg.scene.images = a.data / "sparse" / "0", a.data / "images"
+    scene, plan = scene_from_config(cfg), load_plan(a.run)
+    merged = load_merged(a.run / "merged" / "model.pt", cfg)
+    test = scene.test_indices(cfg.scene.test_every)
+    train = aligned_views(scene, plan.T, [i for i in range(len(scene.cameras)) if i not in set(test)])
+    ratios = np.linspace(0.6, 1.4, 41)
+    for v in aligned_views(scene, plan.T, test):
+        with torch.no_grad():
+            depth = merged.render(v).depth[..., 0].numpy()
+        depth = np.where(depth > 0, depth, np.median(depth[depth > 0]))
+        H, W = depth.shape
+        gt = scene.image(v.index)
+        vv, uu = np.mgrid[0:H, 0:W]
+        Rt = v.viewmat.numpy()
+        rays_w = (np.stack([uu + 0.5, vv + 0.5, np.ones_like(uu)], -1) @ np.linalg.inv(v.K.numpy()).T) @ Rt[:3, :3]
+        centre = -Rt[:3, :3].T @ Rt[:3, 3]
+        src_v = min(train, key=lambda t: float((t.center - v.center).norm()))
+        src = scene.image(src_v.index)
+        err = np.full((H, W), np.inf, np.float32)
+        best, pick, inside = np.zeros_like(gt), np.ones((H, W)), np.ones((H, W), bool)
+        for r in ratios:
+            w = warp(src, src_v, rays_w, centre, depth * r)
+            ok = w[..., 0] >= 0
+            inside &= ok
+            e = cv2.blur(((w - gt) ** 2).mean(-1), (a.window, a.window))
+            e[~ok] = np.inf
+            up = e < err
+            err[up], best[up], pick[up] = e[up], w[up], r
+        model = warp(src, src_v, rays_w, centre, depth)
+        halves = {"left": np.s_[:, : W // 2], "right": np.s_[:, W // 2:]}
+        print(json.dumps({
+            "case": "brighton_depth", "run": str(a.run), "view": scene.cameras[v.index].name,
+            "from": scene.cameras[src_v.index].name, "overlap": round(float(inside.mean()), 3),
+            "warp_psnr_model_depth": round(psnr(model, gt, inside), 2),
+            "warp_psnr_oracle_depth": round(psnr(best, gt, inside), 2),
+            **{f"oracle_ratio_median_{k}": round(float(np.median(pick[s][inside[s]])), 3) for k, s in halves.items()},
+            **{f"depth_median_{k}": round(float(np.median(depth[s])), 3) for k, s in halves.items()}}), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -48,7 +48,7 @@ def test_sweep_depth_finds_a_canopy_above_the_filled_in_ground():
     gw, gh = 160 // 16, 120 // 16
     rows, cols = (t.reshape(-1) for t in torch.meshgrid(torch.arange(gh), torch.arange(gw), indexing="ij"))
     z0 = torch.full((len(rows),), 10.0)
-    z, sure = sweep_depth(z0, cols, rows, 16, ref, plane_photo(ref, 2.25), [(nb, plane_photo(nb, 2.25))])
+    z, sure = sweep_depth(z0, cols, rows, 16, ref, plane_photo(ref, 2.25), [(nb, plane_photo(nb, 2.25), None)])
     # the neighbour, 2 m to the right, sees the cells whose plane point is inside its frame at every
     # depth tried: the left columns leave it (u < 0 there)
     moved = z != 10.0
@@ -57,10 +57,21 @@ def test_sweep_depth_finds_a_canopy_above_the_filled_in_ground():
     assert ((z[moved] - 7.75).abs() / 7.75).max() < 0.02
     assert (moved.reshape(gh, gw)[:, :2] == False).all()      # noqa: E712  (those the neighbour cannot see)
     flat = torch.full((120, 160), 0.5)
-    assert torch.equal(sweep_depth(z0, cols, rows, 16, ref, flat, [(nb, flat)])[0], z0)
-    other, _ = sweep_depth(z0, cols, rows, 16, ref, plane_photo(ref, 2.25), [(nb, plane_photo(nb, 2.25, seed=5))])
+    assert torch.equal(sweep_depth(z0, cols, rows, 16, ref, flat, [(nb, flat, None)])[0], z0)
+    other, _ = sweep_depth(z0, cols, rows, 16, ref, plane_photo(ref, 2.25), [(nb, plane_photo(nb, 2.25, seed=5), None)])
     assert (other == 10.0).float().mean() > 0.9
     assert torch.equal(sweep_depth(z0, cols, rows, 16, ref, plane_photo(ref, 2.25), [])[0], z0)
+    # masked pixels (the neighbour's right half) never move a depth: other content there, same result
+    half = torch.ones(120, 160, 1)
+    half[:, 80:] = 0
+    noisy = plane_photo(nb, 2.25).clone()
+    noisy[:, 80:] = torch.rand(120, 80, generator=torch.Generator().manual_seed(3))
+    za, _ = sweep_depth(z0, cols, rows, 16, ref, plane_photo(ref, 2.25), [(nb, plane_photo(nb, 2.25), half)])
+    zb, _ = sweep_depth(z0, cols, rows, 16, ref, plane_photo(ref, 2.25), [(nb, noisy, half)])
+    assert torch.equal(za, zb) and 0 < (za != 10.0).sum() < moved.sum()
+    zr, _ = sweep_depth(z0, cols, rows, 16, ref, plane_photo(ref, 2.25), [(nb, plane_photo(nb, 2.25), None)],
+                        ref_mask=torch.zeros(120, 160, 1))
+    assert torch.equal(zr, z0)
 
 
 def test_projection_seeding_with_photos_puts_the_new_anchors_on_the_canopy():

@@ -121,7 +121,8 @@ def test_masked_pixels_give_no_gradient(tmp_path):
             assert any("ncc" in x for x in terms) and any("local" in x for x in terms)
             params[name, use_masks] = torch.cat([p.detach().flatten() for p in t.model.parameters()])
     assert torch.equal(params["a", True], params["b", True])
-    assert not torch.allclose(params["a", False], params["b", False])
+    pa, pb = params["a", False], params["b", False]        # different photos: different seeds, or values
+    assert pa.shape != pb.shape or not torch.allclose(pa, pb)
 
 
 def test_masked_pixels_stay_out_of_the_mesh(tmp_path):

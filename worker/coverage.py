@@ -102,6 +102,14 @@ def _sample(gray: Tensor, u: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
     return s.reshape(u.shape), inside
 
 
+def _unmasked(mask: Tensor | None, u: Tensor, v: Tensor, like: Tensor) -> Tensor:
+    """Whether the bilinear samples at (u, v) read only pixels that `mask` keeps."""
+    if mask is None:
+        return torch.ones(u.shape, dtype=torch.bool, device=u.device)
+    m = mask[..., 0] if mask.dim() == 3 else mask
+    return _sample(m.to(like), u, v)[0] > 0.999
+
+
 def _ncc(a: Tensor, b: Tensor, dim: int = -1) -> Tensor:
     a = a - a.mean(dim, keepdim=True)
     b = b - b.mean(dim, keepdim=True)
@@ -111,14 +119,16 @@ def _ncc(a: Tensor, b: Tensor, dim: int = -1) -> Tensor:
 @torch.no_grad()
 def sweep_depth(z: Tensor, cols: Tensor, rows: Tensor, cell: int, ref, ref_gray: Tensor, others,
                 ratios: Tensor | None = None, samples: int = 8, window: float = 2.0, min_ncc: float = 0.6,
-                min_std: float = 0.02) -> tuple[Tensor, Tensor]:
+                min_std: float = 0.02, ref_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Depths [M] of the cells (cols, rows) of view `ref` moved along their rays to where the
     photo agrees best with the neighbouring photos (plane sweep, MVS-style), and which moved:
     for each depth z * ratio, a samples x samples grid over the window x cell patch centred on
     the cell, read from `ref_gray` [H,W], is compared by NCC with
-    what each of `others` ((view, gray) pairs) sees at the same 3-D points; the best mean NCC
-    wins where it reaches `min_ncc` and beats the given depth's. Cells without texture (std
-    below `min_std`), or that the other photos do not see whole at every depth tried, keep `z`."""
+    what each of `others` ((view, gray, mask) triples) sees at the same 3-D points; the best
+    mean NCC wins where it reaches `min_ncc` and beats the given depth's. Cells without texture
+    (std below `min_std`), or that the other photos do not see whole at every depth tried, keep
+    `z`. Masks ([H,W] or [H,W,1], 1 = the pixel counts, or None): a sample that a masked pixel
+    reaches (bilinear) counts as unseen, so masked pixels never move a depth."""
     if len(z) == 0 or not others:
         return z, torch.zeros_like(z, dtype=torch.bool)
     ratios = torch.linspace(0.6, 1.3, 41) if ratios is None else ratios
@@ -132,17 +142,19 @@ def sweep_depth(z: Tensor, cols: Tensor, rows: Tensor, cell: int, ref, ref_gray:
     u = (cu[:, None, None] + o[None, None, :]).expand(-1, samples, -1).reshape(len(z), -1)
     v = (cv[:, None, None] + o[None, :, None]).expand(-1, -1, samples).reshape(len(z), -1)
     a, _ = _sample(ref_gray.to(z), u, v)                                     # [M,S]
+    ref_ok = _unmasked(ref_mask, u, v, z)
     d = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1) @ vm[:3, :3]
     c = -vm[:3, :3].T @ vm[:3, 3]
     score = torch.zeros(len(ratios), len(z), dtype=z.dtype, device=z.device)
     count = torch.zeros_like(score)
-    for view, gray in others:
+    for view, gray, mask in others:
         Kn, vn = view.K.to(z), view.viewmat.to(z)
         for i, r in enumerate(ratios):
             X = c + (z * r)[:, None, None] * d                                  # [M,S,3]
             pu, pv, pz = _project(X.reshape(-1, 3), Kn, vn)
             b, inside = _sample(gray.to(z), pu.reshape(u.shape), pv.reshape(u.shape))
-            ok = inside.all(-1) & (pz.reshape(u.shape) > 0).all(-1)
+            ok = (inside & _unmasked(mask, pu.reshape(u.shape), pv.reshape(u.shape), z)).all(-1) \
+                & (pz.reshape(u.shape) > 0).all(-1)
             score[i] += torch.where(ok, _ncc(a, b), torch.zeros_like(z))
             count[i] += ok.to(z.dtype)
     # only cells that the same photos see whole at every depth tried: where a candidate's patch
@@ -150,7 +162,7 @@ def sweep_depth(z: Tensor, cols: Tensor, rows: Tensor, cell: int, ref, ref_gray:
     fair = (count == count.amax(0)).all(0) & (count[-1] > 0)
     score = score / count.clamp_min(1)
     best, arg = score[:-1].max(0)
-    take = fair & (best >= min_ncc) & (best > score[-1]) & (a.std(-1) >= min_std)
+    take = fair & ref_ok.all(-1) & (best >= min_ncc) & (best > score[-1]) & (a.std(-1) >= min_std)
     return torch.where(take, z * ratios[arg], z), take
 
 
@@ -183,7 +195,9 @@ def seed_from_projection(xyz: Tensor, level: Tensor, views, levels, level_of, ce
         rows, cols = torch.nonzero(empty, as_tuple=True)
         zz = depth[rows, cols]
         if photo is not None and nbrs is not None and nbrs[k]:
-            zs_, sure = sweep_depth(zz, cols, rows, cell, v, photo(k), [(views[j], photo(j)) for j in nbrs[k][:2]])
+            mk = (lambda i: None if masks is None else masks[i])
+            zs_, sure = sweep_depth(zz, cols, rows, cell, v, photo(k),
+                                    [(views[j], photo(j), mk(j)) for j in nbrs[k][:2]], ref_mask=mk(k))
             # the cells the sweep could not settle take the ratio of the settled ones around them
             # (anchored cells count with ratio 1): a canopy's height carries into its flat spots
             ratio, w = torch.ones(gh, gw, dtype=xyz.dtype, device=xyz.device), (~empty).to(xyz.dtype)

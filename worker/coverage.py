@@ -196,12 +196,12 @@ def seed_from_projection(xyz: Tensor, level: Tensor, views, levels, level_of, ce
         zz = depth[rows, cols]
         if photo is not None and nbrs is not None and nbrs[k]:
             mk = (lambda i: None if masks is None else masks[i])
-            zs_, sure = sweep_depth(zz, cols, rows, cell, v, photo(k),
+            swept, sure = sweep_depth(zz, cols, rows, cell, v, photo(k),
                                     [(views[j], photo(j), mk(j)) for j in nbrs[k][:2]], ref_mask=mk(k))
             # the cells the sweep could not settle take the ratio of the settled ones around them
             # (anchored cells count with ratio 1): a canopy's height carries into its flat spots
             ratio, w = torch.ones(gh, gw, dtype=xyz.dtype, device=xyz.device), (~empty).to(xyz.dtype)
-            ratio[rows, cols] = zs_ / zz
+            ratio[rows, cols] = swept / zz
             w[rows, cols] = sure.to(xyz.dtype)
             zz = zz * fill_depth(ratio * w, w)[rows, cols]
         c, d = cell_rays(K, vm, cols, rows, cell)

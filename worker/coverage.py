@@ -49,13 +49,16 @@ def fill_depth(depth: Tensor, weight: Tensor, max_rounds: int = 12) -> Tensor:
     return out
 
 
-def cell_rays(K: Tensor, viewmat: Tensor, cols: Tensor, rows: Tensor, cell: int) -> tuple[Tensor, Tensor]:
-    """World-space origin [3] and z=1 ray directions [M,3] through the centres of cells (cols, rows)."""
-    u = (cols.to(K.dtype) + 0.5) * cell
-    v = (rows.to(K.dtype) + 0.5) * cell
+def pixel_rays(K: Tensor, viewmat: Tensor, u: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+    """World-space origin [3] and z=1 ray directions [...,3] through pixel coordinates (u, v)."""
     d = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1)
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     return -R.T @ t, d @ R                      # camera centre, directions in world (R^T d)
+
+
+def cell_rays(K: Tensor, viewmat: Tensor, cols: Tensor, rows: Tensor, cell: int) -> tuple[Tensor, Tensor]:
+    """World-space origin [3] and z=1 ray directions [M,3] through the centres of cells (cols, rows)."""
+    return pixel_rays(K, viewmat, (cols.to(K.dtype) + 0.5) * cell, (rows.to(K.dtype) + 0.5) * cell)
 
 
 def level_for(z: Tensor, K: Tensor, cell: int, levels, visible_level: Tensor) -> Tensor:
@@ -143,16 +146,15 @@ def sweep_depth(z: Tensor, cols: Tensor, rows: Tensor, cell: int, ref, ref_gray:
     v = (cv[:, None, None] + o[None, :, None]).expand(-1, -1, samples).reshape(len(z), -1)
     a, _ = _sample(ref_gray.to(z), u, v)                                     # [M,S]
     ref_ok = _unmasked(ref_mask, u, v, z)
-    d = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1) @ vm[:3, :3]
-    c = -vm[:3, :3].T @ vm[:3, 3]
+    c, d = pixel_rays(K, vm, u, v)
     score = torch.zeros(len(ratios), len(z), dtype=z.dtype, device=z.device)
     count = torch.zeros_like(score)
     for view, gray, mask in others:
-        Kn, vn = view.K.to(z), view.viewmat.to(z)
+        Kn, vn, gray = view.K.to(z), view.viewmat.to(z), gray.to(z)
         for i, r in enumerate(ratios):
             X = c + (z * r)[:, None, None] * d                                  # [M,S,3]
             pu, pv, pz = _project(X.reshape(-1, 3), Kn, vn)
-            b, inside = _sample(gray.to(z), pu.reshape(u.shape), pv.reshape(u.shape))
+            b, inside = _sample(gray, pu.reshape(u.shape), pv.reshape(u.shape))
             ok = (inside & _unmasked(mask, pu.reshape(u.shape), pv.reshape(u.shape), z)).all(-1) \
                 & (pz.reshape(u.shape) > 0).all(-1)
             score[i] += torch.where(ok, _ncc(a, b), torch.zeros_like(z))

@@ -5,6 +5,7 @@ actors report theirs, with their image cache hit rate).
 
     .venv/bin/python bench/scale.py 2000            # makes bench/.scale/2000 on first use
     .venv/bin/python bench/scale.py 250 --iterations 200
+    .venv/bin/python bench/scale.py 2000 --resume   # after a stop: blocks go on from their checkpoints
 
 Prints one JSON line per stage and a table with the issue's targets next to the figures."""
 from __future__ import annotations
@@ -64,6 +65,9 @@ def main():
     ap.add_argument("--cache-mb", type=int, default=512)
     ap.add_argument("--budget-mb", type=int, default=1500, help="merge.memory_budget_mb")
     ap.add_argument("--scenes", type=Path, default=ROOT / "bench" / ".scale")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the run directory and its plan: blocks go on from their checkpoints (a run longer "
+                         "than one sitting); the actors' figures then cover the resumed part only")
     a = ap.parse_args()
     scene = a.scenes / f"{a.n}-{a.size}"
     rows = []
@@ -94,11 +98,12 @@ def main():
     dt, peak, rc, tail = cli(["validate", str(cfg)])
     assert rc == 0, tail
     emit("validate", dt, peak, target="< 60 s")
-    import shutil
-    shutil.rmtree(run, ignore_errors=True)
-    dt, peak, rc, tail = cli(["plan", str(cfg), "--out", str(run)])
-    assert rc == 0, tail
-    emit("plan", dt, peak, target="< 30 s")
+    if not (a.resume and (run / "plan" / "plan.json").is_file()):
+        import shutil
+        shutil.rmtree(run, ignore_errors=True)
+        dt, peak, rc, tail = cli(["plan", str(cfg), "--out", str(run)])
+        assert rc == 0, tail
+        emit("plan", dt, peak, target="< 30 s")
     dt, peak, rc, tail = cli(["run", str(cfg), "-q"])
     assert rc == 0, tail
     mt = json.loads((run / "metrics.json").read_text())

@@ -180,7 +180,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--tag", default="brighton")
     ap.add_argument("--out", default="/tmp/giga_real", help="run folders go to OUT/<tag>")
     ap.add_argument("--results", default=str(ROOT / "bench" / "results"))
-    ap.add_argument("--score-only", action="store_true", help="score an existing run folder as it is")
+    ap.add_argument("--score-only", action="store_true",
+                    help="score an existing run folder without training (no Ray cluster): merge again if the "
+                         "merge settings changed (scene.background, merge.*), evaluate, score")
     args = ap.parse_args(argv)
     if args.full and not FULL.is_dir():
         sys.exit(f"{FULL}: not found (the full-resolution flight lives in ../shared beside the checkout)")
@@ -192,13 +194,19 @@ def main(argv=None) -> dict:
     cfg_path = run.parent / f"{args.tag}.yaml"
     write_config(cfg_path, run, args.full, args.iterations, args.set, args.smaller)
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(cfg_path), "-q"], cwd=ROOT,
-                       capture_output=True, text=True)
+    if args.score_only:
+        from orchestrator.stages import stage_eval, stage_merge
+        cfg = load_config(cfg_path)
+        scene = scene_from_config(cfg)
+        plan = Plan.model_validate_json((run / "plan" / "plan.json").read_text())
+        stage_merge(cfg, scene, plan, run, quiet=True)       # skipped when up to date
+        stage_eval(cfg, scene, plan, run, quiet=True)
+    else:
+        p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(cfg_path), "-q"], cwd=ROOT,
+                           capture_output=True, text=True)
+        if p.returncode != 0:
+            sys.exit(f"giga-orchestrate run failed ({p.returncode}):\n{(p.stdout + p.stderr)[-3000:]}")
     wall = time.perf_counter() - t0
-    if p.returncode != 0 and args.score_only and (run / "metrics.json").is_file():
-        print(f"(scoring the existing {run}: {(p.stdout + p.stderr).strip().splitlines()[0]})", file=sys.stderr)
-    elif p.returncode != 0:
-        sys.exit(f"giga-orchestrate run failed ({p.returncode}):\n{(p.stdout + p.stderr)[-3000:]}")
     m = json.loads((run / "metrics.json").read_text())
     cfg = load_config(cfg_path)
     scene = scene_from_config(cfg)

@@ -6,7 +6,7 @@ import hashlib
 import json
 import math
 from pathlib import Path
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Literal, Optional, Union
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -36,6 +36,17 @@ class SceneCfg(Strict):
     distorted: Literal["undistort", "reject"] = Field(
         "undistort", description="what to do with cameras that have lens distortion")
     image_cache_mb: PosInt = Field(512, description="RAM budget for decoded images, per process")
+    background: Union[Literal["photos", "black"], tuple[float, float, float]] = Field(
+        "photos", description="what renders show where no Gaussian covers a pixel (held-out views, eval, "
+        "previews; training composites over a random colour instead): photos = the training photos' mean "
+        "colour (Brighton Beach: test PSNR 17.2 dB black, 19.2 photos), black, or [r, g, b] in 0-1")
+
+    @field_validator("background")
+    @classmethod
+    def _colour_in_range(cls, v):
+        if isinstance(v, tuple) and not all(0.0 <= x <= 1.0 for x in v):
+            raise ValueError("an [r, g, b] background takes values in 0-1")
+        return v
 
     @field_validator("test_every")
     @classmethod
@@ -199,7 +210,7 @@ class Config(Strict):
 STAGE_KEYS = {
     "plan": ("scene.downscale", "scene.distorted", "partition.", "seed"),
     "train": ("train.", "scene.test_every", "scene.downscale", "scene.distorted", "scene.masks", "seed"),
-    "merge": ("merge.", "scene.masks"),
+    "merge": ("merge.", "scene.masks", "scene.background"),
 }
 NO_RESULT_KEYS = frozenset({"train.device", "train.threads", "train.log_every", "train.checkpoint_every",
                             "train.iterations", "merge.memory_budget_mb"})

@@ -162,6 +162,29 @@ class Scene:
         }
 
 
+def background_colour(setting, scene: "Scene", indices, max_photos: int = 32) -> Optional[np.ndarray]:
+    """RGB float32 [3] that renders show where nothing covers a pixel (`scene.background`), or
+    None for black. 'photos': the mean colour of the photos `indices` (masked pixels left out),
+    over at most `max_photos` of them evenly spaced: where no photo taught the model anything
+    (the ground past a survey's edge, sky), the photos' average is the constant that errs least,
+    and 32 photos pin it to well under 1 % whatever the survey's size."""
+    if setting == "black":
+        return None
+    if setting != "photos":
+        return np.asarray(setting, dtype=np.float32)
+    indices = list(indices)
+    if not indices:
+        return None
+    pick = [indices[k] for k in np.unique(np.linspace(0, len(indices) - 1, min(max_photos, len(indices))).round().astype(int))]
+    sums, count = np.zeros(3), 0
+    for i in pick:
+        img, m = scene.image_u8(i), scene.mask_u8(i)
+        px = img.reshape(-1, 3) if m is None else img[m > 0]
+        sums += px.sum(0, dtype=np.float64)
+        count += len(px)
+    return (sums / max(count, 1) / 255.0).astype(np.float32) if count else None
+
+
 class ImageCache:
     """Decoded uint8 images, least recently used evicted beyond a byte budget (the arrays' own
     bytes, 1 per channel). Thread-safe. Counts hits and misses for benchmarks."""

@@ -131,9 +131,11 @@ def cameras_of(views) -> list[Camera]:
     return [Camera(v.center, v.viewmat, v.K, v.width, v.height) for v in views]
 
 
-def render_splats(g: dict, viewmat: np.ndarray, K: np.ndarray, width: int, height: int, device="cpu"):
+def render_splats(g: dict, viewmat: np.ndarray, K: np.ndarray, width: int, height: int, device="cpu",
+                  background=None):
     """A plain 3DGS render of PLY splats (`merger.ply.read_ply`): SH colour for the direction from
-    the camera centre, sigmoid opacities and exp scales as the file stores them, no decoder."""
+    the camera centre, sigmoid opacities and exp scales as the file stores them, no decoder; over
+    `background` (RGB) where given, black otherwise."""
     from worker.render import rasterize
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)
     vm = t(viewmat)
@@ -141,4 +143,4 @@ def render_splats(g: dict, viewmat: np.ndarray, K: np.ndarray, width: int, heigh
     means = t(g["means"])
     colors = eval_sh(t(g["sh"]), means - center)
     return rasterize(means, t(g["quats"]), t(g["scales"]), t(g["opacities"]), colors, vm, t(K), width, height,
-                     planar=False)
+                     planar=False, background=None if background is None else t(background))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
@@ -27,6 +28,7 @@ class Merged:
     blocks: list[tuple[int, AnchorModel]]
     alignment: np.ndarray
     levels: object
+    background: Optional[np.ndarray] = None    # RGB shown where nothing covers a pixel (None: black)
 
     @property
     def num_anchors(self) -> int:
@@ -49,9 +51,15 @@ class Merged:
         cat = lambda k: torch.cat([getattr(p, k) for p in parts]) if parts else torch.zeros(0)
         return {k: cat(k) for k in ("means", "quats", "scales", "opacities", "colors")}
 
+    def background_tensor(self) -> Optional[torch.Tensor]:
+        return None if self.background is None else torch.as_tensor(self.background, dtype=torch.float32,
+                                                                    device=self.device)
+
     @torch.no_grad()
     def render(self, view, **kw):
+        """The merged model from `view`, over its background unless `background=` says otherwise."""
         g = self.decode(view.center, view.viewmat, view.K, view.width, view.height, level_fn(self.levels))
+        kw.setdefault("background", self.background_tensor())
         return rasterize(g["means"], g["quats"], g["scales"], g["opacities"], g["colors"], view.viewmat, view.K,
                          view.width, view.height, **kw)
 
@@ -92,6 +100,7 @@ def save_merged(path: Path, merged: Merged, plan) -> None:
     buf = io.BytesIO()
     torch.save({"format": "giga-merged/1", "alignment": merged.alignment.tolist(),
                 "levels": plan.levels.model_dump(), "plan_hash": plan.config_hash,
+                "background": None if merged.background is None else [float(x) for x in merged.background],
                 "blocks": [{"id": i, "model": to_cpu(m.state_dict())} for i, m in merged.blocks]}, buf)
     write_bytes(path, buf.getbuffer(), durable=False)      # fsynced with its folder (atomic_dir)
 
@@ -116,4 +125,6 @@ def load_merged(path: Path, cfg) -> Merged:
     from planner.anchors import Levels
     ck = load_merged_state(path)
     blocks = [(b["id"], AnchorModel.from_state(b["model"], cfg.train.feat_dim, cfg.train.n_offsets)) for b in ck["blocks"]]
-    return Merged(blocks, np.asarray(ck["alignment"]), Levels(**ck["levels"]))
+    bg = ck.get("background")          # absent in files merged before backgrounds: black
+    return Merged(blocks, np.asarray(ck["alignment"]), Levels(**ck["levels"]),
+                  None if bg is None else np.asarray(bg, dtype=np.float32))

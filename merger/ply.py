@@ -54,7 +54,9 @@ def to_world(g: dict, T: np.ndarray) -> dict:
 
 
 def write_ply(path: Path, g: dict, durable: bool = False) -> int:
-    """`g`: means, quats, scales, opacities and either `sh` [N, B, 3] or `colors` [N, 3] (DC only)."""
+    """`g`: means, quats, scales, opacities and either `sh` [N, B, 3] or `colors` [N, 3] (DC only);
+    an optional `background` (RGB 0-1) goes into a header comment that PLY readers skip, so a
+    user can set a viewer's background to what the eval renders over."""
     n = len(g["means"])
     sh = g["sh"] if "sh" in g else ((np.asarray(g["colors"]) - 0.5) / SH_C0)[:, None, :]
     n_rest = 3 * (sh.shape[1] - 1)
@@ -67,7 +69,11 @@ def write_ply(path: Path, g: dict, durable: bool = False) -> int:
     arr[:, 9 + n_rest] = np.log(op / (1 - op))
     arr[:, 10 + n_rest:13 + n_rest] = np.log(np.maximum(g["scales"], 1e-12))
     arr[:, 13 + n_rest:17 + n_rest] = g["quats"]
-    header = "ply\nformat binary_little_endian 1.0\nelement vertex %d\n" % n
+    header = "ply\nformat binary_little_endian 1.0\n"
+    if g.get("background") is not None:
+        header += "comment background %s (RGB 0-1 behind the model, giga-orchestrate)\n" % " ".join(
+            f"{float(x):.4f}" for x in g["background"])
+    header += "element vertex %d\n" % n
     header += "".join(f"property float {f}\n" for f in names) + "end_header\n"
     from core.atomic import write_bytes
     # atomic either way; not fsynced by default, as it is written inside an atomic_dir that is
@@ -86,6 +92,7 @@ def read_ply(path: Path, max_points: int | None = None) -> dict:
                 raise ValueError(f"{path}: not a PLY file")
             head += line
     lines = head.decode().splitlines()
+    bg = next((l.split()[2:5] for l in lines if l.startswith("comment background ")), None)
     n = int(next(l for l in lines if l.startswith("element vertex")).split()[-1])
     props = [l.split()[-1] for l in lines if l.startswith("property")]
     arr = np.memmap(path, dtype="<f4", mode="r", offset=len(head), shape=(n, len(props)))
@@ -101,4 +108,5 @@ def read_ply(path: Path, max_points: int | None = None) -> dict:
     return {"means": st("x", "y", "z"), "colors": dc * SH_C0 + 0.5,
             "sh": np.concatenate([dc[:, None, :], np.transpose(rest, (0, 2, 1))], 1),
             "opacities": 1 / (1 + np.exp(-col["opacity"].astype(np.float64))),
-            "scales": np.exp(st("scale_0", "scale_1", "scale_2")), "quats": st("rot_0", "rot_1", "rot_2", "rot_3")}
+            "scales": np.exp(st("scale_0", "scale_1", "scale_2")), "quats": st("rot_0", "rot_1", "rot_2", "rot_3"),
+            "background": None if bg is None else np.array([float(x) for x in bg])}

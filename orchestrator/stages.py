@@ -149,7 +149,7 @@ def write_splats(path: Path, merged, scene, cfg, plan, sh_degree: int, lod: str,
     from worker.train import aligned_views
     cams = cameras_of(aligned_views(scene, plan.T, training_indices(scene, cfg), merged.device))
     splats = export_merged(merged, cams, plan.T, sh_degree, lod, crop)
-    return write_ply(path, to_world(splats, plan.T), durable=durable)
+    return write_ply(path, {**to_world(splats, plan.T), "background": merged.background}, durable=durable)
 
 
 def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: bool = False, journal=None) -> Path:
@@ -168,6 +168,8 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
         return out
     t0 = time.perf_counter()
     merged = merge_blocks(run_dir, cfg, plan)
+    from core.scene import background_colour
+    merged.background = background_colour(cfg.scene.background, scene, training_indices(scene, cfg))
     # depth for the mesh is rendered from the model, so every camera pose may be used (no image is)
     train_idx = list(range(len(scene.cameras)))
     with atomic_dir(out) as tmp:
@@ -238,7 +240,8 @@ def _merge_up_to_date(out: Path, h: str, sources: dict) -> bool:
 
 def ply_metrics(path: Path, scene, indices, dev) -> dict:
     """Test views of the exported PLY through a plain 3DGS render (world frame, SH colour, no
-    decoder): what a splat viewer shows, scored like the model."""
+    decoder): what a splat viewer shows with its background set to the one the file names,
+    scored like the model."""
     from merger.evaluate import image_metrics
     from merger.export import render_splats
     from merger.ply import read_ply
@@ -247,7 +250,7 @@ def ply_metrics(path: Path, scene, indices, dev) -> dict:
     out = {}
     for i in indices:
         c = scene.cameras[i]
-        img = render_splats(g, c.viewmat, c.K, c.width, c.height, dev).image
+        img = render_splats(g, c.viewmat, c.K, c.width, c.height, dev, g["background"]).image
         out[c.name] = image_metrics(img, image_to(scene.image_u8(i), dev), mask_to(scene.mask_u8(i), dev))
     return out
 
@@ -316,7 +319,7 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
         bm, _ = load_block_model(run_dir / "blocks" / str(b.id), cfg, dev)
         with torch.no_grad():
             for v in vs:
-                _, o = render_view(bm, v, level_fn(plan.lv()))
+                _, o = render_view(bm, v, level_fn(plan.lv()), background=merged.background_tensor())
                 own.append((scene.cameras[v.index].name,
                             image_metrics(o.image, image_to(scene.image_u8(v.index), dev),
                                           mask_to(scene.mask_u8(v.index), dev))["psnr"]))

@@ -39,6 +39,26 @@ def test_ply_sh_layout_is_what_3dgs_loads(tmp_path):
     assert np.allclose(read_ply(tmp_path / "a.ply")["sh"], sh, atol=1e-6)
 
 
+def test_ply_background_comment_is_skipped_by_ply_readers(tmp_path):
+    """The model's background travels as a header comment: Open3D's PLY reader (rply) still
+    reads every Gaussian where it lies, and ours gives the colour back."""
+    import open3d as o3d
+    from merger.ply import read_ply, write_ply
+    rng = np.random.default_rng(1)
+    g = {"means": rng.normal(size=(5, 3)), "quats": np.tile([1.0, 0, 0, 0], (5, 1)),
+         "scales": np.full((5, 3), 0.1), "opacities": np.full(5, 0.5), "colors": np.full((5, 3), 0.3),
+         "background": np.array([0.25, 0.5, 0.75])}
+    write_ply(tmp_path / "a.ply", g)
+    head = (tmp_path / "a.ply").read_bytes()[:400].decode(errors="ignore")
+    assert "comment background 0.2500 0.5000 0.7500" in head
+    pc = o3d.io.read_point_cloud(str(tmp_path / "a.ply"))
+    np.testing.assert_allclose(np.asarray(pc.points), g["means"], atol=1e-6)
+    np.testing.assert_allclose(read_ply(tmp_path / "a.ply")["background"], [0.25, 0.5, 0.75])
+    del g["background"]
+    write_ply(tmp_path / "b.ply", g)
+    assert read_ply(tmp_path / "b.ply")["background"] is None
+
+
 class _ToyModel:
     """One anchor, two offsets, colour a known degree-1 function of the view direction."""
     n_offsets = 2

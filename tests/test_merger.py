@@ -1,5 +1,6 @@
 """Merger: exact union of core anchors, PLY export that renders like the model, tiled TSDF equal
 to the single-grid result, and bad inputs that leave the old merge intact."""
+import dataclasses
 import json
 import shutil
 
@@ -182,3 +183,78 @@ def test_bad_block_inputs_keep_the_old_merge(trained, tmp_path):
         stage_merge(c, scene, plan, run, force=True, quiet=True)
     assert (run / "merged" / "model.pt").read_bytes() == before
     assert not list(run.glob(".merged*"))                    # no temp folders left behind
+
+
+class _Photos:
+    """The two calls `background_colour` makes of a scene, recording which photos it read."""
+
+    def __init__(self, images, masks):
+        self.images, self.masks, self.read = images, masks, []
+
+    def image_u8(self, i):
+        self.read.append(i)
+        return self.images[i]
+
+    def mask_u8(self, i):
+        return self.masks[i]
+
+
+def test_background_is_the_photos_mean_colour_without_masked_pixels():
+    from core.scene import background_colour
+    red = np.zeros((4, 6, 3), np.uint8); red[..., 0] = 255
+    half = np.zeros((4, 6, 3), np.uint8); half[:, :3, 1] = 255; half[:, 3:, 2] = 255    # green | blue
+    keep_left = np.zeros((4, 6), np.uint8); keep_left[:, :3] = 1                         # blue is masked out
+    s = _Photos([red, half], [None, keep_left])
+    got = background_colour("photos", s, [0, 1])
+    np.testing.assert_allclose(got, [24 / 36, 12 / 36, 0.0], atol=1e-6)  # 24 red pixels, 12 green
+    assert background_colour("black", s, [0, 1]) is None
+    np.testing.assert_allclose(background_colour((0.2, 0.4, 0.6), s, [0, 1]), [0.2, 0.4, 0.6])
+    # a large survey reads at most max_photos photos, spread over all of them
+    many = _Photos([red] * 100, [None] * 100)
+    background_colour("photos", many, list(range(100)), max_photos=4)
+    assert many.read == [0, 33, 66, 99]
+
+
+def test_merged_renders_over_the_background_and_keeps_it_on_disk(trained, tmp_path):
+    """Where nothing covers a pixel the merged model shows the training photos' mean colour,
+    composited exactly (colour + background x (1 - alpha)); merged/model.pt keeps it, and a file
+    from before backgrounds loads as black."""
+    from core.scene import background_colour
+    from merger.merge import load_merged, merge_blocks, save_merged
+    from orchestrator.stages import training_indices
+    from worker.train import aligned_views
+    cfg, scene, plan = trained
+    train = training_indices(scene, cfg)
+    bg = background_colour("photos", scene, train)
+    want = np.mean([scene.image(i).reshape(-1, 3).mean(0) for i in train], 0)   # same size photos
+    np.testing.assert_allclose(bg, want, atol=1e-4)
+    merged = merge_blocks(cfg.output, cfg, plan)
+    merged.background = bg
+    v = aligned_views(scene, plan.T, scene.test_indices(cfg.scene.test_every))[0]
+    over, black = merged.render(v), merged.render(v, background=None)
+    a = over.alpha.numpy()
+    np.testing.assert_allclose(over.image.numpy(), black.image.numpy() + (1 - a) * bg, atol=1e-5)
+    away = dataclasses.replace(v, viewmat=torch.diag(torch.tensor([-1.0, 1.0, -1.0, 1.0])) @ v.viewmat)
+    sky = merged.render(away)                                # looking away from the scene: nothing there
+    assert float(sky.alpha.max()) < 1e-3
+    np.testing.assert_allclose(sky.image.numpy().reshape(-1, 3).mean(0), bg, atol=1e-3)
+    save_merged(tmp_path / "m.pt", merged, plan)
+    np.testing.assert_allclose(load_merged(tmp_path / "m.pt", cfg).background, bg)
+    old = torch.load(tmp_path / "m.pt", weights_only=True)
+    del old["background"]
+    torch.save(old, tmp_path / "old.pt")
+    assert load_merged(tmp_path / "old.pt", cfg).background is None
+    assert float(load_merged(tmp_path / "old.pt", cfg).render(away).image.abs().max()) < 1e-3
+
+
+def test_background_setting_re_merges_only(trained, tmp_path):
+    from core.config import ConfigError, load_config, merge_hash, plan_hash, train_hash
+    cfg, _, _ = trained
+    other = cfg.model_copy(deep=True)
+    other.scene.background = "black"
+    assert merge_hash(other) != merge_hash(cfg)
+    assert train_hash(other) == train_hash(cfg) and plan_hash(other, "x") == plan_hash(cfg, "x")
+    p = tmp_path / "bad.yaml"
+    p.write_text("scene: {colmap: a, images: b, background: [1.5, 0, 0]}\n")
+    with pytest.raises(ConfigError, match="scene.background"):
+        load_config(p)

@@ -52,6 +52,11 @@ def test_two_blocks_train_in_parallel(ray_session, tiny_scene, tmp_path):
     assert len(pids) == 2
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["psnr"] > 10 and "mesh" in m and m["gaussians"] > 0
+    from merger.merge import load_merged_state       # the photos' mean colour behind the model, and in the PLY
+    bg = load_merged_state(tmp_path / "run" / "merged" / "model.pt")["background"]
+    assert bg is not None and 0 < min(bg) <= max(bg) < 1
+    head = (tmp_path / "run" / "merged" / "gaussians.ply").read_bytes()[:600].decode(errors="ignore")
+    assert "comment background " + " ".join(f"{x:.4f}" for x in bg) in head
     assert rrd_verify(tmp_path / "run" / "run.rrd")
     from rerun.chunk import RrdReader   # the recording reads back and holds workers' and driver's data
     reader = RrdReader(str(tmp_path / "run" / "run.rrd"))

@@ -230,6 +230,16 @@ class BlockTrainer:
             self.start, self.order = 0, []
         self.resumed_from = self.start
 
+    @property
+    def background(self) -> Optional[torch.Tensor]:
+        """What previews and held-out views show behind the model (`scene.background`); training
+        itself composites over a random colour."""
+        if not hasattr(self, "_background"):
+            from core.scene import background_colour
+            c = background_colour(self.cfg.scene.background, self.scene, [v.index for v in self.views])
+            self._background = None if c is None else torch.from_numpy(c).to(self.device)
+        return self._background
+
     def image(self, index: int) -> torch.Tensor:
         return image_to(self.scene.image_u8(index), self.device)
 
@@ -332,7 +342,7 @@ class BlockTrainer:
             self.progress({"event": "checkpoint", "iteration": it, "path": str(self.path)})
         if self.progress and previews:
             with torch.no_grad():
-                _, o = render_view(self.model, self.preview, self.level_of)
+                _, o = render_view(self.model, self.preview, self.level_of, background=self.background)
             n = o.normal / o.normal.norm(dim=-1, keepdim=True).clamp_min(1e-9)
             self.progress({"event": "render", "iteration": it, "color": o.image.cpu().numpy(),
                            "depth": o.depth[..., 0].cpu().numpy(), "normal": n.cpu().numpy()})
@@ -359,7 +369,7 @@ class BlockTrainer:
                 self.save_checkpoint(done)
         self.save_checkpoint(total)
         ev = evaluate_views(self.model, aligned_views(self.scene, self.plan.T, self.test_idx, self.device),
-                            self.level_of, self.scene)
+                            self.level_of, self.scene, self.background)
         result = {"block_id": self.block_id, "iterations": total, "resumed_from": self.resumed_from,
                   "train_seconds": time.perf_counter() - t0, "anchors": self.model.num_anchors,
                   "gaussians": int(self._last[3]) if hasattr(self, "_last") else None,
@@ -381,10 +391,10 @@ def train_block(plan_dir: Path, block_id: int, scene, cfg, out_dir: Path,
 
 
 @torch.no_grad()
-def evaluate_views(model, views, level_of, scene) -> dict:
+def evaluate_views(model, views, level_of, scene, background: Optional[torch.Tensor] = None) -> dict:
     ps = []
     for v in views:
-        _, out = render_view(model, v, level_of)
+        _, out = render_view(model, v, level_of, background=background)
         dev = out.image.device
         ps.append(psnr(out.image, image_to(scene.image_u8(v.index), dev), mask_to(scene.mask_u8(v.index), dev)))
     return {"views": [scene.cameras[v.index].name for v in views], "psnr": float(np.mean(ps)) if ps else None,

@@ -118,10 +118,15 @@ def main():
     for pid, bl in sorted(actors.items()):
         c = bl[-1][1]["cache"]
         hits = c["hits"] / max(1, c["hits"] + c["misses"])
+        # the model with its optimizer state, as its checkpoint holds it (the largest of the actor's blocks)
+        model_mb = max((run / "blocks" / b / "ckpt.pt").stat().st_size for b, _ in bl) / 2**20
+        peak = max(v["peak_rss_mb"] for _, v in bl)
+        bound = a.cache_mb + model_mb + 1500
         emit(f"actor pid {pid} (blocks {', '.join(b for b, _ in bl)})",
-             sum(v["train_seconds"] or 0 for _, v in bl), max(v["peak_rss_mb"] for _, v in bl),
-             cache_hit_rate=round(hits, 3), cache_mb=round(c["bytes"] / 2**20, 1),
-             target=f"<= {a.cache_mb} MB cache + model + 1500 MB")
+             sum(v["train_seconds"] or 0 for _, v in bl), peak,
+             cache_hit_rate=round(hits, 3), cache_mb=round(c["bytes"] / 2**20, 1), model_mb=round(model_mb, 1),
+             target=f"<= {a.cache_mb} MB cache + {model_mb:.0f} MB model + 1500 MB = {bound:.0f} MB: "
+                    f"{'met' if peak <= bound else 'NOT met'}")
     emit("eval psnr", 0.0, float("nan"), psnr=mt.get("psnr"), fscore=(mt.get("mesh") or {}).get("fscore@tau"))
     print(f"\n{'stage':<42}{'seconds':>10}{'peak MB':>10}  target / notes")
     for r in rows:

@@ -194,23 +194,20 @@ def main(argv=None) -> dict:
     cfg_path = run.parent / f"{args.tag}.yaml"
     write_config(cfg_path, run, args.full, args.iterations, args.set, args.smaller)
     t0 = time.perf_counter()
-    if args.score_only:
-        from orchestrator.stages import stage_eval, stage_merge
-        cfg = load_config(cfg_path)
-        scene = scene_from_config(cfg)
-        plan = Plan.model_validate_json((run / "plan" / "plan.json").read_text())
-        stage_merge(cfg, scene, plan, run, quiet=True)       # skipped when up to date
-        stage_eval(cfg, scene, plan, run, quiet=True)
-    else:
+    if not args.score_only:
         p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(cfg_path), "-q"], cwd=ROOT,
                            capture_output=True, text=True)
         if p.returncode != 0:
             sys.exit(f"giga-orchestrate run failed ({p.returncode}):\n{(p.stdout + p.stderr)[-3000:]}")
-    wall = time.perf_counter() - t0
-    m = json.loads((run / "metrics.json").read_text())
     cfg = load_config(cfg_path)
     scene = scene_from_config(cfg)
     plan = Plan.model_validate_json((run / "plan" / "plan.json").read_text())
+    if args.score_only:
+        from orchestrator.stages import stage_eval, stage_merge
+        stage_merge(cfg, scene, plan, run, quiet=True)       # skipped when up to date
+        stage_eval(cfg, scene, plan, run, quiet=True)
+    wall = time.perf_counter() - t0
+    m = json.loads((run / "metrics.json").read_text())
     test = scene.test_indices(cfg.scene.test_every)
     train = [i for i in range(len(scene.cameras)) if i not in set(test)]
     renders = render_all(cfg, scene, plan, run, range(len(scene.cameras)))

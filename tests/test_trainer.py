@@ -283,3 +283,31 @@ def test_appearance_drift_pins_the_photos_mean_gain_to_one():
     assert g_free < 0.95 and c_free > 0.9                     # the gains took the dimming
     assert abs(g_pinned - 1) < 0.01 and abs(c_pinned - 0.85) < 0.01
     assert err_pinned < err_free + 0.002                      # and the photos fit as well
+
+
+def test_a_geometry_only_render_matches_the_full_one_and_its_gradients():
+    """The multi-view loss uses only the neighbour's depth, rendered without colour channels:
+    alpha, normal, plane distance and depth, and the gradient a depth loss sends to every
+    model parameter, are the same to the bit."""
+    from test_coverage import nadir_view
+    from worker.train import render_view
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(1)
+    xyz = torch.rand(200, 3, generator=g) * torch.tensor([8.0, 6.0, 1.0]) - torch.tensor([4.0, 3.0, 0.0])
+    m = model_at(xyz.tolist(), [0] * 200)
+    v = nadir_view(80, 60, f=50.0, height_m=10.0)
+    lv = level_fn(LV)
+    res = []
+    for colour in (True, False):
+        m.zero_grad(set_to_none=True)
+        _, out = render_view(m, v, lv, colour=colour)
+        (out.depth.square().mean() + out.normal.sum() * 0.1).backward()
+        res.append((out, {k: p.grad.clone() for k, p in m.named_parameters() if p.grad is not None}))
+    (full, gf), (geo, gg) = res
+    assert full.image.shape[-1] == 3 and geo.image.shape[-1] == 0
+    assert full.alpha.mean() > 0.05 and full.alpha.max() > 0.5      # something rendered
+    for k in ("alpha", "normal", "plane_dist", "depth"):
+        assert torch.equal(getattr(full, k), getattr(geo, k)), k
+    assert gf.keys() == gg.keys() and len(gf) >= 4
+    for k in gf:
+        assert torch.equal(gf[k], gg[k]), k

@@ -85,11 +85,13 @@ def level_fn(levels):
     return f
 
 
-def render_view(model, v: View, level_of, appearance=None, slot=None, **kw):
+def render_view(model, v: View, level_of, appearance=None, slot=None, colour: bool = True, **kw):
+    """Decode the anchors `v` sees at its level and rasterize them. `colour=False` renders only
+    the geometry (alpha, normal, plane distance, depth): 4 channels instead of 7, the same values."""
     idx = model.visible_anchors(v.center, v.viewmat, v.K, v.width, v.height, level_of)
     dec = model.decode(idx, v.center)
-    out = rasterize(dec.means, dec.quats, dec.scales, dec.opacities, dec.colors, v.viewmat, v.K,
-                    v.width, v.height, **kw)
+    out = rasterize(dec.means, dec.quats, dec.scales, dec.opacities, dec.colors if colour else dec.colors[:, :0],
+                    v.viewmat, v.K, v.width, v.height, **kw)
     return dec, out
 
 
@@ -101,7 +103,7 @@ def multiview_loss(model, ref: View, nbr: View, out_r, level_of, gt_r, gt_n, cfg
     """NCC of plane-warped 7x7 patches + forward-backward reprojection error (PGSR), sampled at
     the reference view's covered (and unmasked) pixels. Returns the weighted loss and its terms
     as tensors (no host read-back)."""
-    _, out_n = render_view(model, nbr, level_of)
+    _, out_n = render_view(model, nbr, level_of, colour=False)       # only its depth is used
     valid = (out_r.alpha[..., 0] > 0.5) & (out_r.depth[..., 0] > 0)
     if mask_r is not None:
         valid &= mask_r[..., 0] > 0

@@ -121,7 +121,7 @@ class TrainCfg(Strict):
     densify_until: float = 0.8
     densify_every: PosInt = 100
     max_anchors: Optional[PosInt] = Field(None, description="cap on a block's anchors: growth stops there, "
-                                          "keeping the largest gradients (default: 4 x the anchors the block starts from, seeded ones included)")
+                                          "keeping the largest gradients (default: 4 x the block's planned anchors)")
     grad_threshold: PosFloat = 0.0002
     prune_opacity: PosFloat = 0.005
     checkpoint_every: PosInt = 500

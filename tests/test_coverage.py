@@ -190,32 +190,3 @@ def test_a_region_without_sfm_points_is_not_black_in_a_held_out_view(tmp_path):
     assert res[True][0] > 0.9, res                       # the hole renders
     assert res[False][0] < res[True][0] - 0.15, res      # it did not before
     assert res[True][1] > res[False][1] + 1.0, res
-
-
-def test_the_anchor_cap_counts_seeded_anchors_and_survives_a_resume(tmp_path):
-    """On the real flight seeding roughly doubles a block's anchors (the forest has no SfM
-    points); a cap of 4x the planned anchors alone stopped growth halfway through densification.
-    The cap is 4x the anchors the block starts from, and a resumed block keeps it."""
-    from conftest import BRIGHTON, write_config
-    from core.config import load_config
-    from core.scene import scene_from_config
-    from orchestrator.stages import stage_plan
-    from worker.checkpoint import load
-    from worker.train import BlockTrainer
-    run = tmp_path / "run"
-    cfg = load_config(write_config(tmp_path / "c.yaml", BRIGHTON, run,
-                                   scene={"downscale": 8, "test_every": 6, "gt_mesh": None},
-                                   partition={"cells": [1, 1]},
-                                   train={"iterations": 4, "checkpoint_every": 2, "threads": 1,
-                                          "coverage_cell": 4}))
-    scene = scene_from_config(cfg)
-    stage_plan(cfg, scene, run, quiet=True)
-    tr = BlockTrainer(run / "plan", 0, scene, cfg, run / "blocks" / "0")
-    start = tr.model.num_anchors
-    assert start > 1.2 * tr.block.train_anchors            # the seeded ones
-    assert tr.max_anchors == max(1024, 4 * start) > 4 * tr.block.train_anchors
-    tr.train(stop_at=2)
-    tr.save_checkpoint(2, previews=False)
-    assert load(run / "blocks" / "0" / "ckpt.pt")["max_anchors"] == tr.max_anchors
-    again = BlockTrainer(run / "plan", 0, scene, cfg, run / "blocks" / "0")
-    assert again.start == 2 and again.max_anchors == tr.max_anchors

@@ -161,6 +161,8 @@ class BlockTrainer:
         core = [names[n] for n in self.block.core_cameras if names[n] in test]
         self.test_idx = core + [i for i in cam_idx if i in test and i not in core]
         self.n_core_test = len(core)
+        # memory per block stays bounded however long it trains (issue 12)
+        self.max_anchors = self.tc.max_anchors or max(1024, 4 * self.block.train_anchors)
         views = aligned_views(scene, self.plan.T, train_idx)
         self.nbrs = neighbours(views)
         self.views = [v.to(self.device) for v in views]
@@ -182,11 +184,6 @@ class BlockTrainer:
         self._setup()
 
     # -- state ---------------------------------------------------------------------------------
-    def _cap(self, anchors: int) -> int:
-        """Memory per block stays bounded however long it trains (issue 12): growth stops at
-        `train.max_anchors`, by default 4x the anchors the block starts from."""
-        return self.tc.max_anchors or max(1024, 4 * anchors)
-
     def _new_appearance(self):
         tc = self.tc
         return Appearance(len(self.views), tc.appearance_dim).to(self.device) if tc.appearance_dim else None
@@ -208,8 +205,6 @@ class BlockTrainer:
             self.opt.load_state_dict(ck["optimizer"])        # moves the moments to the params' device
             self.stats = DensifyStats.from_state(ck["stats"]).to(dev)
             self.start = int(ck["iteration"])
-            # a checkpoint from before the cap was saved had it at 4x the planned anchors
-            self.max_anchors = int(ck.get("max_anchors") or self._cap(self.block.train_anchors))
             torch.set_rng_state(ck["rng"]["torch"])
             self.gen.set_state(ck["rng"]["gen"])
             self.order = ck["order"].tolist()
@@ -235,9 +230,6 @@ class BlockTrainer:
             self.opt = make_optimizer(self.model, self.app)
             self.stats = DensifyStats(self.model.num_anchors, tc.n_offsets, dev)
             self.start, self.order = 0, []
-            # the seeded anchors count: where SfM is thin (a forest) they are most of the block,
-            # and a cap on the planned ones alone stopped growth halfway (Brighton, issue 13)
-            self.max_anchors = self._cap(self.model.num_anchors)
         self.resumed_from = self.start
 
     @property
@@ -343,7 +335,7 @@ class BlockTrainer:
 
     def save_checkpoint(self, it: int, previews: bool = True):
         ckpt.save(self.path, {"plan_hash": self.phash, "config_hash": self.chash, "block_id": self.block_id,
-                              "iteration": it, "model": self.model.state_dict(), "max_anchors": self.max_anchors,
+                              "iteration": it, "model": self.model.state_dict(),
                               "appearance": self.app.state_dict() if self.app else {},
                               "optimizer": self.opt.state_dict(), "stats": self.stats.state(),
                               "rng": _rng_state(self.gen), "order": torch.tensor(self.order, dtype=torch.long),

@@ -36,10 +36,12 @@ class SceneCfg(Strict):
     distorted: Literal["undistort", "reject"] = Field(
         "undistort", description="what to do with cameras that have lens distortion")
     image_cache_mb: PosInt = Field(512, description="RAM budget for decoded images, per process")
-    background: Union[Literal["photos", "black"], tuple[float, float, float]] = Field(
+    background: Union[Literal["photos", "ground", "black"], tuple[float, float, float]] = Field(
         "photos", description="what renders show where no Gaussian covers a pixel (held-out views, eval, "
         "previews; training composites over a random colour instead): photos = the training photos' mean "
-        "colour (Brighton Beach: test PSNR 17.2 dB black, 19.2 photos), black, or [r, g, b] in 0-1")
+        "colour (Brighton Beach: test PSNR 17.2 dB black, 19.2 photos); ground = the photos projected on "
+        "the ground plane, gaps filled from around, where the merged model shows past the survey's edge "
+        "(block previews and the PLY header keep the mean colour); black; or [r, g, b] in 0-1")
 
     @field_validator("background")
     @classmethod

@@ -164,13 +164,14 @@ class Scene:
 
 def background_colour(setting, scene: "Scene", indices, max_photos: int = 32) -> Optional[np.ndarray]:
     """RGB float32 [3] that renders show where nothing covers a pixel (`scene.background`), or
-    None for black. 'photos': the mean colour of the photos `indices` (masked pixels left out),
+    None for black. 'photos' (and 'ground', whose backdrop shows it where a ray misses the ground):
+    the mean colour of the photos `indices` (masked pixels left out),
     over at most `max_photos` of them evenly spaced: where no photo taught the model anything
     (the ground past a survey's edge, sky), the photos' average is the constant that errs least,
     and 32 photos pin it to well under 1 % whatever the survey's size."""
     if setting == "black":
         return None
-    if setting != "photos":
+    if setting not in ("photos", "ground"):
         return np.asarray(setting, dtype=np.float32)
     indices = list(indices)
     if not indices:

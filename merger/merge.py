@@ -18,6 +18,8 @@ from worker.render import rasterize
 from worker.train import level_fn
 from core.errors import InputError, StageError
 
+from .backdrop import Backdrop
+
 
 class MergeError(StageError):
     pass
@@ -29,6 +31,7 @@ class Merged:
     alignment: np.ndarray
     levels: object
     background: Optional[np.ndarray] = None    # RGB shown where nothing covers a pixel (None: black)
+    backdrop: Optional[Backdrop] = None        # scene.background: ground; shown instead of `background`
 
     @property
     def num_anchors(self) -> int:
@@ -55,11 +58,17 @@ class Merged:
         return None if self.background is None else torch.as_tensor(self.background, dtype=torch.float32,
                                                                     device=self.device)
 
+    def background_for(self, view) -> Optional[torch.Tensor]:
+        """What `view` shows where nothing covers a pixel: the ground backdrop's image [H,W,3] when
+        there is one, else the background colour [3] (None: black)."""
+        return self.backdrop.image(view) if self.backdrop is not None else self.background_tensor()
+
     @torch.no_grad()
     def render(self, view, **kw):
         """The merged model from `view`, over its background unless `background=` says otherwise."""
         g = self.decode(view.center, view.viewmat, view.K, view.width, view.height, level_fn(self.levels))
-        kw.setdefault("background", self.background_tensor())
+        if "background" not in kw:
+            kw["background"] = self.background_for(view)
         return rasterize(g["means"], g["quats"], g["scales"], g["opacities"], g["colors"], view.viewmat, view.K,
                          view.width, view.height, **kw)
 
@@ -101,6 +110,7 @@ def save_merged(path: Path, merged: Merged, plan) -> None:
     torch.save({"format": "giga-merged/1", "alignment": merged.alignment.tolist(),
                 "levels": plan.levels.model_dump(), "plan_hash": plan.config_hash,
                 "background": None if merged.background is None else [float(x) for x in merged.background],
+                "backdrop": None if merged.backdrop is None else merged.backdrop.state(),
                 "blocks": [{"id": i, "model": to_cpu(m.state_dict())} for i, m in merged.blocks]}, buf)
     write_bytes(path, buf.getbuffer(), durable=False)      # fsynced with its folder (atomic_dir)
 
@@ -126,5 +136,7 @@ def load_merged(path: Path, cfg) -> Merged:
     ck = load_merged_state(path)
     blocks = [(b["id"], AnchorModel.from_state(b["model"], cfg.train.feat_dim, cfg.train.n_offsets)) for b in ck["blocks"]]
     bg = ck.get("background")          # absent in files merged before backgrounds: black
+    bd = ck.get("backdrop")
     return Merged(blocks, np.asarray(ck["alignment"]), Levels(**ck["levels"]),
-                  None if bg is None else np.asarray(bg, dtype=np.float32))
+                  None if bg is None else np.asarray(bg, dtype=np.float32),
+                  None if bd is None else Backdrop.from_state(bd))

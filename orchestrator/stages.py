@@ -170,6 +170,9 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
     merged = merge_blocks(run_dir, cfg, plan)
     from core.scene import background_colour
     merged.background = background_colour(cfg.scene.background, scene, training_indices(scene, cfg))
+    if cfg.scene.background == "ground":
+        from merger.backdrop import build_backdrop
+        merged.backdrop = build_backdrop(scene, plan.T, training_indices(scene, cfg), merged.background)
     # depth for the mesh is rendered from the model, so every camera pose may be used (no image is)
     train_idx = list(range(len(scene.cameras)))
     with atomic_dir(out) as tmp:
@@ -319,7 +322,7 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
         bm, _ = load_block_model(run_dir / "blocks" / str(b.id), cfg, dev)
         with torch.no_grad():
             for v in vs:
-                _, o = render_view(bm, v, level_fn(plan.lv()), background=merged.background_tensor())
+                _, o = render_view(bm, v, level_fn(plan.lv()), background=merged.background_for(v))
                 own.append((scene.cameras[v.index].name,
                             image_metrics(o.image, image_to(scene.image_u8(v.index), dev),
                                           mask_to(scene.mask_u8(v.index), dev))["psnr"]))

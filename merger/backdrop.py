@@ -1,0 +1,164 @@
+"""The ground backdrop (`scene.background: ground`): what renders show where no Gaussian covers a
+pixel. The training photos are projected onto the ground plane into a coarse texture (a few
+training pixels a texel), and the texels no photo frames are filled from the ones around them
+(normalised convolution, widening until every texel has a value). A held-out view that looks past
+the survey's edge then shows the forest, the water or the field that the photos show next to it,
+continued, instead of one colour for the whole world. Rays that never meet the ground (sky) show
+the photos' mean colour.
+
+A backdrop is not learned and carries no detail: it is the best guess for pixels nothing can be
+learned for (no training photo frames them), and it lies under the model, hidden wherever the
+model is opaque."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass
+class Backdrop:
+    height: float                 # the ground plane z = height in the plan's aligned frame
+    origin: tuple[float, float]   # aligned x, y of the texture's corner (texel (0, 0) starts there)
+    texel: float                  # texel side, scene units
+    texture: np.ndarray           # [ny, nx, 3] float32 RGB, row j at y = origin_y + (j + 0.5) texel
+    sky: np.ndarray               # [3] float32 RGB where a ray does not meet the ground
+
+    def state(self) -> dict:
+        return {"height": float(self.height), "origin": [float(x) for x in self.origin], "texel": float(self.texel),
+                "texture": torch.from_numpy(np.ascontiguousarray(self.texture, np.float32)),
+                "sky": [float(x) for x in self.sky]}
+
+    @classmethod
+    def from_state(cls, s: dict) -> "Backdrop":
+        tex = s["texture"].numpy() if isinstance(s["texture"], torch.Tensor) else np.asarray(s["texture"])
+        return cls(float(s["height"]), tuple(s["origin"]), float(s["texel"]), tex.astype(np.float32),
+                   np.asarray(s["sky"], np.float32))
+
+    def image(self, view) -> torch.Tensor:
+        """[H, W, 3] backdrop seen by `view` (worker.train.View, aligned frame), on its device."""
+        dev = view.K.device
+        dt = torch.float32
+        H, W = view.height, view.width
+        K, R = view.K.to(dt), view.viewmat[:3, :3].to(dt)
+        u = (torch.arange(W, dtype=dt, device=dev) + 0.5 - K[0, 2]) / K[0, 0]
+        v = (torch.arange(H, dtype=dt, device=dev) + 0.5 - K[1, 2]) / K[1, 1]
+        d = torch.stack([u[None, :].expand(H, W), v[:, None].expand(H, W), torch.ones(H, W, dtype=dt, device=dev)], -1)
+        d = d @ R                                          # camera -> aligned directions (R orthonormal)
+        c = view.center.to(dt)
+        dz = d[..., 2]
+        lam = (self.height - c[2]) / torch.where(dz.abs() < 1e-9, torch.full_like(dz, -1e-9), dz)
+        hit = lam > 0
+        x = c[0] + lam * d[..., 0]
+        y = c[1] + lam * d[..., 1]
+        ny, nx = self.texture.shape[:2]
+        gx = (x - self.origin[0]) / (self.texel * nx) * 2 - 1       # align_corners=False: texel centres
+        gy = (y - self.origin[1]) / (self.texel * ny) * 2 - 1
+        grid = torch.stack([gx, gy], -1).where(hit[..., None], torch.zeros(1, dtype=dt, device=dev))
+        tex = torch.from_numpy(self.texture).to(dev).permute(2, 0, 1)[None]
+        img = torch.nn.functional.grid_sample(tex, grid[None].clamp(-2, 2), mode="bilinear",
+                                              padding_mode="border", align_corners=False)[0].permute(1, 2, 0)
+        sky = torch.as_tensor(self.sky, dtype=dt, device=dev)
+        return torch.where(hit[..., None], img, sky)
+
+
+def _ground_hits(cam, T: np.ndarray, height: float, n: int = 9, max_range: float = 10.0) -> np.ndarray:
+    """[k, 2] aligned x, y where an n x n grid of the camera's pixel rays meets the ground, rays
+    farther than `max_range` times the camera's height above it left out (the horizon)."""
+    uu, vv = np.meshgrid(np.linspace(0, cam.width, n), np.linspace(0, cam.height, n))
+    d = np.stack([uu, vv, np.ones_like(uu)], -1).reshape(-1, 3) @ np.linalg.inv(cam.K).T
+    da = (d @ cam.R) @ T[:3, :3].T
+    c = T[:3, :3] @ cam.center + T[:3, 3]
+    hgt = abs(c[2] - height)
+    lam = (height - c[2]) / np.where(np.abs(da[:, 2]) < 1e-9, -1e-9, da[:, 2])
+    X = c + lam[:, None] * da
+    ok = (lam > 0) & (np.linalg.norm(X[:, :2] - c[:2], axis=1) < max_range * max(hgt, 1e-9))
+    return X[ok, :2]
+
+
+def _remap(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of `img` at pixel coordinates (u, v) (OpenCV's remap, any count)."""
+    import cv2
+    n, w = len(u), 1024
+    rows = max(1, (n + w - 1) // w)
+    U, V = np.zeros(rows * w, np.float32), np.zeros(rows * w, np.float32)
+    U[:n], V[:n] = u, v
+    out = cv2.remap(img, U.reshape(rows, w), V.reshape(rows, w), cv2.INTER_LINEAR)
+    return out.reshape(rows * w, -1)[:n]
+
+
+def fill_gaps(texture: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """Texels of weight 0 take the weighted mean of the texels around them, in a Gaussian window
+    that widens (x1.6) until every texel has a value; texels with weight keep theirs."""
+    import cv2
+    known = weight > 0
+    out = texture.astype(np.float32).copy()
+    if known.all() or not known.any():
+        return out
+    num, den = (texture * weight[..., None]).astype(np.float32), weight.astype(np.float32)
+    have, s = known.copy(), 1.0
+    while not have.all():
+        n, d = cv2.GaussianBlur(num, (0, 0), s), cv2.GaussianBlur(den, (0, 0), s)
+        new = ~have & (d > 1e-4 * d.max())
+        out[new] = n[new] / d[new][:, None]
+        have |= new
+        s *= 1.6
+        if s > 4 * max(texture.shape[:2]):
+            break
+    out[~have] = (num.sum((0, 1)) / max(float(den.sum()), 1e-12))
+    return out
+
+
+def build_backdrop(scene, T: np.ndarray, indices, sky: np.ndarray, texel_px: float = 4.0, margin: float = 0.5,
+                   max_side: int = 1024) -> Backdrop | None:
+    """The ground backdrop from the photos `indices` (masked pixels left out): the plane at the
+    median height of the SfM points (aligned frame), over the photos' footprints widened by
+    `margin` of their span on every side, `texel_px` training pixels a texel at the median
+    camera height (coarser if the texture would pass `max_side` texels a side)."""
+    import cv2
+    from planner.align import apply
+    indices = list(indices)
+    if not indices or len(scene.points) == 0:
+        return None
+    T = np.asarray(T, np.float64)
+    height = float(np.median(apply(T, scene.points)[:, 2]))
+    cams = [scene.cameras[i] for i in indices]
+    hits = [_ground_hits(c, T, height) for c in cams]
+    if not any(len(h) for h in hits):
+        return None
+    allh = np.concatenate([h for h in hits if len(h)])
+    lo, hi = allh.min(0), allh.max(0)
+    span = np.maximum(hi - lo, 1e-6)
+    lo, hi = lo - margin * span, hi + margin * span
+    cz = np.array([abs((T[:3, :3] @ c.center + T[:3, 3])[2] - height) for c in cams])
+    fx = np.array([c.K[0, 0] for c in cams])
+    texel = max(texel_px * float(np.median(cz / fx)), float((hi - lo).max()) / max_side)
+    nx, ny = (int(np.ceil(x)) for x in (hi - lo) / texel)
+    Ti = np.linalg.inv(T)
+    S = np.zeros((ny, nx, 3))
+    N = np.zeros((ny, nx))
+    for i, c, h in zip(indices, cams, hits):
+        if not len(h):
+            continue
+        (x0, y0), (x1, y1) = np.floor((h.min(0) - lo) / texel).astype(int), np.ceil((h.max(0) - lo) / texel).astype(int)
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, nx), min(y1, ny)
+        jj, ii = np.mgrid[y0:y1, x0:x1]
+        Xa = np.stack([lo[0] + (ii + 0.5) * texel, lo[1] + (jj + 0.5) * texel, np.full(ii.shape, height)], -1).reshape(-1, 3)
+        uv, z = c.project(apply(Ti, Xa))
+        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= c.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= c.height - 1)
+        if not ok.any():
+            continue
+        px = texel * c.K[0, 0] / max(abs((T[:3, :3] @ c.center + T[:3, 3])[2] - height), 1e-9)   # a texel, pixels
+        img = cv2.GaussianBlur(scene.image(i), (0, 0), max(0.5, px / 2))
+        col = _remap(img, uv[ok, 0] - 0.5, uv[ok, 1] - 0.5)
+        w = np.ones(int(ok.sum()))
+        m = scene.mask_u8(i)
+        if m is not None:
+            w = _remap((m > 0).astype(np.float32), uv[ok, 0] - 0.5, uv[ok, 1] - 0.5)[:, 0]
+        flat = (jj.reshape(-1)[ok], ii.reshape(-1)[ok])
+        np.add.at(S, flat, col * w[:, None])
+        np.add.at(N, flat, w)
+    tex = np.where(N[..., None] > 0, S / np.maximum(N, 1e-12)[..., None], 0.0)
+    return Backdrop(height, (float(lo[0]), float(lo[1])), float(texel), fill_gaps(tex, N),
+                    np.asarray(sky, np.float32))

@@ -1,0 +1,107 @@
+"""The ground backdrop (scene.background: ground): photos projected on the ground plane, gaps
+filled from around, shown where nothing covers a pixel."""
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from core.scene import Camera
+
+
+class _Flat:
+    """A camera looking straight down at the plane z = 0 over a smooth photo: what the backdrop of
+    that photo must give back from the same camera, and continue past its edge."""
+
+    def __init__(self, photo: np.ndarray, f: float = 80.0, height: float = 10.0):
+        H, W = photo.shape[:2]
+        K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+        R = np.diag([1.0, -1.0, -1.0])                       # z forward = world down, y down = world -y
+        self.cameras = [Camera("a.png", K, R, -R @ np.array([0, 0, height]), W, H, Path("a.png"))]
+        self.points = np.array([[x, y, 0.0] for x in (-5, 0, 5) for y in (-5, 0, 5)])
+        self._photo = photo.astype(np.float32)
+
+    def image(self, i):
+        return self._photo.copy()
+
+    def mask_u8(self, i):
+        return None
+
+
+def _smooth_photo(H=60, W=80):
+    yy, xx = np.mgrid[0:H, 0:W] / np.array([H, W])[:, None, None]
+    return np.stack([0.2 + 0.6 * xx, 0.3 + 0.5 * yy, 0.5 + 0.3 * np.sin(3 * xx)], -1)
+
+
+def test_backdrop_gives_back_a_photo_of_the_ground_and_continues_it_past_the_edge():
+    from merger.backdrop import build_backdrop
+    from worker.train import aligned_views
+    photo = _smooth_photo()
+    scene = _Flat(photo)
+    sky = np.array([0.1, 0.9, 0.1], np.float32)
+    bd = build_backdrop(scene, np.eye(4), [0], sky, texel_px=2.0)
+    assert abs(bd.height) < 1e-9
+    v = aligned_views(scene, np.eye(4), [0])[0]
+    img = bd.image(v).numpy()
+    inner = (slice(6, -6), slice(6, -6))                     # the border's texels are half outside
+    assert np.abs(img[inner] - photo[inner]).max() < 0.03
+    # a camera moved past the photo's right edge: it sees the right edge's colours continued
+    moved = dataclasses.replace(scene.cameras[0], t=scene.cameras[0].t - scene.cameras[0].R @ np.array([9.0, 0, 0]))
+    scene.cameras.append(moved)
+    out = bd.image(aligned_views(scene, np.eye(4), [1])[0]).numpy()
+    right = photo[:, -3:].mean((0, 1))
+    assert np.abs(out[:, -20:].mean((0, 1)) - right).max() < 0.05
+    assert np.abs(out[:, -20:].mean((0, 1)) - sky).max() > 0.3
+    # looking up: nothing to meet, the sky colour
+    up = dataclasses.replace(v, viewmat=torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0])) @ v.viewmat)
+    np.testing.assert_allclose(bd.image(up).numpy().reshape(-1, 3), np.broadcast_to(sky, (60 * 80, 3)), atol=1e-6)
+
+
+def test_gaps_take_the_colour_around_them():
+    from merger.backdrop import fill_gaps
+    tex = np.zeros((20, 30, 3), np.float32)
+    w = np.zeros((20, 30))
+    tex[:, :10] = (1, 0, 0)
+    tex[:, 20:] = (0, 0, 1)
+    w[:, :10] = w[:, 20:] = 1
+    out = fill_gaps(tex, w)
+    np.testing.assert_array_equal(out[w > 0], tex[w > 0])            # known texels are kept
+    assert out[:, 11, 0].min() > 0.8 and out[:, 18, 2].min() > 0.8   # near a side: that side's colour
+    np.testing.assert_allclose(out[:, 14:16].sum(-1), 1.0, atol=1e-5)   # in between: a blend of the two
+    assert np.isfinite(out).all()
+
+
+def test_merged_model_shows_the_backdrop_and_keeps_it_on_disk(tiny_scene, tmp_path):
+    """With a backdrop the merged model composites over its image exactly, and model.pt keeps it."""
+    from conftest import write_config
+    from core.config import load_config
+    from core.scene import background_colour, scene_from_config
+    from merger.backdrop import build_backdrop
+    from merger.merge import Merged, load_merged, save_merged
+    from orchestrator.stages import stage_plan, training_indices
+    from worker.model import AnchorModel
+    from worker.train import aligned_views
+    cfg = load_config(write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run"))
+    scene = scene_from_config(cfg)
+    plan = stage_plan(cfg, scene, cfg.output, quiet=True)
+    train = training_indices(scene, cfg)
+    bg = background_colour("ground", scene, train)
+    bd = build_backdrop(scene, plan.T, train, bg)
+    # the training photos' own views: the backdrop is nearer their photos than the mean colour is
+    views = aligned_views(scene, plan.T, train[:4])
+    err_bd = np.mean([np.abs(bd.image(v).numpy() - scene.image(v.index)).mean() for v in views])
+    err_mean = np.mean([np.abs(bg - scene.image(v.index)).mean() for v in views])
+    assert err_bd < 0.8 * err_mean
+    z = np.load(cfg.output / "plan" / plan.blocks[0].anchor_file)
+    m = AnchorModel(torch.from_numpy(z["xyz"]).float()[:200], torch.from_numpy(z["level"].astype(np.int64))[:200],
+                    torch.full((200,), 0.05), cfg.train.feat_dim, cfg.train.n_offsets)
+    merged = Merged([(0, m)], plan.T, plan.lv(), bg, bd)
+    v = aligned_views(scene, plan.T, scene.test_indices(cfg.scene.test_every))[0]
+    over, bare = merged.render(v), merged.render(v, background=None)
+    a = over.alpha.numpy()
+    np.testing.assert_allclose(over.image.numpy(), bare.image.numpy() + (1 - a) * bd.image(v).numpy(), atol=1e-5)
+    save_merged(tmp_path / "m.pt", merged, plan)
+    back = load_merged(tmp_path / "m.pt", cfg)
+    np.testing.assert_allclose(back.backdrop.texture, bd.texture)
+    np.testing.assert_allclose(back.render(v).image.numpy(), over.image.numpy(), atol=1e-6)

@@ -79,7 +79,8 @@ def write_config(path: Path, out: Path, full: bool, iterations: int, sets: list[
     import yaml
     data = FULL if full else DATA
     cfg = {"scene": {"colmap": str(data / "sparse" / "0"), "images": str(data / "images"),
-                     "downscale": (4 if full else 2) * downscale, "test_every": 6},
+                     "downscale": (4 if full else 2) * downscale, "test_every": 6,
+                     "background": "ground"},        # as configs/brighton_beach.yaml
            "partition": {"cells": [2, 1]},
            "train": {"iterations": iterations},
            "cluster": {"workers": 2},

@@ -6,6 +6,8 @@ scene:
   images: ../tests/data/brighton_beach/images
   downscale: 2
   test_every: 6
+  # where a held-out view looks past the flight's edge: the photos' ground continued, not one colour
+  background: ground
 partition:
   cells: [2, 1]
 train:

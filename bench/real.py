@@ -75,6 +75,20 @@ def psnr_np(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> float | None:
     return float(10 * np.log10(1.0 / max(float(((a[m] - b[m]) ** 2).mean()), 1e-12)))
 
 
+def exposure_matched(render: np.ndarray, photo: np.ndarray) -> dict:
+    """How much of a held-out view's error is its exposure? NeRF-W's test protocol cut down to
+    exposure: the per-channel gain that maps the render best onto the photo's left half (least
+    squares) is applied to the right half, which is scored with and without it. Renders carry
+    the photos' mean exposure; a held-out photo has its own, which nothing in training tells."""
+    half = render.shape[1] // 2
+    a, b = render[:, :half].reshape(-1, 3), photo[:, :half].reshape(-1, 3)
+    gain = (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-12)
+    r, p = render[:, half:], photo[:, half:]
+    every = np.ones(r.shape[:2], bool)
+    return {"gain": [round(float(x), 3) for x in gain], "psnr_right": round(psnr_np(r, p, every), 2),
+            "psnr_right_matched": round(psnr_np(np.clip(r * gain, 0, 1), p, every), 2)}
+
+
 def write_config(path: Path, out: Path, full: bool, iterations: int, sets: list[str], downscale: int = 1) -> None:
     import yaml
     data = FULL if full else DATA
@@ -227,7 +241,8 @@ def main(argv=None) -> dict:
                 "psnr_unseen": round(psnr_np(render, photo, ~seen), 2) if (~seen).any() else None,
                 "unseen_frac": round(float((~seen).mean()), 4),
                 "black_frac": round(bad["black_frac"], 4), "flat_frac": round(bad["flat_frac"], 4),
-                "bad_frac_seen": round(float(((bad["black"] | bad["flat"]) & seen).sum() / max(seen.sum(), 1)), 4)}
+                "bad_frac_seen": round(float(((bad["black"] | bad["flat"]) & seen).sum() / max(seen.sum(), 1)), 4),
+                "exposure": exposure_matched(render.astype(np.float32), photo)}
         lines.append(line)
         print(json.dumps(line), flush=True)
     png = Path(args.results) / f"real_{args.tag}.png"

@@ -41,6 +41,21 @@ def test_seen_by_training_is_what_the_other_photos_frame():
     assert far.mean() < strip.mean()
 
 
+def test_exposure_matching_takes_out_a_gain_and_only_a_gain():
+    """A render that is the photo at 0.8 / 0.9 / 1.1 exposure: matched on the left half, the right
+    half scores as the photo itself; a render with the wrong texture gains (almost) nothing."""
+    from bench.real import exposure_matched
+    g = np.random.default_rng(1)
+    photo = np.clip(0.4 + 0.15 * g.standard_normal((40, 60, 3)), 0.05, 0.9).astype(np.float32)
+    dim = photo * np.array([0.8, 0.9, 1.1], np.float32)
+    e = exposure_matched(dim, photo)
+    np.testing.assert_allclose(e["gain"], [1 / 0.8, 1 / 0.9, 1 / 1.1], atol=2e-3)
+    assert e["psnr_right_matched"] > 60 > e["psnr_right"]
+    other = np.clip(0.4 + 0.15 * g.standard_normal((40, 60, 3)), 0.05, 0.9).astype(np.float32)
+    o = exposure_matched(other, photo)
+    assert abs(o["psnr_right_matched"] - o["psnr_right"]) < 1.0
+
+
 def test_real_benchmark_short_run(tmp_path):
     """The benchmark end to end on the real flight at 200x112, 40 iterations: a JSON line per
     test view and a summary, the picture with one row per test view."""
@@ -57,6 +72,7 @@ def test_real_benchmark_short_run(tmp_path):
     assert [v["view"] for v in views] == ["DJI_0018.JPG", "DJI_0024.JPG", "DJI_0030.JPG"]   # index % 6 == 0
     for v in views:
         assert 5 < v["psnr"] < 40 and 0 <= v["black_frac"] <= 1 and 0 <= v["unseen_frac"] < 0.5
+        assert v["exposure"]["psnr_right_matched"] >= v["exposure"]["psnr_right"] - 1.0
     assert lines[-1] == summary and summary["train_psnr"] > 5 and set(summary["train_s"]) == {"0", "1"}
     img = cv2.imread(summary["picture"])
     assert img.shape == (3 * 112, 3 * 200, 3)

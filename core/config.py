@@ -85,8 +85,6 @@ class TrainCfg(Strict):
     feat_dim: PosInt = 32
     n_offsets: PosInt = 10
     appearance_dim: NonNegInt = 32
-    view_dependent: bool = Field(True, description="the decoders see the view direction (Scaffold-GS); "
-                                 "false = every anchor looks the same from every side")
     lambda_dssim: float = 0.2
     lambda_app_ssim: float = 0.25
     lambda_appearance_drift: float = Field(1.0, ge=0, description="weight that keeps the photos' mean "

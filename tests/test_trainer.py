@@ -311,23 +311,3 @@ def test_a_geometry_only_render_matches_the_full_one_and_its_gradients():
     assert gf.keys() == gg.keys() and len(gf) >= 4
     for k in gf:
         assert torch.equal(gf[k], gg[k]), k
-
-
-def test_a_view_independent_model_decodes_the_same_from_every_side_and_keeps_the_setting():
-    """train.view_dependent false: the decoders get no view direction, so two cameras see the same
-    Gaussians; the default sees different ones, and the setting survives a checkpoint's state."""
-    torch.manual_seed(0)
-    xyz = [[0, 0, 10], [1, 0, 10], [0, 1, 10]]
-    a, b = torch.tensor([0.0, 0, 0]), torch.tensor([3.0, -2.0, 1.0])
-    for flag in (True, False):
-        level = torch.tensor([0, 0, 0])
-        m = AnchorModel(torch.tensor(xyz, dtype=torch.float32), level, torch.ones(3), 8, 4, view_dependent=flag)
-        with torch.no_grad():
-            m.anchor_feat.normal_()
-        idx = torch.arange(3)
-        ca, cb = m.view_colors(idx, a), m.view_colors(idx, b)
-        assert torch.equal(ca, cb) != flag
-        back = AnchorModel.from_state(m.state_dict(), 8, 4)
-        assert torch.equal(back.view_colors(idx, a), ca) and torch.equal(back.view_colors(idx, b), cb)
-    old = {k: v for k, v in m.state_dict().items() if k != "view_dependent"}     # a model from before
-    assert float(AnchorModel.from_state(old, 8, 4).view_dependent) == 1.0

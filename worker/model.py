@@ -31,7 +31,7 @@ class Decoded:
 
 class AnchorModel(nn.Module):
     def __init__(self, xyz: Tensor, level: Tensor, voxel: Tensor, feat_dim: int = 32, n_offsets: int = 10,
-                 normal: Tensor | None = None, view_dependent: bool = True):
+                 normal: Tensor | None = None):
         super().__init__()
         A = len(xyz)
         self.n_offsets, self.feat_dim = n_offsets, feat_dim
@@ -40,8 +40,6 @@ class AnchorModel(nn.Module):
         # the SfM surface normal around each anchor (planner.anchors.anchor_normals; 0 = none),
         # an orientation prior for its Gaussians
         self.register_buffer("normal", torch.zeros(A, 3) if normal is None else normal.float())
-        # 0: the decoders see no view direction (one look from every side; saved with the model)
-        self.register_buffer("view_dependent", torch.tensor(1.0 if view_dependent else 0.0))
         self.anchor_feat = nn.Parameter(torch.zeros(A, feat_dim))
         self.scaling = nn.Parameter(torch.log(voxel.float())[:, None].repeat(1, 6))
         self.offsets = nn.Parameter(torch.zeros(A, n_offsets, 3))
@@ -73,7 +71,7 @@ class AnchorModel(nn.Module):
         """Anchor feature + unit view direction (camera -> anchor): what every decoder sees."""
         dirs = self.xyz[idx] - cam_center
         dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        return torch.cat([self.anchor_feat[idx], dirs * self.view_dependent], -1)
+        return torch.cat([self.anchor_feat[idx], dirs], -1)
 
     def view_colors(self, idx: Tensor, cam_center: Tensor) -> Tensor:
         """[A, n, 3] colour of every offset (kept or not) seen from `cam_center` (SH fitting)."""
@@ -116,7 +114,6 @@ class AnchorModel(nn.Module):
     def from_state(cls, state: dict, feat_dim: int, n_offsets: int) -> "AnchorModel":
         state = dict(state)
         state.setdefault("normal", torch.zeros(len(state["xyz"]), 3))     # models from before the prior
-        state.setdefault("view_dependent", torch.tensor(1.0))              # models from before the option
         m = cls(state["xyz"], state["level"], torch.ones(len(state["xyz"])), feat_dim, n_offsets)
         m.load_state_dict(state)
         return m

@@ -225,8 +225,7 @@ class BlockTrainer:
                 xyz, lev = torch.cat([xyz, extra.cpu()]), torch.cat([lev, extra_lev.cpu()])
                 normal = torch.cat([normal, torch.zeros(len(extra), 3)])
             voxel = torch.from_numpy(self.levels.voxel(lev.numpy())).float()
-            self.model = AnchorModel(xyz, lev, voxel, tc.feat_dim, tc.n_offsets, normal,
-                                     view_dependent=tc.view_dependent).to(dev)
+            self.model = AnchorModel(xyz, lev, voxel, tc.feat_dim, tc.n_offsets, normal).to(dev)
             self.app = self._new_appearance()
             self.opt = make_optimizer(self.model, self.app)
             self.stats = DensifyStats(self.model.num_anchors, tc.n_offsets, dev)

@@ -56,6 +56,21 @@ def test_exposure_matching_takes_out_a_gain_and_only_a_gain():
     assert abs(o["psnr_right_matched"] - o["psnr_right"]) < 1.0
 
 
+def test_a_displaced_texture_scores_as_displaced_not_as_missing():
+    """bench/real_diagnose.py's best-shift PSNR: a texture moved by 2 pixels scores like the photo
+    once shifts are allowed; a different texture does not."""
+    import cv2
+    from bench.real_diagnose import best_shift_psnr, psnr_where
+    g = np.random.default_rng(2)
+    photo = cv2.GaussianBlur(g.random((80, 96, 3)).astype(np.float32), (0, 0), 1.0)
+    moved = np.roll(photo, 2, 1)
+    inner = np.zeros(photo.shape[:2], bool)
+    inner[10:-10, 10:-10] = True
+    assert psnr_where(moved, photo, inner) < 35 < best_shift_psnr(moved, photo, inner)
+    other = cv2.GaussianBlur(g.random((80, 96, 3)).astype(np.float32), (0, 0), 1.0)
+    assert best_shift_psnr(other, photo, inner) < psnr_where(moved, photo, inner) + 5
+
+
 def test_real_benchmark_short_run(tmp_path):
     """The benchmark end to end on the real flight at 200x112, 40 iterations: a JSON line per
     test view and a summary, the picture with one row per test view."""

@@ -87,7 +87,8 @@ def test_real_benchmark_short_run(tmp_path):
     assert [v["view"] for v in views] == ["DJI_0018.JPG", "DJI_0024.JPG", "DJI_0030.JPG"]   # index % 6 == 0
     for v in views:
         assert 5 < v["psnr"] < 40 and 0 <= v["black_frac"] <= 1 and 0 <= v["unseen_frac"] < 0.5
-        assert v["exposure"]["psnr_right_matched"] >= v["exposure"]["psnr_right"] - 1.0
+        e = v["exposure"]          # the property itself: test_exposure_matching_takes_out_a_gain_and_only_a_gain
+        assert len(e["gain"]) == 3 and all(g > 0 for g in e["gain"]) and 5 < e["psnr_right"] < 60
     assert lines[-1] == summary and summary["train_psnr"] > 5 and set(summary["train_s"]) == {"0", "1"}
     img = cv2.imread(summary["picture"])
     assert img.shape == (3 * 112, 3 * 200, 3)

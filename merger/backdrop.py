@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from worker.losses import pixel_rays
+
 
 @dataclass
 class Backdrop:
@@ -42,10 +44,7 @@ class Backdrop:
         dt = torch.float32
         H, W = view.height, view.width
         K, R = view.K.to(dt), view.viewmat[:3, :3].to(dt)
-        u = (torch.arange(W, dtype=dt, device=dev) + 0.5 - K[0, 2]) / K[0, 0]
-        v = (torch.arange(H, dtype=dt, device=dev) + 0.5 - K[1, 2]) / K[1, 1]
-        d = torch.stack([u[None, :].expand(H, W), v[:, None].expand(H, W), torch.ones(H, W, dtype=dt, device=dev)], -1)
-        d = d @ R                                          # camera -> aligned directions (R orthonormal)
+        d = pixel_rays(K, H, W) @ R                        # camera -> aligned directions (R orthonormal)
         c = view.center.to(dt)
         dz = d[..., 2]
         lam = (self.height - c[2]) / torch.where(dz.abs() < 1e-9, torch.full_like(dz, -1e-9), dz)
@@ -90,7 +89,9 @@ def _remap(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def fill_gaps(texture: np.ndarray, weight: np.ndarray) -> np.ndarray:
     """Texels of weight 0 take the weighted mean of the texels around them, in a Gaussian window
-    that widens (x1.6) until every texel has a value; texels with weight keep theirs."""
+    that widens (x1.6) until every texel has a value; texels with weight keep theirs. Unlike the
+    seeding's `fill_depth` (box windows doubling), the Gaussian weights keep the nearest texels
+    in charge far from them, so a texture continues its edge instead of fading to its mean."""
     import cv2
     known = weight > 0
     out = texture.astype(np.float32).copy()

@@ -5,7 +5,11 @@ it through the model's rendered depth, and through an oracle depth — per 31x31
 depth in 0.6-1.4x the model's at which the warp matches the test photo best. If the model's
 depth were right, the oracle would gain little (on grass and road it gains about 0.6 dB, what
 picking among 41 depths buys anywhere); a large gain and a median correction far from 1 say the
-surface sits at the wrong height. Prints one JSON line per view.
+surface sits at the wrong height. Beside it, on the same pixels: the render itself; the mean of
+the 4 nearest training photos warped through the model's depth (image-based rendering: do the
+geometry or the colours lose the view?); and a ceiling for anything that draws each pixel from
+one photo, per window the best of every training photo at every ratio, chosen against the test
+photo (a cheat twice over). Prints one JSON line per view.
 
     .venv/bin/python bench/real_depth.py /tmp/giga_real/brighton"""
 from __future__ import annotations
@@ -81,12 +85,47 @@ def main(argv=None):
             up = e < err
             err[up], best[up], pick[up] = e[up], w[up], r
         model = warp(src, src_v, rays_w, centre, depth)
+        with torch.no_grad():
+            render = merged.render(v).image.clamp(0, 1).numpy()
+        # image-based rendering through the model's depth: the mean of the 4 nearest training
+        # photos that frame each pixel's surface point; against the render on the same pixels it
+        # tells whether the geometry or the colours lose the held-out view
+        near = sorted(train, key=lambda t: float((t.center - v.center).norm()))[:4]
+        acc, cnt = np.zeros_like(gt), np.zeros((H, W), np.float32)
+        for t in near:
+            w = warp(scene.image(t.index), t, rays_w, centre, depth)
+            ok = w[..., 0] >= 0
+            acc[ok] += w[ok]
+            cnt += ok
+        covered = cnt > 0
+        ibr = acc / np.maximum(cnt, 1)[..., None]
+        # a ceiling for anything that draws a pixel from one photo: per window, the best of every
+        # training photo at every depth ratio, chosen against the test photo itself (a cheat twice)
+        err_any = np.full((H, W), np.inf, np.float32)
+        best_any = np.zeros_like(gt)
+        for t in train:
+            img = scene.image(t.index)
+            for r in ratios:
+                w = warp(img, t, rays_w, centre, depth * r)
+                ok = w[..., 0] >= 0
+                e = cv2.blur(((w - gt) ** 2).mean(-1), (a.window, a.window))
+                e[cv2.erode(ok.astype(np.uint8), np.ones((a.window, a.window), np.uint8)) == 0] = np.inf
+                up = e < err_any
+                err_any[up], best_any[up] = e[up], w[up]
+        any_ok = np.isfinite(err_any)
         halves = {"left": np.s_[:, : W // 2], "right": np.s_[:, W // 2:]}
         print(json.dumps({
             "case": "brighton_depth", "run": str(a.run), "view": scene.cameras[v.index].name,
             "from": scene.cameras[src_v.index].name, "overlap": round(float(inside.mean()), 3),
             "warp_psnr_model_depth": round(psnr(model, gt, inside), 2),
             "warp_psnr_oracle_depth": round(psnr(best, gt, inside), 2),
+            "render_psnr_same_pixels": round(psnr(render, gt, inside), 2),
+            "ibr4_covered": round(float(covered.mean()), 3),
+            "ibr4_psnr_model_depth": round(psnr(ibr, gt, covered), 2),
+            "render_psnr_ibr4_pixels": round(psnr(render, gt, covered), 2),
+            "oracle_any_covered": round(float(any_ok.mean()), 3),
+            "oracle_any_psnr": round(psnr(best_any, gt, any_ok), 2),
+            "render_psnr_oracle_any_pixels": round(psnr(render, gt, any_ok), 2),
             **{f"oracle_ratio_median_{k}": round(float(np.median(pick[s][inside[s]])), 3) for k, s in halves.items()},
             **{f"depth_median_{k}": round(float(np.median(depth[s])), 3) for k, s in halves.items()}}), flush=True)
 

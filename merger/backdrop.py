@@ -1,14 +1,15 @@
 """The ground backdrop (`scene.background: ground`): what renders show where no Gaussian covers a
 pixel. The training photos are projected onto the ground plane into a coarse texture (a few
 training pixels a texel), and the texels no photo frames are filled from the ones around them
-(normalised convolution, widening until every texel has a value). A held-out view that looks past
-the survey's edge then shows the forest, the water or the field that the photos show next to it,
-continued, instead of one colour for the whole world. Rays that never meet the ground (sky) show
+(normalised convolution, widening until every texel has a value), with the texture's grain
+mirrored across the edge of what the photos frame. A held-out view that looks past the survey's
+edge then shows the forest, the water or the field that the photos show next to it, continued,
+instead of one colour for the whole world or a smear. Rays that never meet the ground (sky) show
 the photos' mean colour.
 
-A backdrop is not learned and carries no detail: it is the best guess for pixels nothing can be
-learned for (no training photo frames them), and it lies under the model, hidden wherever the
-model is opaque."""
+A backdrop is not learned: it is the best guess for pixels nothing can be learned for (no
+training photo frames them; their pattern is made up), and it lies under the model, hidden
+wherever the model is opaque."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -87,11 +88,44 @@ def _remap(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out.reshape(rows * w, -1)[:n]
 
 
-def fill_gaps(texture: np.ndarray, weight: np.ndarray) -> np.ndarray:
+def _nearest_known(known: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per texel, the row and column of the nearest texel in `known` (itself where known)."""
+    import cv2
+    _, lab = cv2.distanceTransformWithLabels((~known).astype(np.uint8), cv2.DIST_L2, 5,
+                                             labelType=cv2.DIST_LABEL_PIXEL)
+    ky, kx = np.nonzero(known)                      # labels number the known texels in this (row-major) order
+    order = np.zeros(lab.max() + 1, np.int64)
+    order[lab[ky, kx]] = np.arange(len(ky))
+    i = order[lab]
+    return ky[i], kx[i]
+
+
+def mirrored_grain(texture: np.ndarray, known: np.ndarray, sigma: float = 1.5) -> np.ndarray:
+    """[ny, nx, 3] the texture's grain (itself less its `sigma`-texel blur over the known texels)
+    where known, and in the gaps the grain of the known texel mirrored across the gap's edge: the
+    point as far inside the known texture as the gap texel is outside it (its nearest known texel
+    where the mirror lands in a gap too). Reflect padding for an edge of any shape."""
+    import cv2
+    k = known.astype(np.float32)
+    blur = cv2.GaussianBlur(texture * k[..., None], (0, 0), sigma) / np.maximum(cv2.GaussianBlur(k, (0, 0), sigma), 1e-6)[..., None]
+    grain = np.where(known[..., None], texture - blur, 0.0).astype(np.float32)
+    by, bx = _nearest_known(known)
+    ny, nx = known.shape
+    yy, xx = np.mgrid[0:ny, 0:nx]
+    ry, rx = np.clip(2 * by - yy, 0, ny - 1), np.clip(2 * bx - xx, 0, nx - 1)
+    miss = ~known[ry, rx]
+    ry[miss], rx[miss] = by[ry[miss], rx[miss]], bx[ry[miss], rx[miss]]
+    return grain[ry, rx]
+
+
+def fill_gaps(texture: np.ndarray, weight: np.ndarray, grain: bool = True) -> np.ndarray:
     """Texels of weight 0 take the weighted mean of the texels around them, in a Gaussian window
     that widens (x1.6) until every texel has a value; texels with weight keep theirs. Unlike the
     seeding's `fill_depth` (box windows doubling), the Gaussian weights keep the nearest texels
-    in charge far from them, so a texture continues its edge instead of fading to its mean."""
+    in charge far from them, so a texture continues its edge instead of fading to its mean.
+    With `grain`, the gaps also get the texture's grain mirrored across their edge
+    (`mirrored_grain`): a forest continued looks like a forest, not a smear (its pattern is
+    made up: no photo saw it)."""
     import cv2
     known = weight > 0
     out = texture.astype(np.float32).copy()
@@ -108,6 +142,9 @@ def fill_gaps(texture: np.ndarray, weight: np.ndarray) -> np.ndarray:
         if s > 4 * max(texture.shape[:2]):
             break
     out[~have] = (num.sum((0, 1)) / max(float(den.sum()), 1e-12))
+    if grain:
+        g = mirrored_grain(out, known)
+        out[~known] = np.clip(out[~known] + g[~known], 0, 1)
     return out
 
 

@@ -105,3 +105,29 @@ def test_merged_model_shows_the_backdrop_and_keeps_it_on_disk(tiny_scene, tmp_pa
     back = load_merged(tmp_path / "m.pt", cfg)
     np.testing.assert_allclose(back.backdrop.texture, bd.texture)
     np.testing.assert_allclose(back.render(v).image.numpy(), over.image.numpy(), atol=1e-6)
+
+
+def test_gaps_continue_the_texture_mirrored_not_smeared():
+    """A forest past the photos' edge should look like a forest: the gap carries the known
+    texture's grain mirrored across the edge, at the texture's own contrast, around the smooth fill."""
+    from merger.backdrop import fill_gaps, mirrored_grain
+    rng = np.random.default_rng(0)
+    tex = np.zeros((24, 40, 3), np.float32)
+    w = np.zeros((24, 40))
+    tex[:, :20] = np.clip(0.5 + 0.1 * rng.standard_normal((24, 20, 3)), 0, 1)
+    w[:, :20] = 1
+    out = fill_gaps(tex, w)
+    smooth = fill_gaps(tex, w, grain=False)
+    np.testing.assert_array_equal(out[w > 0], tex[w > 0])
+    g = mirrored_grain(smooth, w > 0)
+    # column 19 + k takes the grain of column 19 - k (the mirror about the last known column)
+    for k in (1, 3, 8):
+        np.testing.assert_allclose(g[:, 19 + k], g[:, 19 - k], atol=1e-6)
+    gap, seen = out[:, 21:38], tex[:, 2:19]
+    grain = lambda a: float(np.abs(np.diff(a, axis=1)).mean())      # texel-to-texel change
+    assert grain(gap) > 0.6 * grain(seen)                            # not flat: the smooth fill alone is
+    assert grain(smooth[:, 21:38]) < 0.2 * grain(seen)
+    assert abs(gap.mean() - seen.mean()) < 0.02                     # the grain adds texture, not a shift
+    # a uniform texture has no grain to continue: the gap keeps the plain fill
+    flat = np.full_like(tex, 0.4)
+    np.testing.assert_allclose(fill_gaps(flat, w), 0.4, atol=1e-6)

@@ -103,6 +103,9 @@ def main(argv=None):
         # training photo at every depth ratio, chosen against the test photo itself (a cheat twice)
         err_any = np.full((H, W), np.inf, np.float32)
         best_any = np.zeros_like(gt)
+        err_gain = np.full((H, W), np.inf, np.float32)           # ... and with a gain per window and channel
+        box = lambda x: cv2.blur(x, (a.window, a.window))
+        gt2 = box(gt * gt)
         for t in train:
             img = scene.image(t.index)
             for r in ratios:
@@ -112,6 +115,10 @@ def main(argv=None):
                 e[cv2.erode(ok.astype(np.uint8), np.ones((a.window, a.window), np.uint8)) == 0] = np.inf
                 up = e < err_any
                 err_any[up], best_any[up] = e[up], w[up]
+                wc = np.maximum(w, 0)
+                eg = (gt2 - box(wc * gt) ** 2 / np.maximum(box(wc * wc), 1e-6)).mean(-1)
+                eg[np.isinf(e)] = np.inf
+                err_gain = np.minimum(err_gain, eg)
         any_ok = np.isfinite(err_any)
         halves = {"left": np.s_[:, : W // 2], "right": np.s_[:, W // 2:]}
         print(json.dumps({
@@ -126,6 +133,7 @@ def main(argv=None):
             "oracle_any_covered": round(float(any_ok.mean()), 3),
             "oracle_any_psnr": round(psnr(best_any, gt, any_ok), 2),
             "render_psnr_oracle_any_pixels": round(psnr(render, gt, any_ok), 2),
+            "oracle_any_gain_psnr": round(float(-10 * np.log10(np.maximum(err_gain[any_ok], 0).mean())), 2),
             **{f"oracle_ratio_median_{k}": round(float(np.median(pick[s][inside[s]])), 3) for k, s in halves.items()},
             **{f"depth_median_{k}": round(float(np.median(depth[s])), 3) for k, s in halves.items()}}), flush=True)
 

@@ -40,7 +40,7 @@ class SceneCfg(Strict):
         "photos", description="what renders show where no Gaussian covers a pixel (held-out views, eval, "
         "previews; training composites over a random colour instead): photos = the training photos' mean "
         "colour (Brighton Beach: test PSNR 17.2 dB black, 19.2 photos); ground = the photos projected on "
-        "the ground plane, gaps filled from around, where the merged model shows past the survey's edge "
+        "the ground plane, gaps filled from around with the texture's grain mirrored in, where the merged model shows past the survey's edge "
         "(block previews and the PLY header keep the mean colour); black; or [r, g, b] in 0-1")
 
     @field_validator("background")

@@ -13,6 +13,7 @@ wherever the model is opaque."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 import torch
@@ -26,18 +27,27 @@ class Backdrop:
     origin: tuple[float, float]   # aligned x, y of the texture's corner (texel (0, 0) starts there)
     texel: float                  # texel side, scene units
     texture: np.ndarray           # [ny, nx, 3] float32 RGB, row j at y = origin_y + (j + 0.5) texel
-    sky: np.ndarray               # [3] float32 RGB where a ray does not meet the ground
+    sky: np.ndarray               # [3] float32 RGB where a ray does not meet the ground (no sky_map)
+    # where the photos show sky or far field: their colours by direction (see `SkyMap`), used for
+    # rays that miss the ground or meet it farther than `far` (horizontal, scene units)
+    sky_map: Optional[np.ndarray] = None
+    far: float = float("inf")
 
     def state(self) -> dict:
-        return {"height": float(self.height), "origin": [float(x) for x in self.origin], "texel": float(self.texel),
-                "texture": torch.from_numpy(np.ascontiguousarray(self.texture, np.float32)),
-                "sky": [float(x) for x in self.sky]}
+        s = {"height": float(self.height), "origin": [float(x) for x in self.origin], "texel": float(self.texel),
+             "texture": torch.from_numpy(np.ascontiguousarray(self.texture, np.float32)),
+             "sky": [float(x) for x in self.sky]}
+        if self.sky_map is not None:
+            s.update(sky_map=torch.from_numpy(np.ascontiguousarray(self.sky_map, np.float32)), far=float(self.far))
+        return s
 
     @classmethod
     def from_state(cls, s: dict) -> "Backdrop":
-        tex = s["texture"].numpy() if isinstance(s["texture"], torch.Tensor) else np.asarray(s["texture"])
-        return cls(float(s["height"]), tuple(s["origin"]), float(s["texel"]), tex.astype(np.float32),
-                   np.asarray(s["sky"], np.float32))
+        arr = lambda x: (x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)).astype(np.float32)
+        sky_map = s.get("sky_map")                      # absent in models merged before sky maps
+        return cls(float(s["height"]), tuple(s["origin"]), float(s["texel"]), arr(s["texture"]),
+                   np.asarray(s["sky"], np.float32), None if sky_map is None else arr(sky_map),
+                   float(s.get("far", float("inf"))))
 
     def image(self, view) -> torch.Tensor:
         """[H, W, 3] backdrop seen by `view` (worker.train.View, aligned frame), on its device."""
@@ -59,8 +69,78 @@ class Backdrop:
         tex = torch.from_numpy(self.texture).to(dev).permute(2, 0, 1)[None]
         img = torch.nn.functional.grid_sample(tex, grid[None].clamp(-2, 2), mode="bilinear",
                                               padding_mode="border", align_corners=False)[0].permute(1, 2, 0)
-        sky = torch.as_tensor(self.sky, dtype=dt, device=dev)
-        return torch.where(hit[..., None], img, sky)
+        if self.sky_map is None:
+            return torch.where(hit[..., None], img, torch.as_tensor(self.sky, dtype=dt, device=dev))
+        far = ~hit | ((x - c[0]) ** 2 + (y - c[1]) ** 2 > self.far ** 2)
+        return torch.where(far[..., None], sky_lookup(self.sky_map, d), img)
+
+
+SKY_LOW = -30.0     # the sky map's lowest elevation, degrees (far field just under the horizon)
+SKY_BIN = 2.0       # degrees a bin, in azimuth and elevation
+
+
+def sky_coords(d) -> tuple:
+    """Azimuth in [-180, 180) and elevation in [-90, 90] degrees of directions `d` [..., 3] (z up);
+    numpy or torch."""
+    lib = torch if isinstance(d, torch.Tensor) else np
+    n = lib.sqrt((d ** 2).sum(-1))
+    az = lib.arctan2(d[..., 1], d[..., 0]) * (180 / np.pi)
+    el = lib.arcsin(lib.clip(d[..., 2] / n, -1, 1)) * (180 / np.pi)
+    return az, el
+
+
+def sky_lookup(sky_map: np.ndarray, d: torch.Tensor) -> torch.Tensor:
+    """[..., 3] the sky map's colour in the directions `d` [..., 3] (bilinear, wrapping in azimuth)."""
+    az, el = sky_coords(d)
+    m = torch.from_numpy(sky_map).to(d.device, torch.float32).permute(2, 0, 1)
+    m = torch.cat([m[..., -1:], m, m[..., :1]], -1)[None]       # one wrapped column a side
+    ne, na = sky_map.shape[:2]
+    gx = ((az + 180) / SKY_BIN + 1) / (na + 2) * 2 - 1
+    gy = ((el - SKY_LOW) / SKY_BIN) / ne * 2 - 1
+    grid = torch.stack([gx, gy], -1).to(torch.float32).reshape(1, -1, 1, 2)
+    out = torch.nn.functional.grid_sample(m, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return out[0, :, :, 0].T.reshape(*d.shape[:-1], 3).to(d.dtype)
+
+
+def build_sky_map(scene, T: np.ndarray, indices, height: float, far: float, stride: int = 2,
+                  min_fraction: float = 0.002):
+    """[ne, na, 3] the photos' colours by direction where their rays miss the ground plane or meet
+    it farther than `far`: sky, horizon and distant fields, which no ground texture can hold. None
+    when the photos show (almost) none of it (nadir surveys). Bins no photo saw take the colour
+    of the bins around them (no grain: sky is smooth)."""
+    import cv2
+    from planner.align import apply
+    ne, na = int(round((90 - SKY_LOW) / SKY_BIN)), int(round(360 / SKY_BIN))
+    S, N = np.zeros((ne, na, 3)), np.zeros((ne, na))
+    total = 0
+    for i in indices:
+        c = scene.cameras[i]
+        vv, uu = np.mgrid[0:c.height:stride, 0:c.width:stride]
+        d = np.stack([uu + 0.5, vv + 0.5, np.ones_like(uu, dtype=float)], -1).reshape(-1, 3) @ np.linalg.inv(c.K).T
+        da = (d @ c.R) @ T[:3, :3].T
+        cc = apply(T, c.center[None])[0]
+        lam = (height - cc[2]) / np.where(np.abs(da[:, 2]) < 1e-9, -1e-9, da[:, 2])
+        X = cc + lam[:, None] * da
+        far_px = (lam <= 0) | (np.linalg.norm(X[:, :2] - cc[:2], axis=1) > far)
+        total += len(da)
+        if not far_px.any():
+            continue
+        px_per_bin = SKY_BIN / 180 * np.pi * c.K[0, 0]
+        img = cv2.GaussianBlur(scene.image(i), (0, 0), max(0.5, px_per_bin / 2))
+        col = img[vv.reshape(-1)[far_px], uu.reshape(-1)[far_px]]
+        w = np.ones(len(col))
+        m = scene.mask_u8(i)
+        if m is not None:
+            w = (m[vv.reshape(-1)[far_px], uu.reshape(-1)[far_px]] > 0).astype(float)
+        az, el = sky_coords(da[far_px])
+        ia = np.clip(((az + 180) / SKY_BIN).astype(int), 0, na - 1)
+        ie = np.clip(((el - SKY_LOW) / SKY_BIN).astype(int), 0, ne - 1)
+        np.add.at(S, (ie, ia), col * w[:, None])
+        np.add.at(N, (ie, ia), w)
+    if total == 0 or N.sum() < min_fraction * total:
+        return None
+    tex = np.where(N[..., None] > 0, S / np.maximum(N, 1e-12)[..., None], 0.0)
+    return fill_gaps(tex, N, grain=False)
 
 
 def _ground_hits(cam, T: np.ndarray, height: float, n: int = 9, max_range: float = 10.0) -> np.ndarray:
@@ -149,7 +229,7 @@ def fill_gaps(texture: np.ndarray, weight: np.ndarray, grain: bool = True) -> np
 
 
 def build_backdrop(scene, T: np.ndarray, indices, sky: np.ndarray, texel_px: float = 4.0, margin: float = 0.5,
-                   max_side: int = 1024) -> Backdrop | None:
+                   max_side: int = 1024, max_range: float = 10.0) -> Backdrop | None:
     """The ground backdrop from the photos `indices` (masked pixels left out): the plane at the
     median height of the SfM points (aligned frame), over the photos' footprints widened by
     `margin` of their span on every side, `texel_px` training pixels a texel at the median
@@ -162,7 +242,7 @@ def build_backdrop(scene, T: np.ndarray, indices, sky: np.ndarray, texel_px: flo
     T = np.asarray(T, np.float64)
     height = float(np.median(apply(T, scene.points)[:, 2]))
     cams = [scene.cameras[i] for i in indices]
-    hits = [_ground_hits(c, T, height) for c in cams]
+    hits = [_ground_hits(c, T, height, max_range=max_range) for c in cams]
     if not any(len(h) for h in hits):
         return None
     allh = np.concatenate([h for h in hits if len(h)])
@@ -198,5 +278,6 @@ def build_backdrop(scene, T: np.ndarray, indices, sky: np.ndarray, texel_px: flo
         np.add.at(S, flat, col * w[:, None])
         np.add.at(N, flat, w)
     tex = np.where(N[..., None] > 0, S / np.maximum(N, 1e-12)[..., None], 0.0)
+    far = max_range * float(np.median(cz))
     return Backdrop(height, (float(lo[0]), float(lo[1])), float(texel), fill_gaps(tex, N),
-                    np.asarray(sky, np.float32))
+                    np.asarray(sky, np.float32), build_sky_map(scene, T, indices, height, far), far)

@@ -131,3 +131,79 @@ def test_gaps_continue_the_texture_mirrored_not_smeared():
     # a uniform texture has no grain to continue: the gap keeps the plain fill
     flat = np.full_like(tex, 0.4)
     np.testing.assert_allclose(fill_gaps(flat, w), 0.4, atol=1e-6)
+
+
+class _Horizon:
+    """Cameras 10 over the plane z = 0, pitched 20 degrees down from the horizontal (wide angle:
+    the upper part of the photo is sky), at several headings; each photo ray-cast from a ground
+    pattern and a sky whose colour changes with elevation and azimuth."""
+
+    def __init__(self, headings, f: float = 40.0, W: int = 80, H: int = 60, pitch: float = 20.0):
+        K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+        s, c = np.sin(np.radians(pitch)), np.cos(np.radians(pitch))
+        R0 = np.array([[1.0, 0, 0], [0, -s, -c], [0, c, -s]])     # rows: right, down, forward (north)
+        self.cameras = []
+        for k, h in enumerate(headings):
+            a = np.radians(h)
+            Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+            R = R0 @ Rz.T                                          # turned by h about the up axis
+            self.cameras.append(Camera(f"{k}.png", K, R, -R @ np.array([0, 0, 10.0]), W, H, Path(f"{k}.png")))
+        self.points = np.array([[x, y, 0.0] for x in (-5, 0, 5) for y in (-5, 0, 5)])
+
+    @staticmethod
+    def sky(d: np.ndarray) -> np.ndarray:
+        az = np.arctan2(d[..., 1], d[..., 0])
+        el = np.arcsin(np.clip(d[..., 2] / np.linalg.norm(d, axis=-1), -1, 1))
+        return np.stack([0.3 + 0.6 * np.clip(el, 0, None), 0.5 + 0.2 * np.cos(az), 0.9 + 0 * az], -1)
+
+    def rays(self, i):
+        c = self.cameras[i]
+        vv, uu = np.mgrid[0:c.height, 0:c.width]
+        d = np.stack([uu + 0.5, vv + 0.5, np.ones_like(uu, dtype=float)], -1) @ np.linalg.inv(c.K).T
+        return d @ c.R                                             # world directions
+
+    def far(self, i, far: float = 100.0):
+        d = self.rays(i)
+        lam = -10.0 / np.where(d[..., 2] < -1e-9, d[..., 2], -1e-9)
+        return (d[..., 2] >= -1e-9) | (np.hypot(lam * d[..., 0], lam * d[..., 1]) > far)
+
+    def image(self, i):
+        d = self.rays(i)
+        lam = -10.0 / np.where(d[..., 2] < -1e-9, d[..., 2], -1e-9)
+        x, y = self.cameras[i].center[0] + lam * d[..., 0], self.cameras[i].center[1] + lam * d[..., 1]
+        ground = np.stack([0.4 + 0.1 * np.sin(x / 7), 0.5 + 0.1 * np.cos(y / 9), 0.2 + 0 * x], -1)
+        return np.where(self.far(i)[..., None], self.sky(d), ground).astype(np.float32)
+
+    def mask_u8(self, i):
+        return None
+
+
+def test_sky_and_far_field_come_from_the_photos_by_direction():
+    """An oblique photo shows sky: a held-out view turned 25 degrees sees the sky the photos saw
+    in those directions (not one colour), and nadir photos make no sky map at all."""
+    from merger.backdrop import build_backdrop, sky_lookup
+    from merger.merge import Merged
+    from worker.train import aligned_views
+    scene = _Horizon([0.0, 50.0])                                   # two photos, 50 degrees apart
+    mean = np.mean([scene.image(i).reshape(-1, 3).mean(0) for i in range(2)], 0).astype(np.float32)
+    bd = build_backdrop(scene, np.eye(4), [0, 1], mean)
+    assert bd.sky_map is not None and bd.far == pytest.approx(100.0)
+    held = _Horizon([25.0])
+    v = aligned_views(held, np.eye(4), [0])[0]
+    img, photo, far = bd.image(v).numpy(), held.image(0), held.far(0)
+    assert far.mean() > 0.2
+    err = np.abs(img[far] - photo[far]).mean()
+    assert err < 0.03, err
+    assert np.abs(mean - photo[far]).mean() > 3 * err             # one colour would be far off
+    # looked up by direction (the photos face azimuth 90 and 140 degrees, 45 to either side, up to
+    # 17 degrees above the horizon) it follows the sky's formula, across azimuth +-180 too
+    d = torch.tensor([[np.cos(a), np.sin(a), 0.14] for a in np.radians([60.0, 100.0, 150.0, 179.0, -179.0])])
+    got = sky_lookup(bd.sky_map, d).numpy()
+    assert np.abs(got - _Horizon.sky(d.numpy())).max() < 0.03
+    # the sky map travels with the model file
+    from merger.backdrop import Backdrop
+    back = Backdrop.from_state(bd.state())
+    np.testing.assert_allclose(back.image(v).numpy(), img, atol=1e-6)
+    # straight-down photos see no sky: no map, rays that miss the ground keep the one colour
+    nadir = _Flat(_smooth_photo())
+    assert build_backdrop(nadir, np.eye(4), [0], mean).sky_map is None

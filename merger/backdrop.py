@@ -18,7 +18,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from worker.losses import pixel_rays
+from worker.ground import MAX_RANGE, far_field, far_pixels, ground_height, ground_hits
 
 
 @dataclass
@@ -28,17 +28,18 @@ class Backdrop:
     texel: float                  # texel side, scene units
     texture: np.ndarray           # [ny, nx, 3] float32 RGB, row j at y = origin_y + (j + 0.5) texel
     sky: np.ndarray               # [3] float32 RGB where a ray does not meet the ground (no sky_map)
-    # where the photos show sky or far field: their colours by direction (see `SkyMap`), used for
-    # rays that miss the ground or meet it farther than `far` (horizontal, scene units)
+    # where the photos show sky or far field: their colours by direction (`build_sky_map`), shown
+    # on the pixels worker.ground.far_pixels calls far
     sky_map: Optional[np.ndarray] = None
-    far: float = float("inf")
+    max_range: float = MAX_RANGE
 
     def state(self) -> dict:
         s = {"height": float(self.height), "origin": [float(x) for x in self.origin], "texel": float(self.texel),
              "texture": torch.from_numpy(np.ascontiguousarray(self.texture, np.float32)),
              "sky": [float(x) for x in self.sky]}
         if self.sky_map is not None:
-            s.update(sky_map=torch.from_numpy(np.ascontiguousarray(self.sky_map, np.float32)), far=float(self.far))
+            s.update(sky_map=torch.from_numpy(np.ascontiguousarray(self.sky_map, np.float32)),
+                     max_range=float(self.max_range))
         return s
 
     @classmethod
@@ -47,21 +48,14 @@ class Backdrop:
         sky_map = s.get("sky_map")                      # absent in models merged before sky maps
         return cls(float(s["height"]), tuple(s["origin"]), float(s["texel"]), arr(s["texture"]),
                    np.asarray(s["sky"], np.float32), None if sky_map is None else arr(sky_map),
-                   float(s.get("far", float("inf"))))
+                   float(s.get("max_range", MAX_RANGE)))
 
     def image(self, view) -> torch.Tensor:
         """[H, W, 3] backdrop seen by `view` (worker.train.View, aligned frame), on its device."""
         dev = view.K.device
         dt = torch.float32
-        H, W = view.height, view.width
-        K, R = view.K.to(dt), view.viewmat[:3, :3].to(dt)
-        d = pixel_rays(K, H, W) @ R                        # camera -> aligned directions (R orthonormal)
-        c = view.center.to(dt)
-        dz = d[..., 2]
-        lam = (self.height - c[2]) / torch.where(dz.abs() < 1e-9, torch.full_like(dz, -1e-9), dz)
+        d, lam, x, y = ground_hits(view, self.height)
         hit = lam > 0
-        x = c[0] + lam * d[..., 0]
-        y = c[1] + lam * d[..., 1]
         ny, nx = self.texture.shape[:2]
         gx = (x - self.origin[0]) / (self.texel * nx) * 2 - 1       # align_corners=False: texel centres
         gy = (y - self.origin[1]) / (self.texel * ny) * 2 - 1
@@ -71,7 +65,7 @@ class Backdrop:
                                               padding_mode="border", align_corners=False)[0].permute(1, 2, 0)
         if self.sky_map is None:
             return torch.where(hit[..., None], img, torch.as_tensor(self.sky, dtype=dt, device=dev))
-        far = ~hit | ((x - c[0]) ** 2 + (y - c[1]) ** 2 > self.far ** 2)
+        far = far_pixels(view, self.height, self.max_range)
         return torch.where(far[..., None], sky_lookup(self.sky_map, d), img)
 
 
@@ -102,37 +96,29 @@ def sky_lookup(sky_map: np.ndarray, d: torch.Tensor) -> torch.Tensor:
     return out[0, :, :, 0].T.reshape(*d.shape[:-1], 3).to(d.dtype)
 
 
-def build_sky_map(scene, T: np.ndarray, indices, height: float, far: float, stride: int = 2,
-                  min_fraction: float = 0.002):
-    """[ne, na, 3] the photos' colours by direction where their rays miss the ground plane or meet
-    it farther than `far`: sky, horizon and distant fields, which no ground texture can hold. None
-    when the photos show (almost) none of it (nadir surveys). Bins no photo saw take the colour
-    of the bins around them (no grain: sky is smooth)."""
+def build_sky_map(scene, T: np.ndarray, indices, height: float, anchors: Optional[torch.Tensor] = None,
+                  max_range: float = MAX_RANGE, cell: Optional[int] = None, min_fraction: float = 0.002):
+    """[ne, na, 3] the photos' colours by direction over their far pixels (worker.ground; with
+    `anchors` [N,3], the model's, less what they lie near, as in training): sky,
+    horizon and distant fields, which no ground texture can hold. None when the photos show
+    (almost) none of it (nadir surveys). Bins no photo saw take the colour of the bins around
+    them (no grain: sky is smooth)."""
     import cv2
-    from planner.align import apply
+    from worker.train import aligned_views
     ne, na = int(round((90 - SKY_LOW) / SKY_BIN)), int(round(360 / SKY_BIN))
     S, N = np.zeros((ne, na, 3)), np.zeros((ne, na))
     total = 0
-    for i in indices:
-        c = scene.cameras[i]
-        vv, uu = np.mgrid[0:c.height:stride, 0:c.width:stride]
-        d = np.stack([uu + 0.5, vv + 0.5, np.ones_like(uu, dtype=float)], -1).reshape(-1, 3) @ np.linalg.inv(c.K).T
-        da = (d @ c.R) @ T[:3, :3].T
-        cc = apply(T, c.center[None])[0]
-        lam = (height - cc[2]) / np.where(np.abs(da[:, 2]) < 1e-9, -1e-9, da[:, 2])
-        X = cc + lam[:, None] * da
-        far_px = (lam <= 0) | (np.linalg.norm(X[:, :2] - cc[:2], axis=1) > far)
-        total += len(da)
-        if not far_px.any():
+    for v in aligned_views(scene, T, indices):
+        far = far_field(v, height, anchors, cell, max_range).numpy()
+        total += far.size
+        if not far.any():
             continue
-        px_per_bin = SKY_BIN / 180 * np.pi * c.K[0, 0]
-        img = cv2.GaussianBlur(scene.image(i), (0, 0), max(0.5, px_per_bin / 2))
-        col = img[vv.reshape(-1)[far_px], uu.reshape(-1)[far_px]]
-        w = np.ones(len(col))
-        m = scene.mask_u8(i)
-        if m is not None:
-            w = (m[vv.reshape(-1)[far_px], uu.reshape(-1)[far_px]] > 0).astype(float)
-        az, el = sky_coords(da[far_px])
+        d = ground_hits(v, height)[0].numpy()[far]
+        px_per_bin = SKY_BIN / 180 * np.pi * float(v.K[0, 0])
+        col = cv2.GaussianBlur(scene.image(v.index), (0, 0), max(0.5, px_per_bin / 2))[far]
+        m = scene.mask_u8(v.index)
+        w = np.ones(len(col)) if m is None else (m[far] > 0).astype(float)
+        az, el = sky_coords(d)
         ia = np.clip(((az + 180) / SKY_BIN).astype(int), 0, na - 1)
         ie = np.clip(((el - SKY_LOW) / SKY_BIN).astype(int), 0, ne - 1)
         np.add.at(S, (ie, ia), col * w[:, None])
@@ -229,7 +215,8 @@ def fill_gaps(texture: np.ndarray, weight: np.ndarray, grain: bool = True) -> np
 
 
 def build_backdrop(scene, T: np.ndarray, indices, sky: np.ndarray, texel_px: float = 4.0, margin: float = 0.5,
-                   max_side: int = 1024, max_range: float = 10.0) -> Backdrop | None:
+                   max_side: int = 1024, max_range: float = MAX_RANGE, cell: Optional[int] = None,
+                   anchors: Optional[torch.Tensor] = None) -> Backdrop | None:
     """The ground backdrop from the photos `indices` (masked pixels left out): the plane at the
     median height of the SfM points (aligned frame), over the photos' footprints widened by
     `margin` of their span on every side, `texel_px` training pixels a texel at the median
@@ -240,7 +227,7 @@ def build_backdrop(scene, T: np.ndarray, indices, sky: np.ndarray, texel_px: flo
     if not indices or len(scene.points) == 0:
         return None
     T = np.asarray(T, np.float64)
-    height = float(np.median(apply(T, scene.points)[:, 2]))
+    height = ground_height(apply(T, scene.points))
     cams = [scene.cameras[i] for i in indices]
     hits = [_ground_hits(c, T, height, max_range=max_range) for c in cams]
     if not any(len(h) for h in hits):
@@ -278,6 +265,5 @@ def build_backdrop(scene, T: np.ndarray, indices, sky: np.ndarray, texel_px: flo
         np.add.at(S, flat, col * w[:, None])
         np.add.at(N, flat, w)
     tex = np.where(N[..., None] > 0, S / np.maximum(N, 1e-12)[..., None], 0.0)
-    far = max_range * float(np.median(cz))
     return Backdrop(height, (float(lo[0]), float(lo[1])), float(texel), fill_gaps(tex, N),
-                    np.asarray(sky, np.float32), build_sky_map(scene, T, indices, height, far), far)
+                    np.asarray(sky, np.float32), build_sky_map(scene, T, indices, height, anchors, max_range, cell), max_range)

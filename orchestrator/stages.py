@@ -171,8 +171,11 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
     from core.scene import background_colour
     merged.background = background_colour(cfg.scene.background, scene, training_indices(scene, cfg))
     if cfg.scene.background == "ground":
+        import torch
         from merger.backdrop import build_backdrop
-        merged.backdrop = build_backdrop(scene, plan.T, training_indices(scene, cfg), merged.background)
+        merged.backdrop = build_backdrop(scene, plan.T, training_indices(scene, cfg), merged.background,
+                                         cell=cfg.train.coverage_cell,
+                                         anchors=torch.cat([m.xyz.detach().cpu() for _, m in merged.blocks]))
     # depth for the mesh is rendered from the model, so every camera pose may be used (no image is)
     train_idx = list(range(len(scene.cameras)))
     with atomic_dir(out) as tmp:

@@ -187,7 +187,7 @@ def test_sky_and_far_field_come_from_the_photos_by_direction():
     scene = _Horizon([0.0, 50.0])                                   # two photos, 50 degrees apart
     mean = np.mean([scene.image(i).reshape(-1, 3).mean(0) for i in range(2)], 0).astype(np.float32)
     bd = build_backdrop(scene, np.eye(4), [0, 1], mean)
-    assert bd.sky_map is not None and bd.far == pytest.approx(100.0)
+    assert bd.sky_map is not None and bd.max_range == 10.0
     held = _Horizon([25.0])
     v = aligned_views(held, np.eye(4), [0])[0]
     img, photo, far = bd.image(v).numpy(), held.image(0), held.far(0)

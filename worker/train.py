@@ -26,6 +26,7 @@ from .appearance import Appearance
 from .coverage import seed_from_projection, seed_from_render
 from .densify import DensifyStats, grow_and_prune
 from .device import describe, image_to, mask_to, resolve_device
+from .ground import default_cell, far_field, far_pixels, ground_height, near_cells
 from .losses import (flatten_loss, local_consistency_loss, masked_mean, ncc_errors, needle_loss,
                      normal_prior_loss, plane_homography, psnr, relative_pose, reprojection_errors, ssim,
                      weighted_geo)
@@ -166,6 +167,10 @@ class BlockTrainer:
         views = aligned_views(scene, self.plan.T, train_idx)
         self.nbrs = neighbours(views)
         self.views = [v.to(self.device) for v in views]
+        self._view_at = {v.index: v for v in self.views}
+        self._has_far: dict[int, bool] = {}        # per training view: any far pixel?
+        self._near: dict[int, torch.Tensor] = {}
+        self._ground: Optional[float] = None
         self.preview = (aligned_views(scene, self.plan.T, self.test_idx[:1], self.device) or self.views[:1])[0]
         self.level_of = level_fn(self.levels)
         self.d_ref = math.sqrt(self.levels.d_min * self.levels.d_max)   # normalises the flatten loss
@@ -180,7 +185,7 @@ class BlockTrainer:
         self.prior_until = max(1, int(self.tc.normal_prior_until * total))
         self.flat_from = int(self.tc.flatten_from * total)
         longest = max([max(v.width, v.height) for v in self.views] or [1])
-        self.cover_cell = self.tc.coverage_cell or max(4, round(longest / 25))
+        self.cover_cell = self.tc.coverage_cell or default_cell(longest)
         self._setup()
 
     # -- state ---------------------------------------------------------------------------------
@@ -246,8 +251,34 @@ class BlockTrainer:
         return image_to(self.scene.image_u8(index), self.device)
 
     def mask(self, index: int) -> Optional[torch.Tensor]:
-        """[H,W,1] 1 where the photo's pixels count, or None (no mask: all of them)."""
-        return mask_to(self.scene.mask_u8(index), self.device)
+        """[H,W,1] 1 where the photo's pixels count, or None (no mask: all of them): the photo's
+        mask, less its far field (`train.skip_far_field`, worker.ground)."""
+        m = mask_to(self.scene.mask_u8(index), self.device)
+        far = self.far_field(index)
+        if far is None:
+            return m
+        keep = (~far).float()[..., None]
+        return keep if m is None else m * keep
+
+    def far_field(self, index: int) -> Optional[torch.Tensor]:
+        """[H,W] bool far pixels of a training view (worker.ground.far_field: no planned anchor
+        near them), or None where it has none. Nadir photos are checked once; an oblique one keeps its
+        few SfM cells, not its mask, so memory does not grow with the photos."""
+        if not self.tc.skip_far_field or self._has_far.get(index) is False or index not in self._view_at:
+            return None
+        v = self._view_at[index]
+        if self._ground is None:
+            from planner.align import apply
+            self._ground = ground_height(apply(np.asarray(self.plan.T), self.scene.points))
+        if index not in self._has_far:
+            self._has_far[index] = bool(far_pixels(v, self._ground).any())
+            if not self._has_far[index]:
+                return None
+            with np.load(self.plan_dir / self.block.anchor_file) as z:      # the planned anchors: the
+                planned = torch.from_numpy(z["xyz"]).float().to(self.device)  # same after a resume
+            self._near[index] = near_cells(planned, v, self.cover_cell)
+        far = far_field(v, self._ground, None, self.cover_cell, near=self._near[index])
+        return far if far.any() else None
 
     # -- one iteration ---------------------------------------------------------------------------
     def step(self, it: int) -> dict:

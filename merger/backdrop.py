@@ -4,8 +4,9 @@ training pixels a texel), and the texels no photo frames are filled from the one
 (normalised convolution, widening until every texel has a value), with the texture's grain
 mirrored across the edge of what the photos frame. A held-out view that looks past the survey's
 edge then shows the forest, the water or the field that the photos show next to it, continued,
-instead of one colour for the whole world or a smear. Rays that never meet the ground (sky) show
-the photos' mean colour.
+instead of one colour for the whole world or a smear. Rays that never meet the ground, or meet it
+far off (worker.ground's far field), show the sky map: the photos' own colours in that direction
+where oblique photos show sky or horizon, else (nadir surveys) the photos' mean colour.
 
 A backdrop is not learned: it is the best guess for pixels nothing can be learned for (no
 training photo frames them; their pattern is made up), and it lies under the model, hidden

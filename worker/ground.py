@@ -5,8 +5,9 @@ kilometres away. Nothing in a block can explain them: no SfM point lies there, a
 along those rays sit at made-up depths and show up as floaters in other views. So a pixel whose
 ray misses the ground plane, or meets it farther than `max_range` times the camera's height above
 it, is far field, unless an anchor projects near it (the top of a tower or a tree seen from low
-down rises above the horizon, and has anchors): training leaves far pixels out (like masked ones), and the merged model shows the ground backdrop's sky map there
-(`merger.backdrop`), the photos' colours by direction. Straight-down surveys have none."""
+down rises above the horizon, and has anchors). Training leaves far pixels out (like masked
+ones), and the merged model shows the ground backdrop's sky map there (`merger.backdrop`), the
+photos' colours by direction. Straight-down surveys have none."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ MAX_RANGE = 10.0      # camera heights: past this a ground hit is far field (5.7
 
 
 def default_cell(longest: int) -> int:
-    """Image cell (pixels) of the coverage seeding and the far field's SfM test, for photos whose
+    """Image cell (pixels) of the coverage seeding and the far field's anchor test, for photos whose
     long side is `longest` pixels (train.coverage_cell overrides it): 1/25 of it, at least 4."""
     return max(4, round(longest / 25))
 

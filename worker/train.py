@@ -171,6 +171,7 @@ class BlockTrainer:
         self._has_far: dict[int, bool] = {}        # per training view: any far pixel?
         self._near: dict[int, torch.Tensor] = {}
         self._ground: Optional[float] = None
+        self._planned: Optional[torch.Tensor] = None
         self.preview = (aligned_views(scene, self.plan.T, self.test_idx[:1], self.device) or self.views[:1])[0]
         self.level_of = level_fn(self.levels)
         self.d_ref = math.sqrt(self.levels.d_min * self.levels.d_max)   # normalises the flatten loss
@@ -262,8 +263,8 @@ class BlockTrainer:
 
     def far_field(self, index: int) -> Optional[torch.Tensor]:
         """[H,W] bool far pixels of a training view (worker.ground.far_field: no planned anchor
-        near them), or None where it has none. Nadir photos are checked once; an oblique one keeps its
-        few SfM cells, not its mask, so memory does not grow with the photos."""
+        near them), or None where it has none. Nadir photos are checked once; an oblique one keeps
+        its coarse cells near anchors, not its mask, so memory does not grow with the photos."""
         if not self.tc.skip_far_field or self._has_far.get(index) is False or index not in self._view_at:
             return None
         v = self._view_at[index]
@@ -274,9 +275,10 @@ class BlockTrainer:
             self._has_far[index] = bool(far_pixels(v, self._ground).any())
             if not self._has_far[index]:
                 return None
-            with np.load(self.plan_dir / self.block.anchor_file) as z:      # the planned anchors: the
-                planned = torch.from_numpy(z["xyz"]).float().to(self.device)  # same after a resume
-            self._near[index] = near_cells(planned, v, self.cover_cell)
+            if self._planned is None:                    # the planned anchors: the same after a resume
+                with np.load(self.plan_dir / self.block.anchor_file) as z:
+                    self._planned = torch.from_numpy(z["xyz"]).float().to(self.device)
+            self._near[index] = near_cells(self._planned, v, self.cover_cell)
         far = far_field(v, self._ground, None, self.cover_cell, near=self._near[index])
         return far if far.any() else None
 

@@ -99,6 +99,16 @@ def main(argv=None):
             cnt += ok
         covered = cnt > 0
         ibr = acc / np.maximum(cnt, 1)[..., None]
+        # each of the 6 nearest training photos alone, warped through the model's depth, against
+        # the render on the pixels it frames
+        per = []
+        for t in sorted(train, key=lambda t: float((t.center - v.center).norm()))[:6]:
+            w = warp(scene.image(t.index), t, rays_w, centre, depth)
+            ok = w[..., 0] >= 0
+            if ok.mean() >= 0.05:
+                per.append({"from": scene.cameras[t.index].name, "distance": round(float((t.center - v.center).norm()), 2),
+                            "overlap": round(float(ok.mean()), 3), "warp_psnr": round(psnr(w, gt, ok), 2),
+                            "render_psnr": round(psnr(render, gt, ok), 2)})
         # a ceiling for anything that draws a pixel from one photo: per window, the best of every
         # training photo at every depth ratio, chosen against the test photo itself (a cheat twice)
         err_any = np.full((H, W), np.inf, np.float32)
@@ -133,6 +143,7 @@ def main(argv=None):
             "oracle_any_covered": round(float(any_ok.mean()), 3),
             "oracle_any_psnr": round(psnr(best_any, gt, any_ok), 2),
             "render_psnr_oracle_any_pixels": round(psnr(render, gt, any_ok), 2),
+            "neighbours": per,
             "oracle_any_gain_psnr": round(float(-10 * np.log10(np.maximum(err_gain[any_ok], 0).mean())), 2),
             **{f"oracle_ratio_median_{k}": round(float(np.median(pick[s][inside[s]])), 3) for k, s in halves.items()},
             **{f"depth_median_{k}": round(float(np.median(depth[s])), 3) for k, s in halves.items()}}), flush=True)

@@ -117,11 +117,12 @@ class TrainCfg(Strict):
     coverage_cell: Optional[PosInt] = Field(
         None, description="image cell (training pixels) that must hold an anchor before training; render "
                           "seeding uses half of it; default: 1/25 of the training image's long side")
-    skip_far_field: bool = Field(True, description="leave out of every loss, like masked pixels, the pixels "
-                                 "whose ray misses the ground plane or meets it past 10 camera heights (sky, "
-                                 "horizon, distant fields: nothing there for anchors to explain, they turn into "
-                                 "floaters); renders show scene.background there (ground: the photos' sky by "
-                                 "direction). Straight-down photos have none")
+    skip_far_field: bool = Field(False, description="oblique and kite flights: leave out of every loss, like "
+                                 "masked pixels, the pixels whose ray misses the ground plane or meets it past 10 "
+                                 "camera heights with no anchor near (clear sky, distant fields: nothing there for "
+                                 "anchors to explain); renders show scene.background there (ground: the photos' "
+                                 "sky by direction). Off by default: not measured on a real oblique flight, and "
+                                 "no better on the demo flown low (see the README)")
     random_background: bool = Field(True, description="composite training renders over a random colour so "
                                                       "that surfaces become opaque (the photos have no holes)")
     densify_from: float = 0.05

@@ -40,7 +40,7 @@ def test_far_pixels_are_the_photos_sky_and_leave_training(low_oblique_scene, tmp
     horizon have SfM points and stay in), the nadir photos have none, and photos that differ only
     there train bit-identical models (every loss term runs); without the setting the same photos
     give different models."""
-    t = _trainer(low_oblique_scene, tmp_path / "a")
+    t = _trainer(low_oblique_scene, tmp_path / "a", skip_far_field=True)
     far = {v.index: t.far_field(v.index) for v in t.views}
     oblique = [i for i, f in far.items() if f is not None]
     assert oblique and len(oblique) < len(far)                        # the obliques, not the nadir grid

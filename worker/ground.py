@@ -6,8 +6,8 @@ along those rays sit at made-up depths and show up as floaters in other views. S
 ray misses the ground plane, or meets it farther than `max_range` times the camera's height above
 it, is far field, unless an anchor projects near it (the top of a tower or a tree seen from low
 down rises above the horizon, and has anchors). With `train.skip_far_field` training leaves far
-pixels out (like masked ones); the merged model shows the ground backdrop's sky map there (`merger.backdrop`), the
-photos' colours by direction. Straight-down surveys have none."""
+pixels out (like masked ones); the merged model shows the ground backdrop's sky map there
+(`merger.backdrop`), the photos' colours by direction. Straight-down surveys have none."""
 
 from __future__ import annotations
 

@@ -98,27 +98,37 @@ def sky_lookup(sky_map: np.ndarray, d: torch.Tensor) -> torch.Tensor:
 
 
 def build_sky_map(scene, T: np.ndarray, indices, height: float, anchors: Optional[torch.Tensor] = None,
-                  max_range: float = MAX_RANGE, cell: Optional[int] = None, min_fraction: float = 0.002):
+                  max_range: float = MAX_RANGE, cell: Optional[int] = None, min_fraction: float = 0.002,
+                  max_side: int = 256):
     """[ne, na, 3] the photos' colours by direction over their far pixels (worker.ground; with
     `anchors` [N,3], the model's, less what they lie near, as in training): sky,
     horizon and distant fields, which no ground texture can hold. None when the photos show
     (almost) none of it (nadir surveys). Bins no photo saw take the colour of the bins around
-    them (no grain: sky is smooth)."""
+    them (no grain: sky is smooth). Each view is tested at most `max_side` pixels a side (a
+    2° bin spans tens of pixels), so a survey of thousands of nadir photos pays seconds."""
+    import dataclasses
     import cv2
+    from worker.ground import default_cell
     from worker.train import aligned_views
     ne, na = int(round((90 - SKY_LOW) / SKY_BIN)), int(round(360 / SKY_BIN))
     S, N = np.zeros((ne, na, 3)), np.zeros((ne, na))
     total = 0
-    for v in aligned_views(scene, T, indices):
-        far = far_field(v, height, anchors, cell, max_range).numpy()
+    for full in aligned_views(scene, T, indices):
+        st = max(1, -(-max(full.width, full.height) // max_side))          # every st-th pixel
+        K = full.K.clone()
+        K[:2] /= st
+        v = dataclasses.replace(full, K=K, width=full.width // st, height=full.height // st)
+        c = max(1, round((cell or default_cell(max(full.width, full.height))) / st))
+        far = far_field(v, height, anchors, c, max_range).numpy()
         total += far.size
         if not far.any():
             continue
         d = ground_hits(v, height)[0].numpy()[far]
-        px_per_bin = SKY_BIN / 180 * np.pi * float(v.K[0, 0])
-        col = cv2.GaussianBlur(scene.image(v.index), (0, 0), max(0.5, px_per_bin / 2))[far]
+        rows, cols = [((np.nonzero(far)[k] + 0.5) * st).astype(int) for k in (0, 1)]   # the full-size pixels
+        px_per_bin = SKY_BIN / 180 * np.pi * float(full.K[0, 0])
+        col = cv2.GaussianBlur(scene.image(v.index), (0, 0), max(0.5, px_per_bin / 2))[rows, cols]
         m = scene.mask_u8(v.index)
-        w = np.ones(len(col)) if m is None else (m[far] > 0).astype(float)
+        w = np.ones(len(col)) if m is None else (m[rows, cols] > 0).astype(float)
         az, el = sky_coords(d)
         ia = np.clip(((az + 180) / SKY_BIN).astype(int), 0, na - 1)
         ie = np.clip(((el - SKY_LOW) / SKY_BIN).astype(int), 0, ne - 1)
@@ -266,5 +276,6 @@ def build_backdrop(scene, T: np.ndarray, indices, sky: np.ndarray, texel_px: flo
         np.add.at(S, flat, col * w[:, None])
         np.add.at(N, flat, w)
     tex = np.where(N[..., None] > 0, S / np.maximum(N, 1e-12)[..., None], 0.0)
+    sky_map = build_sky_map(scene, T, indices, height, anchors, max_range, cell)
     return Backdrop(height, (float(lo[0]), float(lo[1])), float(texel), fill_gaps(tex, N),
-                    np.asarray(sky, np.float32), build_sky_map(scene, T, indices, height, anchors, max_range, cell), max_range)
+                    np.asarray(sky, np.float32), sky_map, max_range)

@@ -200,6 +200,10 @@ def test_sky_and_far_field_come_from_the_photos_by_direction():
     d = torch.tensor([[np.cos(a), np.sin(a), 0.14] for a in np.radians([60.0, 100.0, 150.0, 179.0, -179.0])])
     got = sky_lookup(bd.sky_map, d).numpy()
     assert np.abs(got - _Horizon.sky(d.numpy())).max() < 0.03
+    # tested at every 4th pixel (what a survey of full-size photos pays) the map is the same
+    from merger.backdrop import build_sky_map
+    coarse = build_sky_map(scene, np.eye(4), [0, 1], 0.0, max_side=20)
+    assert np.abs(coarse - bd.sky_map).mean() < 0.02
     # the sky map travels with the model file
     from merger.backdrop import Backdrop
     back = Backdrop.from_state(bd.state())

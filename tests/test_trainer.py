@@ -194,6 +194,34 @@ def test_densify_grows_on_the_planner_lattice_without_duplicates():
         assert torch.allclose(on_grid, m.xyz[m.level == l].double(), atol=1e-4), f"off-lattice anchor at level {l}"
 
 
+def test_no_anchor_grows_at_a_level_no_camera_renders():
+    """Growth one level finer than the parent is only kept where some training camera is near
+    enough to render that level: elsewhere the anchor would never be rendered, trained or pruned."""
+    f = level_fn(LV)                                   # 10 m -> level 2, 20 m -> 1, 40 m -> 0
+    cam = torch.tensor([[0.0, 0.0, 20.5]])             # one camera, 20 m above x = 0
+
+    def finest(p):
+        return f(torch.cdist(p, cam).min(1).values)
+
+    def grown_levels(finest_fn):
+        xs = [[0.5 + 6 * i, 0.5, 0.5] for i in range(6)]          # x = 0.5 .. 30.5
+        m = model_at(xs, [0] * 6)
+        with torch.no_grad():
+            m.offsets[:] = torch.tensor([0.3, 0.3, 0.0])
+        st = DensifyStats(6, 4)
+        st.denom[:] = 100; st.anchor_denom[:] = 100; st.opacity[:] = 50
+        st.grad[:] = 100 * 1.0
+        grow_and_prune(m, make_optimizer(m, None), st, LV, every=100, grad_threshold=2e-4,
+                       prune_opacity=0.005, min_anchors=1, finest=finest_fn)
+        return m.xyz[6:], m.level[6:]
+
+    xyz, lev = grown_levels(None)
+    assert (lev > finest(xyz)).any()                   # without the rule: level 1 where no camera renders it
+    xyz, lev = grown_levels(finest)
+    assert len(lev) > 0 and (lev == 1).any()           # near the camera level 1 still grows
+    assert (lev <= finest(xyz)).all()                  # and nowhere else
+
+
 def test_planner_and_training_use_one_level_rule():
     lv = Levels(K=5, v0=4.0, fork=2, d_min=5.0, d_max=160.0)
     d = np.geomspace(1.0, 400.0, 2001)

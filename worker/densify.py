@@ -4,6 +4,8 @@ anchors are grown where offsets have large gradients (threshold scaled per level
 at that level's voxel grid, and anchors with low mean opacity are pruned."""
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 
 from .optim import replace_rows
@@ -61,9 +63,13 @@ def _not_in(keys: torch.Tensor, existing: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_threshold: float,
-                   prune_opacity: float, min_anchors: int = 16, max_anchors: int | None = None) -> dict:
+                   prune_opacity: float, min_anchors: int = 16, max_anchors: int | None = None,
+                   finest: Callable[[torch.Tensor], torch.Tensor] | None = None) -> dict:
     """One densification step. Returns counts of grown and pruned anchors. With `max_anchors`,
-    growth fills only the room left below it, with the candidates of largest gradient."""
+    growth fills only the room left below it, with the candidates of largest gradient.
+    `finest(points [N,3]) -> [N]` is the finest level any training camera renders at those points:
+    an anchor grown finer than that is never rendered, never trained and never pruned (it only
+    takes room under the cap), so none is grown there."""
     K, fork, v0 = levels.K, levels.fork, levels.v0
     A = model.num_anchors
     ok = stats.denom > every * 0.4
@@ -80,6 +86,9 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
         if len(a_idx) == 0:
             continue
         tl = (lev[a_idx] + dl).clamp(max=K - 1)
+        if finest is not None:
+            renders = tl <= finest(pos[a_idx, o_idx])
+            a_idx, o_idx, tl = a_idx[renders], o_idx[renders], tl[renders]
         for l in tl.unique().tolist():
             sel = tl == l
             p = pos[a_idx[sel], o_idx[sel]]

@@ -282,6 +282,14 @@ class BlockTrainer:
         far = far_field(v, self._ground, None, self.cover_cell, near=self._near[index])
         return far if far.any() else None
 
+    def finest_level(self, points: torch.Tensor) -> torch.Tensor:
+        """[N] the finest level a training camera renders at each point: the level of its
+        nearest camera (a farther one renders coarser; LOD goes by distance alone)."""
+        if not hasattr(self, "_centres"):
+            self._centres = torch.stack([v.center for v in self.views]).to(points)
+        near = [torch.cdist(p, self._centres).min(1).values for p in points.split(1 << 16)]
+        return self.level_of(torch.cat(near) if near else points.new_zeros(0))
+
     # -- one iteration ---------------------------------------------------------------------------
     def step(self, it: int) -> dict:
         """One optimisation step; returns the loss terms as device tensors (read at log points)."""
@@ -342,7 +350,8 @@ class BlockTrainer:
         self.opt.zero_grad(set_to_none=True)
         if self.d_from < it < self.d_until and it % tc.densify_every == 0:
             grow_and_prune(self.model, self.opt, self.stats, self.levels, tc.densify_every,
-                           tc.grad_threshold, tc.prune_opacity, max_anchors=self.max_anchors)
+                           tc.grad_threshold, tc.prune_opacity, max_anchors=self.max_anchors,
+                           finest=self.finest_level)
             # holes left after the first half of densification get no more seeds: by then what
             # stays thin is semi-transparent canopy that growth and pruning shape, and seeding it
             # again only adds anchors (and render time)

@@ -339,3 +339,22 @@ def test_a_geometry_only_render_matches_the_full_one_and_its_gradients():
     assert gf.keys() == gg.keys() and len(gf) >= 4
     for k in gf:
         assert torch.equal(gf[k], gg[k]), k
+
+
+def test_block_starts_without_planned_anchors_its_cameras_never_render(tiny_run, tmp_path):
+    """The planner builds every level at every SfM point; a block keeps those its own cameras
+    render somewhere (the nearest camera's level rule) and drops the rest before training."""
+    from worker.train import BlockTrainer
+    cfg, scene, run = tiny_run
+    cfg.train.coverage = False
+    t = BlockTrainer(run / "plan", 0, scene, cfg, tmp_path / "b")
+    with np.load(run / "plan" / t.block.anchor_file) as z:
+        xyz, lev = torch.from_numpy(z["xyz"]).float(), torch.from_numpy(z["level"].astype(np.int64))
+    idle = lev > t.finest_level(xyz)
+    assert idle.any() and (~idle).any()              # the plan has both kinds
+    assert t.model.num_anchors == int((~idle).sum())
+    assert (t.model.level <= t.finest_level(t.model.xyz)).all()
+    rendered = torch.zeros(len(xyz), dtype=torch.bool)   # nothing dropped was ever rendered
+    for v in t.views:
+        rendered[torch.nonzero((lev <= t.level_of((xyz - v.center).norm(dim=-1))))[:, 0]] = True
+    assert not (rendered & idle).any()

@@ -221,6 +221,11 @@ class BlockTrainer:
             with np.load(self.plan_dir / self.block.anchor_file) as z:
                 xyz, lev = torch.from_numpy(z["xyz"]).float(), torch.from_numpy(z["level"].astype(np.int64))
                 normal = torch.from_numpy(z["normal"]).float() if "normal" in z.files else torch.zeros(len(xyz), 3)
+            # the planner builds every level at every SfM point; where this block's cameras
+            # render no such fine level the anchor would never be rendered, trained or pruned,
+            # and would only take memory and room under the cap (Brighton: 46 % of its anchors)
+            renders = lev <= self.finest_level(xyz)
+            xyz, lev, normal = xyz[renders], lev[renders], normal[renders]
             if tc.coverage:
                 sweep = tc.coverage_sweep and len(self.views) > 1
                 extra, extra_lev = seed_from_projection(
@@ -286,8 +291,9 @@ class BlockTrainer:
         """[N] the finest level a training camera renders at each point: the level of its
         nearest camera (a farther one renders coarser; LOD goes by distance alone)."""
         if not hasattr(self, "_centres"):
-            self._centres = torch.stack([v.center for v in self.views]).to(points)
-        near = [torch.cdist(p, self._centres).min(1).values for p in points.split(1 << 16)]
+            self._centres = torch.stack([v.center for v in self.views])
+        c = self._centres.to(points)
+        near = [torch.cdist(p, c).min(1).values for p in points.split(1 << 16)]
         return self.level_of(torch.cat(near) if near else points.new_zeros(0))
 
     # -- one iteration ---------------------------------------------------------------------------

@@ -258,7 +258,10 @@ def main(argv=None) -> dict:
                "max_bad_frac": round(max(x["black_frac"] + x["flat_frac"] for x in lines), 4),
                "max_bad_frac_seen": round(max(x["bad_frac_seen"] for x in lines), 4),
                "train_s": {k: round(v, 1) for k, v in m["timings"]["train_s"].items()},
-               "wall_s": round(wall, 1), "gaussians": m["gaussians"], "picture": str(png),
+               "wall_s": round(wall, 1), "gaussians": m["gaussians"],
+               "anchors": {r.parent.name: json.loads(r.read_text()).get("anchors")
+                           for r in sorted(Path(run).glob("blocks/*/result.json"))},
+               "picture": str(png),
                "appearance": appearance_gains(cfg, scene, plan, run)}
     print(json.dumps(summary), flush=True)
     return summary

@@ -7,6 +7,10 @@ one JSON line per test view, over the pixels a training photo sees:
   of the render within 3 pixels per 24-pixel window (displaced detail vs. missing detail);
 - certainty: PSNR of the render alone blurred by 1-3 pixels against the photo (a render that
   draws a texture it cannot know gains from blurring), and both images' contrast in the forest;
+- bands: the photo blurred by 2-16 pixels against itself (what a render right at every scale
+  coarser than that and drawing nothing finer would score), and the render with its scales
+  coarser than that swapped for the photo's (what its finer detail is worth: if no more than the
+  photo's blur alone, the render's fine detail is not the photo's);
 - view dependence: PSNR with the decoders fed the nearest training camera's view direction, or
   straight down, instead of the true one.
 
@@ -107,7 +111,10 @@ def main(argv=None) -> list[dict]:
                     "psnr_forest": psnr_where(img, photo, forest), "psnr_rest": psnr_where(img, photo, seen & ~forest),
                     "psnr_both_blurred4": psnr_where(blur(img, 4), blur(photo, 4), seen),
                     "psnr_best_shift3": best_shift_psnr(img, photo, seen),
-                    "psnr_render_blurred": {str(s): psnr_where(blur(img, s), photo, seen) for s in (1, 2, 3)},
+                    "psnr_render_blurred": {str(s): psnr_where(blur(img, s), photo, seen) for s in (1, 2, 3, 4, 8)},
+                    "psnr_photo_blurred": {str(s): psnr_where(blur(photo, s), photo, seen) for s in (2, 4, 8, 16)},
+                    "psnr_render_coarse_fixed": {str(s): psnr_where(np.clip(img - blur(img, s) + blur(photo, s), 0, 1),
+                                                                    photo, seen) for s in (2, 4, 8, 16)},
                     "forest_std_photo": round(float(photo[forest].std(0).mean()), 3),
                     "forest_std_render": round(float(img[forest].std(0).mean()), 3),
                     "psnr_nearest_direction": psnr_where(render(v, nearest)[0], photo, seen),

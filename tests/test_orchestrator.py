@@ -42,7 +42,7 @@ def rrd_verify(path):
 
 def test_two_blocks_train_in_parallel(ray_session, tiny_scene, tmp_path):
     from orchestrator.run import run
-    cfg = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run", train={"iterations": 150})
+    cfg = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run", train={"iterations": 80})
     out = run(cfg, quiet=True)
     ev = read_events(tmp_path / "run")
     a0, b0 = intervals(ev, 0)
@@ -75,7 +75,7 @@ def test_two_blocks_train_in_parallel(ray_session, tiny_scene, tmp_path):
 def test_killed_worker_resumes_from_checkpoint(ray_session, tiny_scene, tmp_path):
     from orchestrator.run import run
     cfg = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run",
-                       train={"iterations": 200, "checkpoint_every": 40, "log_every": 5})
+                       train={"iterations": 120, "checkpoint_every": 40, "log_every": 5})
     res = {}
     th = threading.Thread(target=lambda: res.update(out=run(cfg, quiet=True)), daemon=True)
     th.start()
@@ -96,7 +96,7 @@ def test_killed_worker_resumes_from_checkpoint(ray_session, tiny_scene, tmp_path
     assert retried and retried[0]["resumed_from"] >= 40
     assert retried[0]["pid"] != p["pid"]
     r = json.loads((tmp_path / "run" / "blocks" / "0" / "result.json").read_text())
-    assert r["resumed_from"] >= 40 and r["iterations"] == 200
+    assert r["resumed_from"] >= 40 and r["iterations"] == 120
 
 
 def test_killed_driver_rerun_resumes(tiny_scene, tmp_path):

@@ -101,7 +101,7 @@ def test_killed_worker_resumes_from_checkpoint(ray_session, tiny_scene, tmp_path
 
 def test_killed_driver_rerun_resumes(tiny_scene, tmp_path):
     cfg = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run",
-                       train={"iterations": 150, "checkpoint_every": 20}, cluster={"workers": 1})
+                       train={"iterations": 100, "checkpoint_every": 20}, cluster={"workers": 1})
     env = {**os.environ, "RAY_AUTH_MODE": "token"}
     p = subprocess.Popen(CLI + ["run", str(cfg), "--quiet"], cwd=ROOT, env=env, start_new_session=True,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

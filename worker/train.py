@@ -223,7 +223,7 @@ class BlockTrainer:
                 normal = torch.from_numpy(z["normal"]).float() if "normal" in z.files else torch.zeros(len(xyz), 3)
             # the planner builds every level at every SfM point; where this block's cameras
             # render no such fine level the anchor would never be rendered, trained or pruned,
-            # and would only take memory and room under the cap (Brighton: 46 % of its anchors)
+            # and would only take memory and room under the cap (on Brighton most of level 1)
             renders = lev <= self.finest_level(xyz)
             xyz, lev, normal = xyz[renders], lev[renders], normal[renders]
             if tc.coverage:

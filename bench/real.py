@@ -101,8 +101,11 @@ def write_config(path: Path, out: Path, full: bool, iterations: int, sets: list[
            "output": str(out)}
     for s in sets:
         key, val = s.split("=", 1)
-        sec, k = key.split(".", 1)
-        cfg.setdefault(sec, {})[k] = yaml.safe_load(val)
+        *secs, k = key.split(".")                  # "seed=1" or "train.lambda_local=0"
+        d = cfg
+        for sec in secs:
+            d = d.setdefault(sec, {})
+        d[k] = yaml.safe_load(val)
     path.write_text(yaml.safe_dump(cfg, sort_keys=False))
 
 

@@ -29,15 +29,25 @@ def psnr(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> float:
     return float(-10 * np.log10(((a - b) ** 2).mean(-1)[m].mean()))
 
 
-def warp(src: np.ndarray, src_view, rays_w: np.ndarray, centre: np.ndarray, depth: np.ndarray) -> np.ndarray:
-    """`src` [H,W,3] seen at the points centre + depth * rays_w of another view (-1 outside)."""
+def view_rays(v) -> tuple[np.ndarray, np.ndarray]:
+    """World directions [H,W,3] (camera z = 1) through the pixel centres of `v`, and its centre."""
+    vv, uu = np.mgrid[0:v.height, 0:v.width]
+    Rt = v.viewmat.numpy()
+    rays_w = (np.stack([uu + 0.5, vv + 0.5, np.ones_like(uu)], -1) @ np.linalg.inv(v.K.numpy()).T) @ Rt[:3, :3]
+    return rays_w, -Rt[:3, :3].T @ Rt[:3, 3]
+
+
+def warp(src: np.ndarray, src_view, rays_w: np.ndarray, centre: np.ndarray, depth: np.ndarray,
+         outside: float = -1.0) -> np.ndarray:
+    """`src` [H,W,3] (or [H,W]) seen at the points centre + depth * rays_w of another view
+    (`outside` where a sample reaches past its frame)."""
     import cv2
     M, K = src_view.viewmat.numpy(), src_view.K.numpy()
     p = (centre + rays_w * depth[..., None]) @ M[:3, :3].T + M[:3, 3]
     p = p @ K.T
     u = (p[..., 0] / p[..., 2] - 0.5).astype(np.float32)
     v = (p[..., 1] / p[..., 2] - 0.5).astype(np.float32)
-    return cv2.remap(src, u, v, cv2.INTER_LINEAR, borderValue=(-1, -1, -1))
+    return cv2.remap(src, u, v, cv2.INTER_LINEAR, borderValue=(outside, outside, outside))
 
 
 def main(argv=None):
@@ -68,10 +78,7 @@ def main(argv=None):
         depth = np.where(depth > 0, depth, np.median(depth[depth > 0]))
         H, W = depth.shape
         gt = scene.image(v.index)
-        vv, uu = np.mgrid[0:H, 0:W]
-        Rt = v.viewmat.numpy()
-        rays_w = (np.stack([uu + 0.5, vv + 0.5, np.ones_like(uu)], -1) @ np.linalg.inv(v.K.numpy()).T) @ Rt[:3, :3]
-        centre = -Rt[:3, :3].T @ Rt[:3, 3]
+        rays_w, centre = view_rays(v)
         src_v = min(train, key=lambda t: float((t.center - v.center).norm()))
         src = scene.image(src_v.index)
         err = np.full((H, W), np.inf, np.float32)

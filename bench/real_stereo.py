@@ -26,6 +26,8 @@ from core.scene import scene_from_config
 from merger.merge import load_merged
 from planner.plan import load_plan
 from worker.train import aligned_views, neighbours
+from bench.real import local_std
+from bench.real_depth import view_rays, warp
 
 
 def main():
@@ -43,21 +45,6 @@ def main():
     nb = neighbours(train)
     gray = lambda im: (im @ np.array([0.299, 0.587, 0.114], np.float32)).astype(np.float32)
 
-    def geom(v):
-        H, W = v.height, v.width
-        vv, uu = np.mgrid[0:H, 0:W]
-        Rt = v.viewmat.numpy().astype(np.float64)
-        rays = (np.stack([uu + 0.5, vv + 0.5, np.ones_like(uu)], -1) @ np.linalg.inv(v.K.numpy()).T) @ Rt[:3, :3]
-        return rays, -Rt[:3, :3].T @ Rt[:3, 3]
-
-    def project(v, X):
-        M, K = v.viewmat.numpy().astype(np.float64), v.K.numpy().astype(np.float64)
-        p = (X @ M[:3, :3].T + M[:3, 3]) @ K.T
-        return (p[..., 0] / p[..., 2] - 0.5).astype(np.float32), (p[..., 1] / p[..., 2] - 0.5).astype(np.float32), p[..., 2]
-
-    def sample(img, u, v):
-        return cv2.remap(img, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
-
     def box(x): return cv2.blur(x, (win, win))
 
     def ncc(a, b):
@@ -72,15 +59,14 @@ def main():
         with torch.no_grad():
             dm = merged.render(ref).depth[..., 0].numpy().astype(np.float64)
         dm = np.where(dm > 0, dm, np.median(dm[dm > 0]))
-        rays, c = geom(ref)
+        rays, c = view_rays(ref)
         img_r = scene.image(ref.index); g_r = gray(img_r)
+        others = [(train[j], gray(scene.image(train[j].index))) for j in nb[k][:4]]
         scores = np.full((len(ratios),) + dm.shape, -2, np.float32)
         for ri, r in enumerate(ratios):
-            X = c + rays * (dm * r)[..., None]
             per = []
-            for j in nb[k][:4]:
-                u, v, z = project(train[j], X)
-                g_n = sample(gray(scene.image(train[j].index)), u, v)
+            for view_n, gray_n in others:
+                g_n = warp(gray_n, view_n, rays, c, dm * r, outside=np.nan)
                 ok = np.isfinite(g_n)
                 s = ncc(g_r, np.where(ok, g_n, g_r.mean()))
                 s[box(ok.astype(np.float32)) < 0.999] = np.nan
@@ -95,10 +81,9 @@ def main():
         # judge by the held-out photo: ref's pixels placed at each depth, seen in the test photo
         gt = scene.image(tv.index)
         out = {"case": "brighton_stereo", "run": run.name, "test": scene.cameras[tv.index].name, "ref": scene.cameras[ref.index].name, "window": win}
-        forest = cv2.blur(g_r, (7, 7)); forest = np.sqrt(np.maximum(cv2.blur(g_r * g_r, (7, 7)) - forest ** 2, 0)) > 0.05
+        forest = local_std(g_r) > 0.05
         for name, d in (("model", dm), ("stereo", ds), ("stereo_conf", np.where(conf > 0.5, ds, dm))):
-            u, v, z = project(tv, c + rays * d[..., None])
-            s = np.stack([sample(gt[..., ch], u, v) for ch in range(3)], -1)
+            s = warp(gt, tv, rays, c, d, outside=np.nan)
             ok = np.isfinite(s).all(-1)
             out[name] = round(float(-10 * np.log10(((s - img_r) ** 2).mean(-1)[ok].mean())), 2)
             out[name + "_forest"] = round(float(-10 * np.log10(((s - img_r) ** 2).mean(-1)[ok & forest].mean())), 2)

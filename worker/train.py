@@ -86,11 +86,25 @@ def level_fn(levels):
     return f
 
 
-def render_view(model, v: View, level_of, appearance=None, slot=None, colour: bool = True, **kw):
+def drop_weights(n: int, rate: float, gen: torch.Generator) -> torch.Tensor:
+    """[n] opacity factors that leave out a `rate` fraction of the Gaussians at random and scale
+    the rest by 1 / (1 - rate), so that a pixel's expected opacity stays what it was (DropGaussian,
+    Park et al. 2025). Few photos see each place: without it neighbouring Gaussians co-adapt
+    into a texture that fits those photos only; each must then explain the pixels on its own."""
+    keep = torch.rand(n, generator=gen) >= rate
+    return keep.float() / (1.0 - rate)
+
+
+def render_view(model, v: View, level_of, appearance=None, slot=None, colour: bool = True,
+                drop: Optional[Callable[[int], torch.Tensor]] = None, **kw):
     """Decode the anchors `v` sees at its level and rasterize them. `colour=False` renders only
-    the geometry (alpha, normal, plane distance, depth): 4 channels instead of 7, the same values."""
+    the geometry (alpha, normal, plane distance, depth): 4 channels instead of 7, the same values.
+    `drop(n)` gives opacity factors for the n decoded Gaussians (training only, `drop_weights`);
+    the returned `dec` then carries the opacities that were rendered."""
     idx = model.visible_anchors(v.center, v.viewmat, v.K, v.width, v.height, level_of)
     dec = model.decode(idx, v.center)
+    if drop is not None:
+        dec = replace(dec, opacities=dec.opacities * drop(len(dec.opacities)).to(dec.opacities))
     out = rasterize(dec.means, dec.quats, dec.scales, dec.opacities, dec.colors if colour else dec.colors[:, :0],
                     v.viewmat, v.K, v.width, v.height, **kw)
     return dec, out
@@ -309,7 +323,10 @@ class BlockTrainer:
         # a random background each iteration (3DGS's --random_background): a pixel left partly
         # transparent shows a different colour every time, so only opaque surfaces fit the photo
         bg = torch.rand(3, generator=self.gen).to(self.device) if tc.random_background else None
-        dec, out = render_view(self.model, v, self.level_of, background=bg)
+        # Gaussian dropout ramps in linearly over the run (DropGaussian's schedule)
+        rate = tc.drop_rate * it / self.total
+        drop = (lambda n: drop_weights(n, rate, self.gen)) if rate > 0 else None
+        dec, out = render_view(self.model, v, self.level_of, background=bg, drop=drop)
         out.means2d.retain_grad()
         img = out.image
         lg = self.app.log_gain(img, slot) if self.app is not None else None
@@ -351,7 +368,9 @@ class BlockTrainer:
             terms.update(mt)
         loss.backward()
         if out.means2d.grad is not None and self.d_from <= it < self.d_until:
-            self.stats.update(dec, out.means2d.grad, out.visible, v.width, v.height)
+            # a dropped Gaussian was not seen: it must not dilute its anchor's mean gradient
+            seen = out.visible & (dec.opacities > 0) if drop is not None else out.visible
+            self.stats.update(dec, out.means2d.grad, seen, v.width, v.height)
         self.opt.step()
         self.opt.zero_grad(set_to_none=True)
         if self.d_from < it < self.d_until and it % tc.densify_every == 0:

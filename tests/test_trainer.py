@@ -358,3 +358,24 @@ def test_block_starts_without_planned_anchors_its_cameras_never_render(tiny_run,
     for v in t.views:
         rendered[torch.nonzero((lev <= t.level_of((xyz - v.center).norm(dim=-1))))[:, 0]] = True
     assert not (rendered & idle).any()
+
+
+def test_gaussian_dropout_keeps_the_expected_opacity_and_counts_only_rendered_gaussians(tiny_run, tmp_path):
+    """Dropout leaves out a `rate` share of the Gaussians and scales the rest so that the
+    expected opacity is unchanged; a dropped Gaussian was not seen, so it must not lower its
+    anchor's mean gradient (densification would grow less)."""
+    from worker.train import BlockTrainer, drop_weights
+    w = drop_weights(200_000, 0.3, torch.Generator().manual_seed(0))
+    assert abs(float((w == 0).float().mean()) - 0.3) < 0.01 and abs(float(w.mean()) - 1) < 0.01
+    assert torch.allclose(w.unique(), torch.tensor([0.0, 1 / 0.7]))
+    cfg, scene, run = tiny_run
+    cfg.train.coverage = False
+    seen = {}
+    for rate in (0.0, 0.9):
+        cfg.train.drop_rate = rate
+        t = BlockTrainer(run / "plan", 0, scene, cfg, tmp_path / f"b{rate}")
+        it = 21                                        # inside densification, no growth step; rate 0.63
+        t.step(it)
+        seen[rate] = float(t.stats.denom.sum())
+    assert seen[0.0] > 100
+    assert abs(seen[0.9] / seen[0.0] - (1 - 0.9 * 21 / 30)) < 0.05

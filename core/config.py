@@ -94,9 +94,11 @@ class TrainCfg(Strict):
     lambda_needle: float = Field(0.5, ge=0, description="weight of the needle loss: Gaussians longer "
                                  "than needle_ratio times their width (spikes in new views)")
     needle_ratio: float = Field(3.0, gt=1, description="largest over middle scale that is free")
-    drop_rate: float = Field(0.0, ge=0, lt=1, description="Gaussian dropout: the fraction of the decoded "
+    drop_rate: float = Field(0.1, ge=0, lt=1, description="Gaussian dropout: the fraction of the decoded "
                              "Gaussians left out of each training render, ramping from 0 to this over the run "
-                             "(the rest are made more opaque to match); 0 = off")
+                             "(the rest are made more opaque to match), so that few photos of a place cannot "
+                             "be fitted by Gaussians that only work together (Brighton Beach: +0.24 dB on "
+                             "held-out views over two seeds); 0 = off")
     flatten_from: float = Field(0.1, description="fraction of iterations where the flatten loss starts (then ramps over as long again)")
     lambda_normal_prior: float = Field(0.05, description="weight of the SfM surface-normal prior on the "
                                        "Gaussians' flat axis (fades to 0 at normal_prior_until); 0 = off")

@@ -85,8 +85,8 @@ class TrainCfg(Strict):
     feat_dim: PosInt = 32
     n_offsets: PosInt = 10
     appearance_dim: NonNegInt = 32
-    lambda_dssim: float = 0.2
-    lambda_app_ssim: float = 0.25
+    lambda_app_ssim: float = Field(0.25, ge=0, description="weight of 1 - SSIM beside the L1 loss (3DGS's "
+                                   "0.2 / 0.8 ratio); SSIM is taken before the appearance gain, L1 after it")
     lambda_appearance_drift: float = Field(1.0, ge=0, description="weight that keeps the photos' mean "
                                            "appearance gain at 1, so that renders without appearance "
                                            "match their average exposure (0 = free)")

@@ -322,6 +322,22 @@ def _apply(data: dict, overrides) -> None:
         d[keys[-1]] = val
 
 
+# Keys a release dropped, with why. A run folder's config.yaml lists every key of the version that
+# wrote it, so such a key is taken out with a warning instead of failing the load of an old run.
+RETIRED_KEYS = {
+    ("train", "lambda_dssim"): "it was never read; the SSIM weight is train.lambda_app_ssim",
+}
+
+
+def _drop_retired(data: dict, path: Path) -> None:
+    import warnings
+    for (section, key), why in RETIRED_KEYS.items():
+        sec = data.get(section)
+        if isinstance(sec, dict) and key in sec:
+            sec.pop(key)
+            warnings.warn(f"{path}: {section}.{key} is no longer a setting and was ignored ({why})", stacklevel=3)
+
+
 def load_config(path: str | Path, overrides=()) -> Config:
     """Read, override (`--set` strings) and validate a scene YAML; paths resolved against it."""
     path = Path(path)
@@ -335,6 +351,7 @@ def load_config(path: str | Path, overrides=()) -> Config:
         raise ConfigError(f"{path}: not valid YAML: {e}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    _drop_retired(data, path)
     ov = parse_overrides(overrides)
     _apply(data, ov)
     set_keys = {".".join(k) for k, _ in ov}

@@ -74,6 +74,25 @@ def test_unknown_key_and_negative_downscale(demo_scene_dir, tmp_path):
     assert "scene.tset_every" in err and "trian" in err
 
 
+def test_a_run_folder_written_before_a_key_was_retired_still_loads(tmp_path):
+    """RUN_DIR/config.yaml lists every key of the version that wrote it: a retired key there
+    is dropped with a warning naming the file and the key; any other unknown key still fails."""
+    from core.config import ConfigError, load_config, save_config
+    cfg = load_config(ROOT / "configs" / "brighton_beach.yaml")
+    old = tmp_path / "run" / "config.yaml"
+    save_config(cfg, old)
+    data = yaml.safe_load(old.read_text())
+    data["train"]["lambda_dssim"] = 0.2                  # as versions before its removal wrote it
+    old.write_text(yaml.safe_dump(data))
+    with pytest.warns(UserWarning, match=r"config\.yaml: train\.lambda_dssim is no longer a setting"):
+        again = load_config(old)
+    assert again.model_dump() == cfg.model_dump()
+    data["train"]["lambda_dsim"] = data["train"].pop("lambda_dssim")        # a misspelling is no retired key
+    old.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match="train.lambda_dsim"):
+        load_config(old)
+
+
 def test_missing_image(demo_scene_dir, tmp_path):
     scene = tmp_path / "scene"
     shutil.copytree(demo_scene_dir, scene)

@@ -98,7 +98,7 @@ class TrainCfg(Strict):
                              "Gaussians left out of each training render, ramping from 0 to this over the run "
                              "(the rest are made more opaque to match), so that few photos of a place cannot "
                              "be fitted by Gaussians that only work together (Brighton Beach: +0.24 dB on "
-                             "held-out views over two seeds); 0 = off")
+                             "held-out views over two seeds, the demo +0.5 dB); 0 = off")
     flatten_from: float = Field(0.1, description="fraction of iterations where the flatten loss starts (then ramps over as long again)")
     lambda_normal_prior: float = Field(0.05, description="weight of the SfM surface-normal prior on the "
                                        "Gaussians' flat axis (fades to 0 at normal_prior_until); 0 = off")

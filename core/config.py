@@ -36,6 +36,11 @@ class SceneCfg(Strict):
     distorted: Literal["undistort", "reject"] = Field(
         "undistort", description="what to do with cameras that have lens distortion")
     image_cache_mb: PosInt = Field(512, description="RAM budget for decoded images, per process")
+    exposure: Literal["exif", "off"] = Field(
+        "exif", description="exif = each photo's exposure (time x ISO / f-number^2, from its EXIF) over the "
+        "survey's median multiplies the renders of its view, in training and when a held-out photo is scored, "
+        "so the scene is learned at one exposure (Brighton Beach: exposure times 1/546-1/279 s; see the README); "
+        "photos without EXIF exposure: no change; off = never")
     background: Union[Literal["photos", "ground", "black"], tuple[float, float, float]] = Field(
         "photos", description="what renders show where no Gaussian covers a pixel (held-out views, eval, "
         "previews; training composites over a random colour instead): photos = the training photos' mean "
@@ -222,8 +227,9 @@ class Config(Strict):
 # apart: raising it continues.
 STAGE_KEYS = {
     "plan": ("scene.downscale", "scene.distorted", "partition.", "seed"),
-    "train": ("train.", "scene.test_every", "scene.downscale", "scene.distorted", "scene.masks", "seed"),
-    "merge": ("merge.", "scene.masks", "scene.background"),
+    "train": ("train.", "scene.test_every", "scene.downscale", "scene.distorted", "scene.masks", "scene.exposure",
+              "seed"),
+    "merge": ("merge.", "scene.masks", "scene.background", "scene.exposure"),
 }
 NO_RESULT_KEYS = frozenset({"train.device", "train.threads", "train.log_every", "train.checkpoint_every",
                             "train.iterations", "merge.memory_budget_mb"})

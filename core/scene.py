@@ -115,6 +115,7 @@ class Scene:
     track_xy: np.ndarray           # [T,2] observations in the pinhole (undistorted, downscaled) images
     camera_models: list[str]
     cache: "ImageCache" = field(repr=False, default=None)
+    use_exposure: bool = True      # scene.exposure: photos' EXIF exposures (`gain`)
 
     def camera_index(self, name: str) -> int:
         return self._name_to_idx()[name]
@@ -139,6 +140,16 @@ class Scene:
         """RGB float32 [H,W,3] in [0,1] of camera i: a new array (the cache keeps uint8)."""
         return self.image_u8(i).astype(np.float32) / 255.0
 
+    def gain(self, i: int) -> float:
+        """Camera i's photo exposure over the survey's median (`core.exposure`): what a render of
+        its view is multiplied by to be compared with its photo; 1 without EXIF exposures or with
+        `scene.exposure: off`. Read once, on first use, for every camera (0.3 ms a photo)."""
+        if not hasattr(self, "_gains"):
+            from .exposure import relative_exposures
+            self._gains = relative_exposures([c.image_path for c in self.cameras]) if self.use_exposure \
+                else np.ones(len(self.cameras))
+        return float(self._gains[i])
+
     def test_indices(self, every: int) -> list[int]:
         """Held-out images: index % every == 0 in name order, the 3DGS / Mip-NeRF 360 convention
         that published numbers use (the first image is always a test view)."""
@@ -159,7 +170,17 @@ class Scene:
             "points": int(len(self.points)),
             "bbox": {"min": [float(x) for x in lo], "max": [float(x) for x in hi]},
             "camera_models": sorted(set(self.camera_models)),
+            "exposure": self.exposure_summary(),
         }
+
+    def exposure_summary(self) -> str:
+        """One line on the photos' EXIF exposures (what `gain` multiplies renders by)."""
+        if not self.use_exposure:
+            return "not used (scene.exposure: off)"
+        g = np.array([self.gain(i) for i in range(len(self.cameras))])
+        if np.all(g == 1.0):
+            return "none recorded (EXIF): renders are not adjusted per photo"
+        return f"EXIF, {g.min():.2f}-{g.max():.2f}x the median"
 
 
 def background_colour(setting, scene: "Scene", indices, max_photos: int = 32) -> Optional[np.ndarray]:
@@ -168,7 +189,8 @@ def background_colour(setting, scene: "Scene", indices, max_photos: int = 32) ->
     the mean colour of the photos `indices` (masked pixels left out),
     over at most `max_photos` of them evenly spaced: where no photo taught the model anything
     (the ground past a survey's edge, sky), the photos' average is the constant that errs least,
-    and 32 photos pin it to well under 1 % whatever the survey's size."""
+    and 32 photos pin it to well under 1 % whatever the survey's size. At the survey's exposure:
+    renders multiply it by their photo's, with the model."""
     if setting == "black":
         return None
     if setting not in ("photos", "ground"):
@@ -181,7 +203,7 @@ def background_colour(setting, scene: "Scene", indices, max_photos: int = 32) ->
     for i in pick:
         img, m = scene.image_u8(i), scene.mask_u8(i)
         px = img.reshape(-1, 3) if m is None else img[m > 0]
-        sums += px.sum(0, dtype=np.float64)
+        sums += px.sum(0, dtype=np.float64) / scene.gain(i)      # at the survey's exposure (`Scene.gain`)
         count += len(px)
     return (sums / max(count, 1) / 255.0).astype(np.float32) if count else None
 
@@ -448,5 +470,7 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
 
 def scene_from_config(cfg, check_images: bool = True, tracks: bool = True) -> Scene:
     s = cfg.scene
-    return load_scene(s.colmap, s.images, s.downscale, s.distorted, s.image_cache_mb, check_images, tracks,
-                      s.masks)
+    scene = load_scene(s.colmap, s.images, s.downscale, s.distorted, s.image_cache_mb, check_images, tracks,
+                       s.masks)
+    scene.use_exposure = s.exposure == "exif"
+    return scene

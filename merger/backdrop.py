@@ -126,7 +126,8 @@ def build_sky_map(scene, T: np.ndarray, indices, height: float, anchors: Optiona
         d = ground_hits(v, height)[0].numpy()[far]
         rows, cols = [((np.nonzero(far)[k] + 0.5) * st).astype(int) for k in (0, 1)]   # the full-size pixels
         px_per_bin = SKY_BIN / 180 * np.pi * float(full.K[0, 0])
-        col = cv2.GaussianBlur(scene.image(v.index), (0, 0), max(0.5, px_per_bin / 2))[rows, cols]
+        # at the survey's exposure, as the model: renders multiply both by their photo's
+        col = cv2.GaussianBlur(scene.image(v.index), (0, 0), max(0.5, px_per_bin / 2))[rows, cols] / scene.gain(v.index)
         m = scene.mask_u8(v.index)
         w = np.ones(len(col)) if m is None else (m[rows, cols] > 0).astype(float)
         az, el = sky_coords(d)
@@ -266,7 +267,7 @@ def build_backdrop(scene, T: np.ndarray, indices, sky: np.ndarray, texel_px: flo
         if not ok.any():
             continue
         px = texel * c.K[0, 0] / max(abs((T[:3, :3] @ c.center + T[:3, 3])[2] - height), 1e-9)   # a texel, pixels
-        img = cv2.GaussianBlur(scene.image(i), (0, 0), max(0.5, px / 2))
+        img = cv2.GaussianBlur(scene.image(i), (0, 0), max(0.5, px / 2)) / scene.gain(i)    # the survey's exposure
         col = _remap(img, uv[ok, 0] - 0.5, uv[ok, 1] - 0.5)
         w = np.ones(int(ok.sum()))
         m = scene.mask_u8(i)

@@ -15,7 +15,7 @@ from worker.checkpoint import CheckpointError
 from worker.checkpoint import load as load_ckpt
 from worker.model import AnchorModel
 from worker.render import rasterize
-from worker.train import level_fn
+from worker.train import at_exposure, level_fn
 from core.errors import InputError, StageError
 
 from .backdrop import Backdrop
@@ -69,8 +69,8 @@ class Merged:
         g = self.decode(view.center, view.viewmat, view.K, view.width, view.height, level_fn(self.levels))
         if "background" not in kw:
             kw["background"] = self.background_for(view)
-        return rasterize(g["means"], g["quats"], g["scales"], g["opacities"], g["colors"], view.viewmat, view.K,
-                         view.width, view.height, **kw)
+        return at_exposure(rasterize(g["means"], g["quats"], g["scales"], g["opacities"], g["colors"], view.viewmat,
+                                     view.K, view.width, view.height, **kw), view)
 
 
 def prune_to_cell(model: AnchorModel, bounds) -> AnchorModel:

@@ -143,6 +143,7 @@ def validate(config: Path = typer.Argument(..., help="scene YAML"),
     masks = sum(c.mask_path is not None for c in scene.cameras)
     typer.echo(f"{config}: OK ({len(scene.cameras)} cameras, {len(scene.points)} points"
                + (f", masks for {masks} of them" if cfg.scene.masks is not None else "") + ")")
+    typer.echo(f"{config}: photo exposure: {scene.exposure_summary()}")
 
 
 @app.command()

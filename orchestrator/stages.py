@@ -117,7 +117,7 @@ def render_frames(merged, scene, plan, indices, max_side: int | None = None, sca
             K[0] *= w / v.width
             K[1] *= h / v.height
             v = replace(v, K=K, width=w, height=h)
-        out = merged.render(v)
+        out = merged.render(replace(v, gain=1.0))      # the mesh's colours: the survey's exposure
         depth = out.depth[..., 0].cpu().numpy().astype(np.float32)
         depth[out.alpha[..., 0].cpu().numpy() < 0.5] = 0
         mask = scene.mask_u8(v.index)
@@ -247,7 +247,7 @@ def _merge_up_to_date(out: Path, h: str, sources: dict) -> bool:
 def ply_metrics(path: Path, scene, indices, dev) -> dict:
     """Test views of the exported PLY through a plain 3DGS render (world frame, SH colour, no
     decoder): what a splat viewer shows with its background set to the one the file names,
-    scored like the model."""
+    scored like the model (at each photo's exposure: the file holds the survey's)."""
     from merger.evaluate import image_metrics
     from merger.export import render_splats
     from merger.ply import read_ply
@@ -256,7 +256,7 @@ def ply_metrics(path: Path, scene, indices, dev) -> dict:
     out = {}
     for i in indices:
         c = scene.cameras[i]
-        img = render_splats(g, c.viewmat, c.K, c.width, c.height, dev, g["background"]).image
+        img = render_splats(g, c.viewmat, c.K, c.width, c.height, dev, g["background"]).image * scene.gain(i)
         out[c.name] = image_metrics(img, image_to(scene.image_u8(i), dev), mask_to(scene.mask_u8(i), dev))
     return out
 

@@ -2,6 +2,7 @@
 image and the COLMAP model scaled by 1/2 (800x450 JPEGs; focal length, principal point and every
 2D observation halved; the SIMPLE_RADIAL k is in normalised coordinates and stays; keypoints
 without a 3D point are dropped). Written as a text model and, through pycolmap, as a binary one.
+Each JPEG keeps its original's exposure (EXIF exposure time, f-number, ISO: `core.exposure`).
 
     .venv/bin/python scripts/make_test_data.py ../shared/data/brighton_beach tests/data/brighton_beach
 """
@@ -15,7 +16,26 @@ import cv2
 import numpy as np
 import pycolmap
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
 SCALE = 0.5
+
+
+def copy_exposure(src: Path, dst: Path) -> None:
+    """Give the JPEG `dst` the EXIF exposure tags of `src` (time, f-number, ISO), as a segment
+    inserted after its JFIF header: its pixels stay byte for byte what they were."""
+    from PIL import Image
+    from core.exposure import EXIF_IFD, EXPOSURE_TIME, F_NUMBER, ISO
+    with Image.open(src) as im:
+        ex = im.getexif().get_ifd(EXIF_IFD)
+    e = Image.Exif()
+    e.get_ifd(EXIF_IFD).update({k: ex[k] for k in (EXPOSURE_TIME, F_NUMBER, ISO) if k in ex})
+    payload = e.tobytes()
+    data = dst.read_bytes()
+    if data[:2] != b"\xff\xd8":
+        raise SystemExit(f"{dst}: not a JPEG")
+    pos = 4 + int.from_bytes(data[4:6], "big") if data[2:4] == b"\xff\xe0" else 2     # after APP0 (JFIF)
+    dst.write_bytes(data[:pos] + b"\xff\xe1" + (len(payload) + 2).to_bytes(2, "big") + payload + data[pos:])
 
 
 def main(src: Path, dst: Path):
@@ -44,6 +64,7 @@ def main(src: Path, dst: Path):
         raw = cv2.imread(str(src / "images" / im.name), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
         small = cv2.resize(raw, (round(raw.shape[1] * SCALE), round(raw.shape[0] * SCALE)), interpolation=cv2.INTER_AREA)
         cv2.imwrite(str(dst / "images" / im.name), small, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        copy_exposure(src / "images" / im.name, dst / "images" / im.name)
     (txt / "images.txt").write_text("\n".join(lines) + "\n")
     pts = ["# 3D point list"]
     for pid, p in sorted(rec.points3D.items()):

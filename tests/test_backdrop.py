@@ -28,6 +28,9 @@ class _Flat:
     def mask_u8(self, i):
         return None
 
+    def gain(self, i):
+        return 1.0
+
 
 def _smooth_photo(H=60, W=80):
     yy, xx = np.mgrid[0:H, 0:W] / np.array([H, W])[:, None, None]
@@ -176,6 +179,9 @@ class _Horizon:
 
     def mask_u8(self, i):
         return None
+
+    def gain(self, i):
+        return 1.0
 
 
 def test_sky_and_far_field_come_from_the_photos_by_direction():

@@ -186,7 +186,7 @@ def test_bad_block_inputs_keep_the_old_merge(trained, tmp_path):
 
 
 class _Photos:
-    """The two calls `background_colour` makes of a scene, recording which photos it read."""
+    """The calls `background_colour` makes of a scene, recording which photos it read."""
 
     def __init__(self, images, masks):
         self.images, self.masks, self.read = images, masks, []
@@ -197,6 +197,9 @@ class _Photos:
 
     def mask_u8(self, i):
         return self.masks[i]
+
+    def gain(self, i):
+        return 1.0
 
 
 def test_background_is_the_photos_mean_colour_without_masked_pixels():

@@ -45,6 +45,7 @@ class View:
     center: torch.Tensor
     width: int
     height: int
+    gain: float = 1.0     # the photo's exposure over the survey's (`Scene.gain`): renders are multiplied by it
 
     def to(self, device) -> "View":
         return replace(self, viewmat=self.viewmat.to(device), K=self.K.to(device), center=self.center.to(device))
@@ -57,7 +58,8 @@ def aligned_views(scene, T: np.ndarray, indices, device=None) -> list[View]:
         c = scene.cameras[i]
         vm = c.viewmat @ Ti
         v = View(i, torch.tensor(vm, dtype=torch.float32), torch.tensor(c.K, dtype=torch.float32),
-                 torch.tensor((T @ np.append(c.center, 1))[:3], dtype=torch.float32), c.width, c.height)
+                 torch.tensor((T @ np.append(c.center, 1))[:3], dtype=torch.float32), c.width, c.height,
+                 scene.gain(i))
         out.append(v if device is None else v.to(device))
     return out
 
@@ -107,7 +109,14 @@ def render_view(model, v: View, level_of, appearance=None, slot=None, colour: bo
         dec = replace(dec, opacities=dec.opacities * drop(len(dec.opacities)).to(dec.opacities))
     out = rasterize(dec.means, dec.quats, dec.scales, dec.opacities, dec.colors if colour else dec.colors[:, :0],
                     v.viewmat, v.K, v.width, v.height, **kw)
-    return dec, out
+    return dec, at_exposure(out, v)
+
+
+def at_exposure(out, v: View):
+    """The render as the photo of `v` shows it: its colours (background included) times the
+    photo's exposure over the survey's (`core.exposure`). The scene is learned and exported at
+    the survey's median exposure."""
+    return out if v.gain == 1.0 else replace(out, image=out.image * v.gain)
 
 
 def _gray(im: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,162 @@
+"""Photo exposures from EXIF (`core.exposure`): read as the camera recorded them, relative to the
+survey's median, and applied to every render of a photo's view, never to what the scene learns."""
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from PIL.TiffImagePlugin import IFDRational
+
+from core.exposure import EXIF_IFD, EXPOSURE_TIME, F_NUMBER, ISO, relative_exposures
+
+BRIGHTON = Path(__file__).parent / "data" / "brighton_beach"
+
+
+def _jpeg(path: Path, time=None, f=None, iso=None) -> Path:
+    e = Image.Exif()
+    tags = {EXPOSURE_TIME: None if time is None else IFDRational(*time), F_NUMBER: None if f is None else IFDRational(f),
+            ISO: iso}
+    e.get_ifd(EXIF_IFD).update({k: v for k, v in tags.items() if v is not None})
+    Image.fromarray(np.full((8, 8, 3), 128, np.uint8)).save(path, exif=e)
+    return path
+
+
+def test_exposure_is_time_times_iso_over_f_number_squared_relative_to_the_median(tmp_path, recwarn):
+    p = [_jpeg(tmp_path / "a.jpg", (1, 100), 2.8, 100), _jpeg(tmp_path / "b.jpg", (1, 200), 2.8, 100),
+         _jpeg(tmp_path / "c.jpg", (1, 100), 2.8, 200), _jpeg(tmp_path / "d.jpg", (1, 100), 5.6, 100),
+         _jpeg(tmp_path / "b2.jpg", (1, 200), 2.8, 100)]
+    assert np.allclose(relative_exposures(p), [2, 1, 4, 0.5, 1])    # median: 1/200 s at f/2.8, ISO 100
+    # a factor some photo does not record is left out for all: the times still compare
+    q = p[:2] + [_jpeg(tmp_path / "e.jpg", (1, 50), 2.8, None)]
+    assert np.allclose(relative_exposures(q), [1, 0.5, 2])
+    assert not recwarn.list
+    # a photo without an exposure time: nothing is comparable with it, none is used, and it is named
+    with pytest.warns(UserWarning, match="f.jpg: no EXIF exposure time"):
+        assert np.all(relative_exposures(p + [_jpeg(tmp_path / "f.jpg")]) == 1)
+    # photos without EXIF (renders, PNGs): silently none
+    Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(tmp_path / "g.png")
+    assert np.all(relative_exposures([tmp_path / "g.png", tmp_path / "missing.jpg"]) == 1)
+
+
+def test_brighton_photos_are_as_bright_as_their_recorded_exposure_says():
+    """The premise, on the real flight (the repository copy keeps the photos' EXIF exposures):
+    the SfM points two photos share come out brighter in the one exposed longer, in proportion.
+    Swapped or misread exposures would not line up."""
+    import cv2
+    from core.scene import load_scene
+    s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=2)
+    g = np.array([s.gain(i) for i in range(len(s.cameras))])
+    with Image.open(BRIGHTON / "images" / "DJI_0023.JPG") as a, Image.open(BRIGHTON / "images" / "DJI_0024.JPG") as b:
+        t = [float(x.getexif().get_ifd(EXIF_IFD)[EXPOSURE_TIME]) for x in (a, b)]
+    names = [c.name for c in s.cameras]
+    assert g[names.index("DJI_0023.JPG")] / g[names.index("DJI_0024.JPG")] == pytest.approx(t[0] / t[1])
+    assert g.max() / g.min() > 1.5 and np.median(g) == pytest.approx(1)
+    luma = []
+    for i in range(len(s.cameras)):
+        img = cv2.blur(s.image(i), (5, 5)).mean(-1)
+        sel = s.track_cams == i
+        xy = np.clip(s.track_xy[sel].round().astype(int), 0, [s.cameras[i].width - 1, s.cameras[i].height - 1])
+        luma.append(dict(zip(np.repeat(np.arange(len(s.points)), np.diff(s.track_offsets))[sel], img[xy[:, 1], xy[:, 0]])))
+    xs, ys = [], []
+    for i in range(len(luma)):
+        for j in range(i + 1, len(luma)):
+            common = list(set(luma[i]) & set(luma[j]))
+            if len(common) >= 30:
+                xs.append(np.log(g[i] / g[j]))
+                ys.append(np.log(np.median([luma[i][k] for k in common]) / np.median([luma[j][k] for k in common])))
+    xs, ys = np.array(xs), np.array(ys)
+    assert len(xs) > 50
+    assert np.corrcoef(xs, ys)[0, 1] > 0.8 and 0.5 < (xs @ ys) / (xs @ xs) < 1.3
+
+
+def test_renders_are_at_each_photos_exposure_and_the_mesh_is_coloured_at_the_surveys(tiny_scene, tmp_path):
+    """The demo's photos given EXIF exposures of 1/100 s and 1/200 s: a view's render
+    (background included) is its photo's exposure over the median times the survey's render,
+    in training (`render_view`) and from the merged model; the mesh's colour frames stay at the
+    survey's exposure."""
+    import shutil
+    from core.config import load_config
+    from core.scene import scene_from_config
+    from conftest import write_config
+    from merger.merge import Merged
+    from orchestrator.stages import render_frames, stage_plan
+    from worker.train import aligned_views, level_fn, load_block_model, render_view, train_block
+    d = tmp_path / "scene"
+    shutil.copytree(tiny_scene, d)
+    for k, p in enumerate(sorted((d / "images").iterdir())):
+        with Image.open(p) as im:
+            im.load()
+            e = Image.Exif()
+            e.get_ifd(EXIF_IFD)[EXPOSURE_TIME] = IFDRational(1, 100 * (1 + k % 2))
+            im.save(p, exif=e.tobytes())
+    cfg = load_config(write_config(tmp_path / "s.yaml", d, tmp_path / "run", train={"iterations": 5, "n_offsets": 4}))
+    scene = scene_from_config(cfg)
+    plan = stage_plan(cfg, scene, cfg.output, quiet=True)
+    v0, v1 = aligned_views(scene, plan.T, [0, 1])
+    assert (v0.gain, v1.gain) == (1.0, 0.5)                # 7 photos at 1/100 s (the median), 6 at 1/200
+    train_block(cfg.output / "plan", 0, scene, cfg, cfg.output / "blocks" / "0")
+    model, _ = load_block_model(cfg.output / "blocks" / "0", cfg)
+    bg = torch.tensor([0.2, 0.4, 0.6])
+    with torch.no_grad():
+        _, dim = render_view(model, v1, level_fn(plan.lv()), background=bg)
+        _, full = render_view(model, replace(v1, gain=1.0), level_fn(plan.lv()), background=bg)
+        assert torch.allclose(dim.image, 0.5 * full.image) and torch.equal(dim.depth, full.depth)
+        assert float(full.image.mean()) > 0.05
+        merged = Merged([(0, model)], plan.T, plan.lv())
+        merged.background = bg.numpy()
+        assert torch.allclose(merged.render(v1).image, 0.5 * merged.render(replace(v1, gain=1.0)).image)
+        frame = render_frames(merged, scene, plan, [1])[0]
+        assert np.allclose(frame.color, merged.render(replace(v1, gain=1.0)).image.clamp(0, 1).numpy())
+
+
+def test_scene_exposure_off_and_photos_without_exif_leave_every_gain_at_one(tmp_path):
+    from core.config import load_config
+    from core.scene import scene_from_config
+    from conftest import write_config
+    for setting, varies in (("exif", True), ("off", False)):
+        cfgp = write_config(tmp_path / f"{setting}.yaml", BRIGHTON, tmp_path / "run", scene={"downscale": 2,
+                            "exposure": setting, "gt_mesh": None})
+        s = scene_from_config(load_config(cfgp), check_images=False)
+        g = np.array([s.gain(i) for i in range(len(s.cameras))])
+        assert (g.max() / g.min() > 1.5) == varies and (np.all(g == 1) != varies)
+
+
+def test_background_and_ground_backdrop_hold_the_photos_at_the_surveys_exposure():
+    """What renders show behind the model is built from the photos divided by their exposure
+    (renders multiply it back): a photo exposed twice as long gives the same backdrop, and the
+    mean colour of photos at 0.5x, 1x and 2x is the scene's."""
+    from core.scene import background_colour
+    from merger.backdrop import build_backdrop
+    from test_backdrop import _Flat, _smooth_photo
+    from worker.train import aligned_views
+
+    class Exposed(_Flat):
+        def __init__(self, photo, g):
+            super().__init__(np.clip(photo * g, 0, 1))
+            self.g = g
+
+        def gain(self, i):
+            return self.g
+
+    photo = _smooth_photo() * 0.45
+    sky = np.array([0.1, 0.9, 0.1], np.float32)
+    inner = (slice(6, -6), slice(6, -6))
+    for g in (1.0, 2.0):
+        s = Exposed(photo, g)
+        img = build_backdrop(s, np.eye(4), [0], sky, texel_px=2.0).image(aligned_views(s, np.eye(4), [0])[0]).numpy()
+        assert np.abs(img[inner] - photo[inner]).max() < 0.03
+
+    class Photos:
+        gains = (0.5, 1.0, 2.0)
+
+        def image_u8(self, i):
+            return np.full((4, 4, 3), round(60 * self.gains[i]), np.uint8)
+
+        def mask_u8(self, i):
+            return None
+
+        def gain(self, i):
+            return self.gains[i]
+    assert np.allclose(background_colour("photos", Photos(), [0, 1, 2]), 60 / 255, atol=1e-3)

@@ -41,6 +41,7 @@ def test_validate_and_inspect_demo(demo_scene_dir, tmp_path):
     n_img = len(list((demo_scene_dir / "images").glob("*.png")))
     assert info["images"] == info["registered_images"] == n_img
     assert info["camera_models"] == ["PINHOLE"] and info["points"] > 1000
+    assert info["exposure"].startswith("none recorded")          # the demo's PNGs carry no EXIF
     assert all(lo < hi for lo, hi in zip(info["bbox"]["min"], info["bbox"]["max"]))
 
 
@@ -49,6 +50,7 @@ def test_inspect_brighton():
     assert r.exit_code == 0, r.output
     info = json.loads(r.stdout)
     assert info["registered_images"] == 18 and info["points"] == 3390 and info["camera_models"] == ["SIMPLE_RADIAL"]
+    assert info["exposure"] == "EXIF, 0.80-1.56x the median"
 
 
 def test_paths_relative_to_yaml(demo_scene_dir, tmp_path):

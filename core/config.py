@@ -36,11 +36,11 @@ class SceneCfg(Strict):
     distorted: Literal["undistort", "reject"] = Field(
         "undistort", description="what to do with cameras that have lens distortion")
     image_cache_mb: PosInt = Field(512, description="RAM budget for decoded images, per process")
-    exposure: Literal["exif", "off"] = Field(
+    exposure: Literal["exif", "ignore"] = Field(
         "exif", description="exif = each photo's exposure (time x ISO / f-number^2, from its EXIF) over the "
         "survey's median multiplies the renders of its view, in training and when a held-out photo is scored, "
         "so the scene is learned at one exposure (Brighton Beach: exposure times 1/546-1/279 s; see the README); "
-        "photos without EXIF exposure: no change; off = never")
+        "photos without EXIF exposure: no change; ignore = never (YAML's off / false mean the same)")
     background: Union[Literal["photos", "ground", "black"], tuple[float, float, float]] = Field(
         "photos", description="what renders show where no Gaussian covers a pixel (held-out views, eval, "
         "previews; training composites over a random colour instead): photos = the training photos' mean "
@@ -54,6 +54,12 @@ class SceneCfg(Strict):
         if isinstance(v, tuple) and not all(0.0 <= x <= 1.0 for x in v):
             raise ValueError("an [r, g, b] background takes values in 0-1")
         return v
+
+    @field_validator("exposure", mode="before")
+    @classmethod
+    def _exposure_switch(cls, v):
+        # YAML 1.1 reads `off` / `no` as false and `on` / `yes` as true
+        return {False: "ignore", True: "exif"}.get(v, v) if isinstance(v, bool) else v
 
     @field_validator("test_every")
     @classmethod

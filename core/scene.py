@@ -143,7 +143,7 @@ class Scene:
     def gain(self, i: int) -> float:
         """Camera i's photo exposure over the survey's median (`core.exposure`): what a render of
         its view is multiplied by to be compared with its photo; 1 without EXIF exposures or with
-        `scene.exposure: off`. Read once, on first use, for every camera (0.3 ms a photo)."""
+        `scene.exposure: ignore`. Read once, on first use, for every camera (0.3 ms a photo)."""
         if not hasattr(self, "_gains"):
             from .exposure import relative_exposures
             self._gains = relative_exposures([c.image_path for c in self.cameras]) if self.use_exposure \
@@ -176,7 +176,7 @@ class Scene:
     def exposure_summary(self) -> str:
         """One line on the photos' EXIF exposures (what `gain` multiplies renders by)."""
         if not self.use_exposure:
-            return "not used (scene.exposure: off)"
+            return "not used (scene.exposure: ignore)"
         g = np.array([self.gain(i) for i in range(len(self.cameras))])
         if np.all(g == 1.0):
             return "none recorded (EXIF): renders are not adjusted per photo"

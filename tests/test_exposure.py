@@ -111,16 +111,20 @@ def test_renders_are_at_each_photos_exposure_and_the_mesh_is_coloured_at_the_sur
         assert np.allclose(frame.color, merged.render(replace(v1, gain=1.0)).image.clamp(0, 1).numpy())
 
 
-def test_scene_exposure_off_and_photos_without_exif_leave_every_gain_at_one(tmp_path):
+def test_scene_exposure_ignore_leaves_every_gain_at_one(tmp_path):
+    """`ignore`, and YAML's `off` / `false` (which YAML 1.1 reads as a boolean), switch it off."""
     from core.config import load_config
     from core.scene import scene_from_config
     from conftest import write_config
-    for setting, varies in (("exif", True), ("off", False)):
+    for setting, varies in (("exif", True), ("ignore", False), (False, False), (True, True)):
         cfgp = write_config(tmp_path / f"{setting}.yaml", BRIGHTON, tmp_path / "run", scene={"downscale": 2,
                             "exposure": setting, "gt_mesh": None})
         s = scene_from_config(load_config(cfgp), check_images=False)
         g = np.array([s.gain(i) for i in range(len(s.cameras))])
         assert (g.max() / g.min() > 1.5) == varies and (np.all(g == 1) != varies)
+    raw = tmp_path / "raw.yaml"
+    raw.write_text((tmp_path / "exif.yaml").read_text().replace("exposure: exif", "exposure: off"))
+    assert "exposure: off" in raw.read_text() and load_config(raw).scene.exposure == "ignore"
 
 
 def test_background_and_ground_backdrop_hold_the_photos_at_the_surveys_exposure():

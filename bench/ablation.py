@@ -44,7 +44,7 @@ def geometry(run: Path) -> dict:
     from merger.merge import load_merged
     from merger.tsdf import raycast_depth
     from planner.plan import load_plan
-    from worker.train import aligned_views
+    from worker.train import plan_views
     cfg = load_config(run / "config.yaml")
     scene, plan = scene_from_config(cfg, check_images=False), load_plan(run)
     merged = load_merged(run / "merged" / "model.pt", cfg)
@@ -54,7 +54,7 @@ def geometry(run: Path) -> dict:
     rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(gt))
     de, ne, dw, nw = [], [], [], []
     with torch.no_grad():
-        for v in aligned_views(scene, plan.T, scene.test_indices(cfg.scene.test_every)):
+        for v in plan_views(scene, plan, scene.test_indices(cfg.scene.test_every)):
             vm = v.viewmat.numpy().astype(np.float64)
             z, n = raycast_depth(rs, v.K.numpy().astype(np.float64), vm, v.width, v.height)
             out = merged.render(v)

@@ -133,11 +133,11 @@ def render_all(cfg, scene, plan, run: Path, indices):
     """{index: (image [H,W,3] float, depth [H,W] with 0 where alpha < 0.5)} of the merged model."""
     import torch
     from merger.merge import load_merged
-    from worker.train import aligned_views
+    from worker.train import plan_views
     merged = load_merged(run / "merged" / "model.pt", cfg)
     out = {}
     with torch.no_grad():
-        for v in aligned_views(scene, plan.T, indices):
+        for v in plan_views(scene, plan, indices):
             o = merged.render(v)
             dep = o.depth[..., 0].numpy().copy()
             dep[o.alpha[..., 0].numpy() < 0.5] = 0
@@ -154,7 +154,7 @@ def appearance_gains(cfg, scene, plan, run: Path) -> dict | None:
     import torch
     from worker.appearance import Appearance
     from worker.checkpoint import load
-    from worker.train import aligned_views, level_fn, load_block_model, render_view
+    from worker.train import level_fn, load_block_model, render_view, plan_views
     if not cfg.train.appearance_dim:
         return None
     names = scene._name_to_idx()
@@ -168,7 +168,7 @@ def appearance_gains(cfg, scene, plan, run: Path) -> dict | None:
         app = Appearance(len(train), cfg.train.appearance_dim)
         app.load_state_dict(ck["appearance"])
         with torch.no_grad():
-            for slot, v in enumerate(aligned_views(scene, plan.T, train)):
+            for slot, v in enumerate(plan_views(scene, plan, train)):
                 _, o = render_view(model, v, level_fn(plan.lv()))
                 img = o.image.clamp(1e-3, 1)
                 photo = torch.from_numpy(scene.image(v.index))

@@ -57,7 +57,7 @@ def main(argv=None):
     from core.scene import scene_from_config
     from merger.merge import load_merged
     from planner.plan import load_plan
-    from worker.train import aligned_views
+    from worker.train import plan_views
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path, help="a run folder of bench/real.py (or giga-orchestrate run)")
     ap.add_argument("--window", type=int, default=31)
@@ -70,9 +70,9 @@ def main(argv=None):
     scene, plan = scene_from_config(cfg), load_plan(a.run)
     merged = load_merged(a.run / "merged" / "model.pt", cfg)
     test = scene.test_indices(cfg.scene.test_every)
-    train = aligned_views(scene, plan.T, [i for i in range(len(scene.cameras)) if i not in set(test)])
+    train = plan_views(scene, plan, [i for i in range(len(scene.cameras)) if i not in set(test)])
     ratios = np.linspace(0.6, 1.4, 41)
-    for v in aligned_views(scene, plan.T, test):
+    for v in plan_views(scene, plan, test):
         with torch.no_grad():
             depth = merged.render(v).depth[..., 0].numpy()
         depth = np.where(depth > 0, depth, np.median(depth[depth > 0]))

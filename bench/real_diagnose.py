@@ -56,7 +56,7 @@ def main(argv=None) -> list[dict]:
     from merger.merge import load_merged
     from planner.plan import Plan
     from worker.model import AnchorModel
-    from worker.train import aligned_views
+    from worker.train import plan_views
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("tag", help="the run's --tag")
     ap.add_argument("--out", default="/tmp/giga_real", help="bench/real.py's --out")
@@ -68,7 +68,7 @@ def main(argv=None) -> list[dict]:
     test = scene.test_indices(cfg.scene.test_every)
     train = [i for i in range(len(scene.cameras)) if i not in set(test)]
     merged = load_merged(run / "merged" / "model.pt", cfg)
-    views = {v.index: v for v in aligned_views(scene, plan.T, range(len(scene.cameras)))}
+    views = {v.index: v for v in plan_views(scene, plan, range(len(scene.cameras)))}
     original = AnchorModel._mlp_input
     direction = {"centre": None}
 

@@ -40,7 +40,7 @@ def main(argv=None):
     from merger.merge import load_merged
     from planner.plan import load_plan
     from real_depth import view_rays, warp
-    from worker.train import aligned_views
+    from worker.train import plan_views
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path, help="a run folder of bench/real.py")
     ap.add_argument("--overlap", type=float, default=0.3)
@@ -52,7 +52,7 @@ def main(argv=None):
     if np.all(exposure == 1):
         sys.exit(f"{cfg.scene.images}: the photos record no EXIF exposure")
     test = set(scene.test_indices(cfg.scene.test_every))
-    views = aligned_views(scene, plan.T, [i for i in range(len(scene.cameras)) if i not in test])
+    views = plan_views(scene, plan, [i for i in range(len(scene.cameras)) if i not in test])
     xs, ys, binned = [], [], {k: ([], []) for k in range(len(BINS) - 1)}
     for v in views:
         with torch.no_grad():

@@ -25,7 +25,7 @@ from core.config import load_config
 from core.scene import scene_from_config
 from merger.merge import load_merged
 from planner.plan import load_plan
-from worker.train import aligned_views, neighbours
+from worker.train import neighbours, plan_views
 from bench.real import local_std
 from bench.real_depth import view_rays, warp
 
@@ -41,7 +41,7 @@ def main():
     merged = load_merged(run / "merged" / "model.pt", cfg)
     test = scene.test_indices(cfg.scene.test_every)
     tr_idx = [i for i in range(len(scene.cameras)) if i not in set(test)]
-    train = aligned_views(scene, plan.T, tr_idx)
+    train = plan_views(scene, plan, tr_idx)
     nb = neighbours(train)
     gray = lambda im: (im @ np.array([0.299, 0.587, 0.114], np.float32)).astype(np.float32)
 
@@ -53,7 +53,7 @@ def main():
         return (box(a * b) - ma * mb) / np.sqrt(np.maximum(va * vb, 1e-10))
 
     ratios = np.linspace(0.6, 1.4, 41)
-    for tv in aligned_views(scene, plan.T, test):
+    for tv in plan_views(scene, plan, test):
         k = min(range(len(train)), key=lambda j: float((train[j].center - tv.center).norm()))
         ref = train[k]
         with torch.no_grad():

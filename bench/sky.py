@@ -53,7 +53,7 @@ def score(run: Path) -> dict:
     from planner.align import apply
     from planner.plan import load_plan
     from worker.ground import far_field, far_pixels, ground_height
-    from worker.train import aligned_views
+    from worker.train import plan_views
     cfg = load_config(run / "config.yaml")
     scene, plan = scene_from_config(cfg), load_plan(run)
     m = load_merged(run / "merged" / "model.pt", cfg)
@@ -61,11 +61,11 @@ def score(run: Path) -> dict:
     with np.load(run / "plan" / plan.blocks[0].anchor_file) as z:
         planned = torch.from_numpy(z["xyz"]).float()
     tot = far_all = far_left = 0
-    for v in aligned_views(scene, plan.T, training_indices(scene, cfg)):
+    for v in plan_views(scene, plan, training_indices(scene, cfg)):
         a, b = far_pixels(v, h), far_field(v, h, planned, cfg.train.coverage_cell)
         tot, far_all, far_left = tot + a.numel(), far_all + int(a.sum()), far_left + int(b.sum())
     views = []
-    for v in aligned_views(scene, plan.T, scene.test_indices(cfg.scene.test_every)):
+    for v in plan_views(scene, plan, scene.test_indices(cfg.scene.test_every)):
         gt = scene.image(v.index)
         with torch.no_grad():
             out = m.render(v).image.clamp(0, 1).numpy()

@@ -36,11 +36,13 @@ class SceneCfg(Strict):
     distorted: Literal["undistort", "reject"] = Field(
         "undistort", description="what to do with cameras that have lens distortion")
     image_cache_mb: PosInt = Field(512, description="RAM budget for decoded images, per process")
-    exposure: Literal["exif", "ignore"] = Field(
+    exposure: Literal["exif", "linear", "ignore"] = Field(
         "exif", description="exif = each photo's exposure (time x ISO / f-number^2, from its EXIF) over the "
-        "survey's median multiplies the renders of its view, in training and when a held-out photo is scored, "
-        "so the scene is learned at one exposure (Brighton Beach: exposure times 1/546-1/279 s; see the README); "
-        "photos without EXIF exposure: no change; ignore = never (YAML's off / false mean the same)")
+        "survey's median moves the renders of its view, in training and when a held-out photo is scored, "
+        "through the camera's tone response fitted on the SfM tracks of the training photos (highlights move "
+        "less than shadows), so the scene is learned at one exposure (Brighton Beach: exposure times "
+        "1/546-1/279 s; see the README); linear = the exposure ratio multiplies the renders; photos without "
+        "EXIF exposure: no change; ignore = never (YAML's off / false mean the same)")
     background: Union[Literal["photos", "ground", "black"], tuple[float, float, float]] = Field(
         "photos", description="what renders show where no Gaussian covers a pixel (held-out views, eval, "
         "previews; training composites over a random colour instead): photos = the training photos' mean "
@@ -232,7 +234,8 @@ class Config(Strict):
 # enter by content, output; scene.masks enters by its path). `train.iterations` is handled
 # apart: raising it continues.
 STAGE_KEYS = {
-    "plan": ("scene.downscale", "scene.distorted", "partition.", "seed"),
+    # the plan holds the camera's response, fitted on the training photos' tracks
+    "plan": ("scene.downscale", "scene.distorted", "partition.", "seed", "scene.exposure", "scene.test_every"),
     "train": ("train.", "scene.test_every", "scene.downscale", "scene.distorted", "scene.masks", "scene.exposure",
               "seed"),
     "merge": ("merge.", "scene.masks", "scene.background", "scene.exposure"),

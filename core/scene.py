@@ -183,7 +183,7 @@ class Scene:
         return f"EXIF, {g.min():.2f}-{g.max():.2f}x the median"
 
 
-def background_colour(setting, scene: "Scene", indices, max_photos: int = 32) -> Optional[np.ndarray]:
+def background_colour(setting, scene: "Scene", indices, max_photos: int = 32, response=None) -> Optional[np.ndarray]:
     """RGB float32 [3] that renders show where nothing covers a pixel (`scene.background`), or
     None for black. 'photos' (and 'ground', whose backdrop shows it where a ray misses the ground):
     the mean colour of the photos `indices` (masked pixels left out),
@@ -191,6 +191,7 @@ def background_colour(setting, scene: "Scene", indices, max_photos: int = 32) ->
     (the ground past a survey's edge, sky), the photos' average is the constant that errs least,
     and 32 photos pin it to well under 1 % whatever the survey's size. At the survey's exposure:
     renders multiply it by their photo's, with the model."""
+    from .exposure import at_median
     if setting == "black":
         return None
     if setting not in ("photos", "ground"):
@@ -203,7 +204,9 @@ def background_colour(setting, scene: "Scene", indices, max_photos: int = 32) ->
     for i in pick:
         img, m = scene.image_u8(i), scene.mask_u8(i)
         px = img.reshape(-1, 3) if m is None else img[m > 0]
-        sums += px.sum(0, dtype=np.float64) / scene.gain(i)      # at the survey's exposure (`Scene.gain`)
+        g = scene.gain(i)
+        sums += (px.sum(0, dtype=np.float64) / g if response is None or g == 1.0 else
+                 255.0 * at_median(px / 255.0, g, response).sum(0))      # at the survey's exposure
         count += len(px)
     return (sums / max(count, 1) / 255.0).astype(np.float32) if count else None
 
@@ -472,5 +475,5 @@ def scene_from_config(cfg, check_images: bool = True, tracks: bool = True) -> Sc
     s = cfg.scene
     scene = load_scene(s.colmap, s.images, s.downscale, s.distorted, s.image_cache_mb, check_images, tracks,
                        s.masks)
-    scene.use_exposure = s.exposure == "exif"
+    scene.use_exposure = s.exposure != "ignore"
     return scene

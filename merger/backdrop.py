@@ -19,6 +19,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from core.exposure import at_median
 from worker.ground import MAX_RANGE, far_field, far_pixels, ground_height, ground_hits
 
 
@@ -99,7 +100,7 @@ def sky_lookup(sky_map: np.ndarray, d: torch.Tensor) -> torch.Tensor:
 
 def build_sky_map(scene, T: np.ndarray, indices, height: float, anchors: Optional[torch.Tensor] = None,
                   max_range: float = MAX_RANGE, cell: Optional[int] = None, min_fraction: float = 0.002,
-                  max_side: int = 256):
+                  max_side: int = 256, response=None):
     """[ne, na, 3] the photos' colours by direction over their far pixels (worker.ground; with
     `anchors` [N,3], the model's, less what they lie near, as in training): sky,
     horizon and distant fields, which no ground texture can hold. None when the photos show
@@ -126,8 +127,9 @@ def build_sky_map(scene, T: np.ndarray, indices, height: float, anchors: Optiona
         d = ground_hits(v, height)[0].numpy()[far]
         rows, cols = [((np.nonzero(far)[k] + 0.5) * st).astype(int) for k in (0, 1)]   # the full-size pixels
         px_per_bin = SKY_BIN / 180 * np.pi * float(full.K[0, 0])
-        # at the survey's exposure, as the model: renders multiply both by their photo's
-        col = cv2.GaussianBlur(scene.image(v.index), (0, 0), max(0.5, px_per_bin / 2))[rows, cols] / scene.gain(v.index)
+        # at the survey's exposure, as the model: renders move both to their photo's
+        col = at_median(cv2.GaussianBlur(scene.image(v.index), (0, 0), max(0.5, px_per_bin / 2))[rows, cols],
+                        scene.gain(v.index), response)
         m = scene.mask_u8(v.index)
         w = np.ones(len(col)) if m is None else (m[rows, cols] > 0).astype(float)
         az, el = sky_coords(d)
@@ -228,11 +230,12 @@ def fill_gaps(texture: np.ndarray, weight: np.ndarray, grain: bool = True) -> np
 
 def build_backdrop(scene, T: np.ndarray, indices, sky: np.ndarray, texel_px: float = 4.0, margin: float = 0.5,
                    max_side: int = 1024, max_range: float = MAX_RANGE, cell: Optional[int] = None,
-                   anchors: Optional[torch.Tensor] = None) -> Backdrop | None:
+                   anchors: Optional[torch.Tensor] = None, response=None) -> Backdrop | None:
     """The ground backdrop from the photos `indices` (masked pixels left out): the plane at the
     median height of the SfM points (aligned frame), over the photos' footprints widened by
     `margin` of their span on every side, `texel_px` training pixels a texel at the median
-    camera height (coarser if the texture would pass `max_side` texels a side)."""
+    camera height (coarser if the texture would pass `max_side` texels a side). The photos at
+    the survey's exposure, through the camera's `response` (`core.exposure.at_median`)."""
     import cv2
     from planner.align import apply
     indices = list(indices)
@@ -267,7 +270,7 @@ def build_backdrop(scene, T: np.ndarray, indices, sky: np.ndarray, texel_px: flo
         if not ok.any():
             continue
         px = texel * c.K[0, 0] / max(abs((T[:3, :3] @ c.center + T[:3, 3])[2] - height), 1e-9)   # a texel, pixels
-        img = cv2.GaussianBlur(scene.image(i), (0, 0), max(0.5, px / 2)) / scene.gain(i)    # the survey's exposure
+        img = at_median(cv2.GaussianBlur(scene.image(i), (0, 0), max(0.5, px / 2)), scene.gain(i), response)
         col = _remap(img, uv[ok, 0] - 0.5, uv[ok, 1] - 0.5)
         w = np.ones(int(ok.sum()))
         m = scene.mask_u8(i)
@@ -277,6 +280,6 @@ def build_backdrop(scene, T: np.ndarray, indices, sky: np.ndarray, texel_px: flo
         np.add.at(S, flat, col * w[:, None])
         np.add.at(N, flat, w)
     tex = np.where(N[..., None] > 0, S / np.maximum(N, 1e-12)[..., None], 0.0)
-    sky_map = build_sky_map(scene, T, indices, height, anchors, max_range, cell)
+    sky_map = build_sky_map(scene, T, indices, height, anchors, max_range, cell, response=response)
     return Backdrop(height, (float(lo[0]), float(lo[1])), float(texel), fill_gaps(tex, N),
                     np.asarray(sky, np.float32), sky_map, max_range)

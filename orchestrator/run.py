@@ -302,10 +302,10 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
         mem["plan"] = _stage_peak()
         journal.log("stage_done", stage="plan", seconds=t["plan"], blocks=len(plan.blocks), peak_rss_mb=mem["plan"])
         from planner.align import apply
-        from worker.train import aligned_views
+        from worker.train import plan_views
         pts = apply(plan.T, scene.points)
         zr = (np.quantile(pts, 0.01, 0), np.quantile(pts, 0.99, 0))
-        dash.scene(pts, scene.colors, aligned_views(scene, plan.T, range(len(scene.cameras))),
+        dash.scene(pts, scene.colors, plan_views(scene, plan, range(len(scene.cameras))),
                    [c.name for c in scene.cameras])
         dash.blueprint(plan)
         cam_names = [c.name for c in scene.cameras]

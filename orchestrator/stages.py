@@ -38,7 +38,11 @@ def stage_plan(cfg, scene, run_dir: Path, force: bool = False, quiet: bool = Fal
     with Progress(transient=True, disable=quiet) as prog:
         task = prog.add_task("planning: camera visibility", total=len(scene.cameras))
         p, arrays, extras = make_plan(scene, cfg.partition, h, seed=cfg.seed,
-                                      progress=lambda i, n: prog.update(task, completed=i))
+                                      progress=lambda i, n: prog.update(task, completed=i),
+                                      held_out=(scene.test_indices(cfg.scene.test_every)
+                                                if cfg.scene.exposure == "exif" else None))
+    if p.response is not None:
+        log.info("plan: %s", p.tone().describe())
     write_plan(run_dir, p, arrays, extras)
     return p
 
@@ -107,9 +111,9 @@ def render_frames(merged, scene, plan, indices, max_side: int | None = None, sca
     `max_side` pixels wide), without the pixels the photos' masks leave out."""
     from dataclasses import replace
     from merger.tsdf import Frame
-    from worker.train import aligned_views
+    from worker.train import plan_views
     frames = []
-    for v in aligned_views(scene, plan.T, indices, merged.device):
+    for v in plan_views(scene, plan, indices, merged.device):
         s = min(scale, max_side / max(v.width, v.height)) if max_side else scale
         if s != 1.0:
             w, h = max(1, round(v.width * s)), max(1, round(v.height * s))
@@ -146,8 +150,8 @@ def write_splats(path: Path, merged, scene, cfg, plan, sh_degree: int, lod: str,
     cameras, the levels of detail they render; `crop` on the plan's ground plane."""
     from merger.export import cameras_of, export_merged
     from merger.ply import to_world, write_ply
-    from worker.train import aligned_views
-    cams = cameras_of(aligned_views(scene, plan.T, training_indices(scene, cfg), merged.device))
+    from worker.train import plan_views
+    cams = cameras_of(plan_views(scene, plan, training_indices(scene, cfg), merged.device))
     splats = export_merged(merged, cams, plan.T, sh_degree, lod, crop)
     return write_ply(path, {**to_world(splats, plan.T), "background": merged.background}, durable=durable)
 
@@ -158,7 +162,7 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
     from merger.merge import merge_blocks, save_merged
     from merger.tsdf import clean, frame_scale, fuse_stream, pixel_footprint
     from planner.align import apply
-    from worker.train import aligned_views
+    from worker.train import plan_views
     run_dir = Path(run_dir)
     out = run_dir / "merged"
     h = merge_hash(cfg)
@@ -169,13 +173,15 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
     t0 = time.perf_counter()
     merged = merge_blocks(run_dir, cfg, plan)
     from core.scene import background_colour
-    merged.background = background_colour(cfg.scene.background, scene, training_indices(scene, cfg))
+    merged.background = background_colour(cfg.scene.background, scene, training_indices(scene, cfg),
+                                          response=plan.tone())
     if cfg.scene.background == "ground":
         import torch
         from merger.backdrop import build_backdrop
         merged.backdrop = build_backdrop(scene, plan.T, training_indices(scene, cfg), merged.background,
                                          cell=cfg.train.coverage_cell,
-                                         anchors=torch.cat([m.xyz.detach().cpu() for _, m in merged.blocks]))
+                                         anchors=torch.cat([m.xyz.detach().cpu() for _, m in merged.blocks]),
+                                         response=plan.tone())
     # depth for the mesh is rendered from the model, so every camera pose may be used (no image is)
     train_idx = list(range(len(scene.cameras)))
     with atomic_dir(out) as tmp:
@@ -188,7 +194,7 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
             voxel = default_voxel(plan, cfg)
             trunc = cfg.merge.trunc_voxels * voxel
             depth_max = cfg.merge.max_depth or plan.levels.d_max * 1.5
-            cams = camera_tuples(aligned_views(scene, plan.T, train_idx))
+            cams = camera_tuples(plan_views(scene, plan, train_idx))
             scale = frame_scale(pixel_footprint(apply(plan.T, scene.points), cams), voxel)
             # frames are rendered when fusion asks for them, one at a time (bounded memory)
             mesh, st = fuse_stream(lambda i: render_frames(merged, scene, plan, [train_idx[i]],
@@ -244,7 +250,7 @@ def _merge_up_to_date(out: Path, h: str, sources: dict) -> bool:
     return True
 
 
-def ply_metrics(path: Path, scene, indices, dev) -> dict:
+def ply_metrics(path: Path, scene, indices, dev, response=None) -> dict:
     """Test views of the exported PLY through a plain 3DGS render (world frame, SH colour, no
     decoder): what a splat viewer shows with its background set to the one the file names,
     scored like the model (at each photo's exposure: the file holds the survey's)."""
@@ -252,11 +258,13 @@ def ply_metrics(path: Path, scene, indices, dev) -> dict:
     from merger.export import render_splats
     from merger.ply import read_ply
     from worker.device import image_to, mask_to
+    from worker.tone import Tone, expose
     g = read_ply(path)
+    tone = None if response is None else Tone(response, dev)
     out = {}
     for i in indices:
         c = scene.cameras[i]
-        img = render_splats(g, c.viewmat, c.K, c.width, c.height, dev, g["background"]).image * scene.gain(i)
+        img = expose(render_splats(g, c.viewmat, c.K, c.width, c.height, dev, g["background"]).image, scene.gain(i), tone)
         out[c.name] = image_metrics(img, image_to(scene.image_u8(i), dev), mask_to(scene.mask_u8(i), dev))
     return out
 
@@ -268,14 +276,14 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
     from merger.evaluate import border_distance, image_metrics, mesh_metrics
     from merger.merge import load_merged
     from planner.align import apply
-    from worker.train import aligned_views, level_fn, load_block_model, render_view
+    from worker.train import level_fn, load_block_model, render_view, plan_views
     run_dir = Path(run_dir)
     from worker.device import image_to, mask_to
     dev = driver_device(cfg)
     check_merged(run_dir, plan)
     merged = load_merged(run_dir / "merged" / "model.pt", cfg).to(dev)
     test = scene.test_indices(cfg.scene.test_every)
-    views = aligned_views(scene, plan.T, test, dev)
+    views = plan_views(scene, plan, test, dev)
     per = {}
     with atomic_dir(run_dir / "eval") as tmp:
         (tmp / "renders").mkdir()
@@ -295,7 +303,7 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
     if per:
         m["psnr"] = float(np.mean([x["psnr"] for x in per.values()]))
         m["ssim"] = float(np.mean([x["ssim"] for x in per.values()]))
-        ply = ply_metrics(run_dir / "merged" / "gaussians.ply", scene, test, dev)
+        ply = ply_metrics(run_dir / "merged" / "gaussians.ply", scene, test, dev, plan.tone())
         m["ply_psnr"] = float(np.mean([x["psnr"] for x in ply.values()]))
         m["ply_ssim"] = float(np.mean([x["ssim"] for x in ply.values()]))
         xy = np.stack([v.center[:2].cpu().numpy() for v in views])
@@ -348,7 +356,7 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
         lo = np.maximum(np.quantile(pts, 0.01, 0), cc.min(0))
         hi = np.minimum(np.quantile(pts, 0.99, 0), cc.max(0))
         lo[2], hi[2] = -np.inf, np.inf
-        cams = camera_tuples(aligned_views(scene, plan.T, range(len(scene.cameras))))
+        cams = camera_tuples(plan_views(scene, plan, range(len(scene.cameras))))
         m["mesh"] = mesh_metrics(mesh, gt, lo, hi, cams=cams)
     write_json(run_dir / "metrics.json", m)
     return m

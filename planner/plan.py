@@ -56,6 +56,10 @@ class Plan(BaseModel):
     blocks: list[Block]
     n_anchors: int
     timings: dict[str, float]
+    # the camera's tone response (`core.exposure.Response`: slope [3][K] and the pairs it came
+    # from), fitted here once from the SfM tracks, which block workers do not load; None: photos
+    # scale by one factor (no EXIF exposures, scene.exposure linear / ignore, too few pairs)
+    response: Optional[dict] = None
 
     @property
     def T(self) -> np.ndarray:
@@ -63,6 +67,12 @@ class Plan(BaseModel):
 
     def lv(self) -> Levels:
         return Levels(**self.levels.model_dump())
+
+    def tone(self):
+        """The camera's response (`core.exposure.Response`), or None: one factor per photo."""
+        from core.exposure import Response
+        r = self.response
+        return None if r is None else Response(np.asarray(r["slope"], dtype=np.float64), int(r["pairs"]))
 
 
 def camera_set(scene, T: np.ndarray) -> CameraSet:
@@ -94,7 +104,10 @@ def assign(cams: CameraSet, xyz, level, levels: Levels, anchor_cell, n_cells, pr
     return assigned, train
 
 
-def make_plan(scene, pcfg, config_hash: str = "", progress: Callable | None = None, seed: int = 0):
+def make_plan(scene, pcfg, config_hash: str = "", progress: Callable | None = None, seed: int = 0,
+              held_out=None):
+    """`held_out`: with photo exposures, the held-out photos left out of the camera's response
+    (`core.exposure.response_from_tracks`); None fits no response."""
     t0 = time.perf_counter()
     centers = np.stack([c.center for c in scene.cameras])
     forwards = np.stack([c.forward for c in scene.cameras])
@@ -113,6 +126,11 @@ def make_plan(scene, pcfg, config_hash: str = "", progress: Callable | None = No
     anchor_cell = cell_of(xyz[:, :2], cells)
     assigned, train = assign(cams, xyz, level, levels, anchor_cell, len(cells), progress)
     t3 = time.perf_counter()
+    response = None
+    if held_out is not None and scene.use_exposure:
+        from core.exposure import response_from_tracks
+        r = response_from_tracks(scene, held_out)
+        response = None if r is None else {"slope": r.slope.round(4).tolist(), "pairs": r.pairs}
     names = [c.name for c in scene.cameras]
     blocks, arrays = [], []
     for k, cell in enumerate(cells):
@@ -128,8 +146,9 @@ def make_plan(scene, pcfg, config_hash: str = "", progress: Callable | None = No
                             cameras=[names[i] for i in cam_idx], core_anchors=int(core.sum()),
                             train_anchors=int(len(sel)), anchor_file=f"blocks/{k}.npz"))
     plan = Plan(config_hash=config_hash, alignment=T.tolist(), levels=LevelsModel(**levels.__dict__),
-                cells=(m, n), blocks=blocks, n_anchors=int(len(xyz)),
-                timings={"align_s": t1 - t0, "anchors_s": t2 - t1, "assign_s": t3 - t2})
+                cells=(m, n), blocks=blocks, n_anchors=int(len(xyz)), response=response,
+                timings={"align_s": t1 - t0, "anchors_s": t2 - t1, "assign_s": t3 - t2,
+                         "response_s": time.perf_counter() - t3})
     extras = {"xyz": xyz, "level": level, "anchor_cell": anchor_cell, "cam_label": cam_label,
               "assigned": assigned, "centers": cc, "cells": cells}
     return plan, arrays, extras

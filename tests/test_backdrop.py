@@ -84,7 +84,7 @@ def test_merged_model_shows_the_backdrop_and_keeps_it_on_disk(tiny_scene, tmp_pa
     from merger.merge import Merged, load_merged, save_merged
     from orchestrator.stages import stage_plan, training_indices
     from worker.model import AnchorModel
-    from worker.train import aligned_views
+    from worker.train import plan_views
     cfg = load_config(write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run"))
     scene = scene_from_config(cfg)
     plan = stage_plan(cfg, scene, cfg.output, quiet=True)
@@ -92,7 +92,7 @@ def test_merged_model_shows_the_backdrop_and_keeps_it_on_disk(tiny_scene, tmp_pa
     bg = background_colour("ground", scene, train)
     bd = build_backdrop(scene, plan.T, train, bg)
     # the training photos' own views: the backdrop is nearer their photos than the mean colour is
-    views = aligned_views(scene, plan.T, train[:4])
+    views = plan_views(scene, plan, train[:4])
     err_bd = np.mean([np.abs(bd.image(v).numpy() - scene.image(v.index)).mean() for v in views])
     err_mean = np.mean([np.abs(bg - scene.image(v.index)).mean() for v in views])
     assert err_bd < 0.8 * err_mean
@@ -100,7 +100,7 @@ def test_merged_model_shows_the_backdrop_and_keeps_it_on_disk(tiny_scene, tmp_pa
     m = AnchorModel(torch.from_numpy(z["xyz"]).float()[:200], torch.from_numpy(z["level"].astype(np.int64))[:200],
                     torch.full((200,), 0.05), cfg.train.feat_dim, cfg.train.n_offsets)
     merged = Merged([(0, m)], plan.T, plan.lv(), bg, bd)
-    v = aligned_views(scene, plan.T, scene.test_indices(cfg.scene.test_every))[0]
+    v = plan_views(scene, plan, scene.test_indices(cfg.scene.test_every))[0]
     over, bare = merged.render(v), merged.render(v, background=None)
     a = over.alpha.numpy()
     np.testing.assert_allclose(over.image.numpy(), bare.image.numpy() + (1 - a) * bd.image(v).numpy(), atol=1e-5)

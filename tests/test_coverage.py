@@ -149,7 +149,7 @@ def test_a_region_without_sfm_points_is_not_black_in_a_held_out_view(tmp_path):
     from core.scene import load_scene, scene_from_config
     from orchestrator.stages import stage_plan
     from worker.losses import psnr
-    from worker.train import aligned_views, level_fn, load_block_model, render_view, train_block
+    from worker.train import level_fn, load_block_model, render_view, train_block, plan_views
     d = tmp_path / "s"
     shutil.copytree(BRIGHTON, d)
     full = load_scene(d / "sparse" / "0", d / "images", downscale=8)
@@ -181,7 +181,7 @@ def test_a_region_without_sfm_points_is_not_black_in_a_held_out_view(tmp_path):
         plan = stage_plan(cfg, scene, run, quiet=True)
         train_block(run / "plan", 0, scene, cfg, run / "blocks" / "0")
         model, _ = load_block_model(run / "blocks" / "0", cfg)
-        v = aligned_views(scene, plan.T, [held])[0]
+        v = plan_views(scene, plan, [held])[0]
         with torch.no_grad():
             _, out = render_view(model, v, level_fn(plan.lv()))
         half = slice(0, v.width // 2 - 2)

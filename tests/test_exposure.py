@@ -72,17 +72,17 @@ def test_brighton_photos_are_as_bright_as_their_recorded_exposure_says():
 
 
 def test_renders_are_at_each_photos_exposure_and_the_mesh_is_coloured_at_the_surveys(tiny_scene, tmp_path):
-    """The demo's photos given EXIF exposures of 1/100 s and 1/200 s: a view's render
-    (background included) is its photo's exposure over the median times the survey's render,
-    in training (`render_view`) and from the merged model; the mesh's colour frames stay at the
-    survey's exposure."""
+    """The demo's photos given EXIF exposures of 1/100 s and 1/200 s (`scene.exposure: linear`):
+    a view's render (background included) is its photo's exposure over the median times the
+    survey's render, in training (`render_view`) and from the merged model; the mesh's colour
+    frames stay at the survey's exposure."""
     import shutil
     from core.config import load_config
     from core.scene import scene_from_config
     from conftest import write_config
     from merger.merge import Merged
     from orchestrator.stages import render_frames, stage_plan
-    from worker.train import aligned_views, level_fn, load_block_model, render_view, train_block
+    from worker.train import level_fn, load_block_model, render_view, train_block, plan_views
     d = tmp_path / "scene"
     shutil.copytree(tiny_scene, d)
     for k, p in enumerate(sorted((d / "images").iterdir())):
@@ -91,10 +91,12 @@ def test_renders_are_at_each_photos_exposure_and_the_mesh_is_coloured_at_the_sur
             e = Image.Exif()
             e.get_ifd(EXIF_IFD)[EXPOSURE_TIME] = IFDRational(1, 100 * (1 + k % 2))
             im.save(p, exif=e.tobytes())
-    cfg = load_config(write_config(tmp_path / "s.yaml", d, tmp_path / "run", train={"iterations": 5, "n_offsets": 4}))
+    cfg = load_config(write_config(tmp_path / "s.yaml", d, tmp_path / "run", train={"iterations": 5, "n_offsets": 4}),
+                      ["scene.exposure=linear"])
     scene = scene_from_config(cfg)
     plan = stage_plan(cfg, scene, cfg.output, quiet=True)
-    v0, v1 = aligned_views(scene, plan.T, [0, 1])
+    assert plan.response is None
+    v0, v1 = plan_views(scene, plan, [0, 1])
     assert (v0.gain, v1.gain) == (1.0, 0.5)                # 7 photos at 1/100 s (the median), 6 at 1/200
     train_block(cfg.output / "plan", 0, scene, cfg, cfg.output / "blocks" / "0")
     model, _ = load_block_model(cfg.output / "blocks" / "0", cfg)

@@ -33,6 +33,7 @@ from .losses import (flatten_loss, local_consistency_loss, masked_mean, ncc_erro
 from .model import AnchorModel
 from .optim import make_optimizer, set_lr
 from .render import rasterize
+from .tone import Tone, expose
 
 log = logging.getLogger(__name__)
 
@@ -45,23 +46,34 @@ class View:
     center: torch.Tensor
     width: int
     height: int
-    gain: float = 1.0     # the photo's exposure over the survey's (`Scene.gain`): renders are multiplied by it
+    gain: float = 1.0     # the photo's exposure over the survey's (`Scene.gain`): renders are moved by it
+    tone: Optional[Tone] = None     # through the camera's response (`Plan.tone`); None: multiplied
 
     def to(self, device) -> "View":
-        return replace(self, viewmat=self.viewmat.to(device), K=self.K.to(device), center=self.center.to(device))
+        return replace(self, viewmat=self.viewmat.to(device), K=self.K.to(device), center=self.center.to(device),
+                       tone=None if self.tone is None else self.tone.to(device))
 
 
-def aligned_views(scene, T: np.ndarray, indices, device=None) -> list[View]:
+def aligned_views(scene, T: np.ndarray, indices, device=None, response=None) -> list[View]:
+    """The cameras `indices` in the plan's frame `T`, at their photos' exposures through the
+    camera's `response` (`core.exposure.Response`; None: one factor). `plan_views` takes both
+    from a plan."""
     Ti = np.linalg.inv(T)
+    tone = None if response is None else Tone(response)
     out = []
     for i in indices:
         c = scene.cameras[i]
         vm = c.viewmat @ Ti
         v = View(i, torch.tensor(vm, dtype=torch.float32), torch.tensor(c.K, dtype=torch.float32),
                  torch.tensor((T @ np.append(c.center, 1))[:3], dtype=torch.float32), c.width, c.height,
-                 scene.gain(i))
+                 scene.gain(i), tone)
         out.append(v if device is None else v.to(device))
     return out
+
+
+def plan_views(scene, plan, indices, device=None) -> list[View]:
+    """`aligned_views` in `plan`'s frame, through its camera response."""
+    return aligned_views(scene, plan.T, indices, device, plan.tone())
 
 
 def neighbours(views: list[View], max_angle: float = 30.0, k: int = 8) -> list[list[int]]:
@@ -113,10 +125,10 @@ def render_view(model, v: View, level_of, appearance=None, slot=None, colour: bo
 
 
 def at_exposure(out, v: View):
-    """The render as the photo of `v` shows it: its colours (background included) times the
-    photo's exposure over the survey's (`core.exposure`). The scene is learned and exported at
-    the survey's median exposure."""
-    return out if v.gain == 1.0 else replace(out, image=out.image * v.gain)
+    """The render as the photo of `v` shows it: its colours (background included) at the
+    photo's exposure over the survey's (`core.exposure`), through the camera's response where
+    the plan has one. The scene is learned and exported at the survey's median exposure."""
+    return out if v.gain == 1.0 else replace(out, image=expose(out.image, v.gain, v.tone))
 
 
 def _gray(im: torch.Tensor) -> torch.Tensor:
@@ -187,7 +199,7 @@ class BlockTrainer:
         self.n_core_test = len(core)
         # memory per block stays bounded however long it trains (issue 12)
         self.max_anchors = self.tc.max_anchors or max(1024, 4 * self.block.train_anchors)
-        views = aligned_views(scene, self.plan.T, train_idx)
+        views = plan_views(scene, self.plan, train_idx)
         self.nbrs = neighbours(views)
         self.views = [v.to(self.device) for v in views]
         self._view_at = {v.index: v for v in self.views}
@@ -195,7 +207,7 @@ class BlockTrainer:
         self._near: dict[int, torch.Tensor] = {}
         self._ground: Optional[float] = None
         self._planned: Optional[torch.Tensor] = None
-        self.preview = (aligned_views(scene, self.plan.T, self.test_idx[:1], self.device) or self.views[:1])[0]
+        self.preview = (plan_views(scene, self.plan, self.test_idx[:1], self.device) or self.views[:1])[0]
         self.level_of = level_fn(self.levels)
         self.d_ref = math.sqrt(self.levels.d_min * self.levels.d_max)   # normalises the flatten loss
         self.path = self.out_dir / "ckpt.pt"
@@ -272,7 +284,8 @@ class BlockTrainer:
         itself composites over a random colour."""
         if not hasattr(self, "_background"):
             from core.scene import background_colour
-            c = background_colour(self.cfg.scene.background, self.scene, [v.index for v in self.views])
+            c = background_colour(self.cfg.scene.background, self.scene, [v.index for v in self.views],
+                                  response=self.plan.tone())
             self._background = None if c is None else torch.from_numpy(c).to(self.device)
         return self._background
 
@@ -446,7 +459,7 @@ class BlockTrainer:
             if done % tc.checkpoint_every == 0 and done < total:
                 self.save_checkpoint(done)
         self.save_checkpoint(total)
-        ev = evaluate_views(self.model, aligned_views(self.scene, self.plan.T, self.test_idx, self.device),
+        ev = evaluate_views(self.model, plan_views(self.scene, self.plan, self.test_idx, self.device),
                             self.level_of, self.scene, self.background)
         result = {"block_id": self.block_id, "iterations": total, "resumed_from": self.resumed_from,
                   "train_seconds": time.perf_counter() - t0, "anchors": self.model.num_anchors,

@@ -1,4 +1,5 @@
-"""Each photo's exposure, from what the camera wrote in its EXIF when it took it.
+"""Each photo's exposure, from what the camera wrote in its EXIF when it took it, and how the
+camera's tone curve turns an exposure into pixel values.
 
 A drone's camera sets its exposure per photo: on Brighton Beach the exposure time runs from 1/546
 to 1/279 s, and photos over the dark forest are exposed longest. The same ground then comes out up
@@ -6,9 +7,10 @@ to 2x brighter in one photo than in its neighbour, and the pixel values follow t
 recorded exposures (slope 0.96-1.05 per channel over 82 overlapping pairs). Learned per-photo gains
 cannot untangle that from the scene's colours where each place is seen by photos of one strip
 (their exposure becomes the place's colour), and a held-out photo's exposure is known to nothing
-learned. The EXIF says it: renders of a photo's view are multiplied by its exposure over the
-survey's median (`relative_exposures`), so the scene is learned at one exposure and shown at
-each photo's."""
+learned. The EXIF says it: renders of a photo's view are moved to its exposure over the survey's
+median (`relative_exposures`), so the scene is learned at one exposure and shown at each photo's.
+How far a value moves depends on the value: the camera's tone curve compresses highlights
+(`Response`, fitted once per survey from the SfM tracks, `response_from_tracks`)."""
 from __future__ import annotations
 
 import warnings
@@ -126,8 +128,8 @@ class Response:
     def describe(self) -> str:
         s = self.slope.mean(0)
         at = lambda v: float(np.interp(np.log(v), self.log_levels, s))
-        return (f"camera response from {self.pairs:,} SfM observation pairs: a value of 0.1 / 0.4 / 0.8 moves "
-                f"{at(0.1):.2f} / {at(0.4):.2f} / {at(0.8):.2f}x the exposure ratio")
+        return (f"camera response from {self.pairs:,} SfM observation pairs: a value of 0.1 / 0.4 / 0.8 changes "
+                f"by the exposure ratio to the power {at(0.1):.2f} / {at(0.4):.2f} / {at(0.8):.2f}")
 
 
 def fit_response(a: np.ndarray, b: np.ndarray, log_ratio: np.ndarray, sigma: float = 0.1,

@@ -144,6 +144,11 @@ def validate(config: Path = typer.Argument(..., help="scene YAML"),
     typer.echo(f"{config}: OK ({len(scene.cameras)} cameras, {len(scene.points)} points"
                + (f", masks for {masks} of them" if cfg.scene.masks is not None else "") + ")")
     typer.echo(f"{config}: photo exposure: {scene.exposure_summary()}")
+    if cfg.scene.exposure == "exif" and decode:
+        from core.exposure import response_from_tracks       # what the plan will hold
+        r = response_from_tracks(scene, scene.test_indices(cfg.scene.test_every))
+        if r is not None:
+            typer.echo(f"{config}: {r.describe()}")
 
 
 @app.command()

@@ -51,6 +51,12 @@ def test_inspect_brighton():
     info = json.loads(r.stdout)
     assert info["registered_images"] == 18 and info["points"] == 3390 and info["camera_models"] == ["SIMPLE_RADIAL"]
     assert info["exposure"] == "EXIF, 0.80-1.56x the median"
+    r = runner.invoke(app, ["validate", str(ROOT / "configs" / "brighton_beach.yaml")])
+    assert r.exit_code == 0, r.output
+    assert "photo exposure: EXIF, 0.80-1.56x the median" in r.output
+    line = next(x for x in r.output.splitlines() if "camera response from" in x)
+    shadows, mid, highlights = (float(v) for v in line.split("power ")[1].split(" / "))
+    assert highlights < mid < shadows                  # the tone curve's shoulder
 
 
 def test_paths_relative_to_yaml(demo_scene_dir, tmp_path):

@@ -71,11 +71,13 @@ def test_brighton_photos_are_as_bright_as_their_recorded_exposure_says():
     assert np.corrcoef(xs, ys)[0, 1] > 0.8 and 0.5 < (xs @ ys) / (xs @ xs) < 1.3
 
 
-def test_renders_are_at_each_photos_exposure_and_the_mesh_is_coloured_at_the_surveys(tiny_scene, tmp_path):
-    """The demo's photos given EXIF exposures of 1/100 s and 1/200 s (`scene.exposure: linear`):
-    a view's render (background included) is its photo's exposure over the median times the
-    survey's render, in training (`render_view`) and from the merged model; the mesh's colour
-    frames stay at the survey's exposure."""
+@pytest.mark.parametrize("setting", ["linear", "exif"])
+def test_renders_are_at_each_photos_exposure_and_the_mesh_is_coloured_at_the_surveys(tiny_scene, tmp_path, setting):
+    """The demo's photos given EXIF exposures of 1/100 s and 1/200 s: a view's render
+    (background included) is the survey's render at its photo's exposure, in training
+    (`render_view`) and from the merged model: times the exposure ratio (`linear`), or through
+    the camera response the plan fitted (`exif`); the mesh's colour frames stay at the survey's
+    exposure."""
     import shutil
     from core.config import load_config
     from core.scene import scene_from_config
@@ -92,10 +94,12 @@ def test_renders_are_at_each_photos_exposure_and_the_mesh_is_coloured_at_the_sur
             e.get_ifd(EXIF_IFD)[EXPOSURE_TIME] = IFDRational(1, 100 * (1 + k % 2))
             im.save(p, exif=e.tobytes())
     cfg = load_config(write_config(tmp_path / "s.yaml", d, tmp_path / "run", train={"iterations": 5, "n_offsets": 4}),
-                      ["scene.exposure=linear"])
+                      [f"scene.exposure={setting}"])
     scene = scene_from_config(cfg)
     plan = stage_plan(cfg, scene, cfg.output, quiet=True)
-    assert plan.response is None
+    r = plan.tone()
+    assert (r is None) == (setting == "linear")
+    at = (lambda img: 0.5 * img) if r is None else (lambda img: torch.from_numpy(r.at_exposure(img.numpy(), 0.5)).float())
     v0, v1 = plan_views(scene, plan, [0, 1])
     assert (v0.gain, v1.gain) == (1.0, 0.5)                # 7 photos at 1/100 s (the median), 6 at 1/200
     train_block(cfg.output / "plan", 0, scene, cfg, cfg.output / "blocks" / "0")
@@ -104,11 +108,11 @@ def test_renders_are_at_each_photos_exposure_and_the_mesh_is_coloured_at_the_sur
     with torch.no_grad():
         _, dim = render_view(model, v1, level_fn(plan.lv()), background=bg)
         _, full = render_view(model, replace(v1, gain=1.0), level_fn(plan.lv()), background=bg)
-        assert torch.allclose(dim.image, 0.5 * full.image) and torch.equal(dim.depth, full.depth)
-        assert float(full.image.mean()) > 0.05
+        assert torch.allclose(dim.image, at(full.image), atol=1e-5) and torch.equal(dim.depth, full.depth)
+        assert float(full.image.mean()) > 0.05 and not torch.allclose(dim.image, full.image, atol=0.01)
         merged = Merged([(0, model)], plan.T, plan.lv())
         merged.background = bg.numpy()
-        assert torch.allclose(merged.render(v1).image, 0.5 * merged.render(replace(v1, gain=1.0)).image)
+        assert torch.allclose(merged.render(v1).image, at(merged.render(replace(v1, gain=1.0)).image), atol=1e-5)
         frame = render_frames(merged, scene, plan, [1])[0]
         assert np.allclose(frame.color, merged.render(replace(v1, gain=1.0)).image.clamp(0, 1).numpy())
 
@@ -153,6 +157,16 @@ def test_background_and_ground_backdrop_hold_the_photos_at_the_surveys_exposure(
         s = Exposed(photo, g)
         img = build_backdrop(s, np.eye(4), [0], sky, texel_px=2.0).image(aligned_views(s, np.eye(4), [0])[0]).numpy()
         assert np.abs(img[inner] - photo[inner]).max() < 0.03
+    # through a camera response: the photo exposed 1.6x as the camera shows it, taken back
+    from core.exposure import fit_response
+    r = fit_response(*_camera_pairs(np.random.default_rng(4), points=1500)[:3])
+    s = Exposed(photo, 1.0)
+    s._photo, s.g = r.at_exposure(photo, 1.6).astype(np.float32), 1.6
+    for resp, tol in ((r, 0.01), (None, None)):
+        img = build_backdrop(s, np.eye(4), [0], sky, texel_px=2.0, response=resp).image(
+            aligned_views(s, np.eye(4), [0])[0]).numpy()
+        err = np.abs(img[inner] - photo[inner]).max()
+        assert err < tol if tol else err > 0.02         # divided by 1.6 instead: 0.038 off
 
     class Photos:
         gains = (0.5, 1.0, 2.0)
@@ -166,3 +180,93 @@ def test_background_and_ground_backdrop_hold_the_photos_at_the_surveys_exposure(
         def gain(self, i):
             return self.gains[i]
     assert np.allclose(background_colour("photos", Photos(), [0, 1, 2]), 60 / 255, atol=1e-3)
+    p = Photos()
+    p.image_u8 = lambda i: np.full((4, 4, 3), round(255 * float(r.at_exposure(np.full(3, 0.3), p.gains[i])[0])), np.uint8)
+    assert np.allclose(background_colour("photos", p, [0, 1, 2], response=r), 0.3, atol=3e-3)
+
+
+def _camera_pairs(rng, photos=12, points=3000, noise=0.01):
+    """A camera with a shoulder (f(E) = (1 - e^-2.5E) / (1 - e^-2.5)), photos at 0.7-1.5x the
+    median exposure, each point seen by 4 of them: the pairs `fit_response` takes, and f, f^-1."""
+    f = lambda E: (1 - np.exp(-2.5 * E)) / (1 - np.exp(-2.5))
+    finv = lambda p: -np.log(1 - p * (1 - np.exp(-2.5))) / 2.5
+    g = np.exp(rng.uniform(np.log(0.7), np.log(1.5), photos))
+    E = finv(rng.uniform(0.05, 0.9, (points, 3)))
+    a, b, d = [], [], []
+    for j in range(points):
+        cams = rng.choice(photos, 4, replace=False)
+        for u in range(4):
+            for v in range(u + 1, 4):
+                i, k = cams[u], cams[v]
+                a.append(f(g[i] * E[j]) * (1 + noise * rng.standard_normal(3)))
+                b.append(f(g[k] * E[j]) * (1 + noise * rng.standard_normal(3)))
+                d.append(np.log(g[i] / g[k]))
+    return np.clip(a, 0, 1), np.clip(b, 0, 1), np.array(d), f, finv
+
+
+def test_camera_response_is_recovered_from_pairs_and_maps_back_exactly():
+    """From noisy pairs of a camera with a shoulder, the fitted response moves a value to another
+    exposure as the camera does (within 0.01, where a straight line errs by 0.1-0.2), reports
+    highlights moving less than shadows, and `to_median` undoes `at_exposure`."""
+    from core.exposure import fit_response
+    a, b, d, f, finv = _camera_pairs(np.random.default_rng(0))
+    r = fit_response(a, b, d)
+    c = np.linspace(0.1, 0.8, 15)[:, None].repeat(3, 1)
+    for g in (0.7, 1.4):
+        true = f(g * finv(c))
+        assert np.abs(r.at_exposure(c, g) - true).max() < 0.01 < 0.09 < np.abs(c * g - true).max()
+        assert np.allclose(r.to_median(r.at_exposure(c, g), g), c, atol=1e-9)
+    s = r.slope.mean(0)
+    assert s[2] > 0.9 and s[-3] < 0.6               # 0.1 moves with the exposure, 0.8 about half as far
+    assert np.array_equal(r.at_exposure(c, 1.0), c)
+    assert fit_response(a[:50], b[:50], d[:50]) is None          # too few pairs: one factor per photo
+
+
+def test_render_side_response_matches_the_reference_and_has_true_gradients():
+    """`worker.tone.Tone` (the renders' response, in torch) against `core.exposure.Response`
+    (numpy), past both ends of the knots too, and its gradient against finite differences."""
+    from core.exposure import fit_response
+    from worker.tone import Tone, expose
+    a, b, d, *_ = _camera_pairs(np.random.default_rng(1), points=1500)
+    r = fit_response(a, b, d)
+    img = np.random.default_rng(2).uniform(0.0, 1.2, (9, 7, 3))
+    for g in (0.6, 1.0, 1.7):
+        t = Tone(r, dtype=torch.float64).at_exposure(torch.from_numpy(img), g).numpy()
+        assert np.allclose(t, r.at_exposure(img, g), rtol=1e-9, atol=1e-12)
+    x = torch.from_numpy(np.random.default_rng(3).uniform(0.05, 0.95, (4, 5, 3))).requires_grad_()
+    assert torch.autograd.gradcheck(lambda y: Tone(r, dtype=torch.float64).at_exposure(y, 1.3), (x,))
+    assert torch.equal(expose(x, 1.3, None), x * 1.3)
+
+
+def test_brighton_response_from_the_training_tracks_predicts_the_held_out_photos_better():
+    """On the real flight: the response fitted on the training photos' tracks predicts how a
+    held-out photo's values differ from a training photo's at the same SfM point better than one
+    factor per photo (median error in log value), and compresses the highlights."""
+    import cv2
+    from core.exposure import response_from_tracks
+    from core.scene import load_scene
+    s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=2)
+    test = set(s.test_indices(6))
+    r = response_from_tracks(s, sorted(test))
+    assert r is not None and r.pairs > 5000
+    assert r.slope.mean(0)[-3] < 0.8 < r.slope.mean(0)[2]
+    pid = np.repeat(np.arange(len(s.points)), np.diff(s.track_offsets))
+    col = {}
+    for i in range(len(s.cameras)):
+        sel = np.nonzero(s.track_cams == i)[0]
+        img = cv2.blur(s.image(i), (5, 5))
+        xy = np.clip(s.track_xy[sel].round().astype(int), 0, [s.cameras[i].width - 1, s.cameras[i].height - 1])
+        for p, c in zip(pid[sel], img[xy[:, 1], xy[:, 0]]):
+            col.setdefault(p, {})[i] = c
+    err_line, err_curve = [], []
+    for obs in col.values():
+        for t in test & set(obs):
+            for i in set(obs) - test:
+                gt, gi = s.gain(t), s.gain(i)
+                c = np.clip(obs[i], 0.02, 0.97)
+                if abs(np.log(gt / gi)) < 0.1 or not (0.02 < obs[t]).all() or not (obs[t] < 0.97).all():
+                    continue
+                err_line.append(np.abs(np.log(c * gt / gi / obs[t])))
+                err_curve.append(np.abs(np.log(r.at_exposure(r.to_median(c, gi), gt) / obs[t])))
+    assert len(err_line) > 500
+    assert np.median(err_curve) < 0.8 * np.median(err_line)          # 0.044 against 0.080

@@ -19,13 +19,13 @@ def interp(x: Tensor, xp: Tensor, fp: Tensor) -> Tensor:
 class Tone:
     """A `core.exposure.Response` as tensors on one device."""
 
-    def __init__(self, response, device=None):
+    def __init__(self, response, device=None, dtype=torch.float32):
         self.response = response
-        self.x = torch.tensor(response.log_levels, dtype=torch.float32, device=device)
-        self.u = torch.tensor(response.log_exposure, dtype=torch.float32, device=device)
+        self.x = torch.tensor(response.log_levels, dtype=dtype, device=device)
+        self.u = torch.tensor(response.log_exposure, dtype=dtype, device=device)
 
     def to(self, device) -> "Tone":
-        return self if self.x.device == torch.device(device) else Tone(self.response, device)
+        return self if self.x.device == torch.device(device) else Tone(self.response, device, self.x.dtype)
 
     def at_exposure(self, img: Tensor, gain: float) -> Tensor:
         """Values [..., 3] at the survey's exposure as a photo exposed `gain` x longer shows them."""

@@ -182,14 +182,15 @@ def response_from_tracks(scene, exclude=(), max_photos: int = 96, window: int = 
         starts = np.linspace(0, len(keep) - window, max_photos // window).round().astype(int)
         keep = sorted({keep[s + j] for s in starts for j in range(window)})
     gains = np.array([scene.gain(i) for i in range(n)])
-    if np.all(gains[keep] == gains[keep[0]]) or scene.track_cams is None or not len(scene.track_cams):
+    if not keep or np.all(gains[keep] == gains[keep[0]]) or scene.track_cams is None or not len(scene.track_cams):
         return None
     pid = np.repeat(np.arange(len(scene.points)), np.diff(scene.track_offsets))
+    obs = np.nonzero(np.isin(scene.track_cams, keep))[0]
+    obs = obs[np.argsort(scene.track_cams[obs], kind="stable")]          # grouped by photo, one pass
+    cut = np.flatnonzero(np.diff(scene.track_cams[obs])) + 1
     cols, pts, cams = [], [], []
-    for i in keep:
-        sel = np.nonzero(scene.track_cams == i)[0]
-        if not len(sel):
-            continue
+    for sel in np.split(obs, cut) if len(obs) else []:
+        i = int(scene.track_cams[sel[0]])
         c = scene.cameras[i]
         img = cv2.blur(scene.image(i), (5, 5))
         xy = np.clip(scene.track_xy[sel].round().astype(int), 0, [c.width - 1, c.height - 1])

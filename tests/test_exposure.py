@@ -250,6 +250,8 @@ def test_brighton_response_from_the_training_tracks_predicts_the_held_out_photos
     r = response_from_tracks(s, sorted(test))
     assert r is not None and r.pairs > 5000
     assert r.slope.mean(0)[-3] < 0.8 < r.slope.mean(0)[2]
+    few = response_from_tracks(s, sorted(test), max_photos=8, window=4)      # two runs of 4 photos
+    assert 1000 < few.pairs < r.pairs / 2 and few.slope.mean(0)[-3] < 0.8 < few.slope.mean(0)[2]
     pid = np.repeat(np.arange(len(s.points)), np.diff(s.track_offsets))
     col = {}
     for i in range(len(s.cameras)):

@@ -241,34 +241,18 @@ def test_render_side_response_matches_the_reference_and_has_true_gradients():
 def test_brighton_response_from_the_training_tracks_predicts_the_held_out_photos_better():
     """On the real flight: the response fitted on the training photos' tracks predicts how a
     held-out photo's values differ from a training photo's at the same SfM point better than one
-    factor per photo (median error in log value), and compresses the highlights."""
-    import cv2
+    factor per photo (median error in log value; `bench/real_response.py`), and compresses the
+    highlights, also from a subsample of the photos."""
+    from bench.real_response import pair_errors, through
     from core.exposure import response_from_tracks
     from core.scene import load_scene
     s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=2)
-    test = set(s.test_indices(6))
-    r = response_from_tracks(s, sorted(test))
+    test = s.test_indices(6)
+    r = response_from_tracks(s, test)
     assert r is not None and r.pairs > 5000
     assert r.slope.mean(0)[-3] < 0.8 < r.slope.mean(0)[2]
-    few = response_from_tracks(s, sorted(test), max_photos=8, window=4)      # two runs of 4 photos
+    few = response_from_tracks(s, test, max_photos=8, window=4)      # two runs of 4 photos
     assert 1000 < few.pairs < r.pairs / 2 and few.slope.mean(0)[-3] < 0.8 < few.slope.mean(0)[2]
-    pid = np.repeat(np.arange(len(s.points)), np.diff(s.track_offsets))
-    col = {}
-    for i in range(len(s.cameras)):
-        sel = np.nonzero(s.track_cams == i)[0]
-        img = cv2.blur(s.image(i), (5, 5))
-        xy = np.clip(s.track_xy[sel].round().astype(int), 0, [s.cameras[i].width - 1, s.cameras[i].height - 1])
-        for p, c in zip(pid[sel], img[xy[:, 1], xy[:, 0]]):
-            col.setdefault(p, {})[i] = c
-    err_line, err_curve = [], []
-    for obs in col.values():
-        for t in test & set(obs):
-            for i in set(obs) - test:
-                gt, gi = s.gain(t), s.gain(i)
-                c = np.clip(obs[i], 0.02, 0.97)
-                if abs(np.log(gt / gi)) < 0.1 or not (0.02 < obs[t]).all() or not (obs[t] < 0.97).all():
-                    continue
-                err_line.append(np.abs(np.log(c * gt / gi / obs[t])))
-                err_curve.append(np.abs(np.log(r.at_exposure(r.to_median(c, gi), gt) / obs[t])))
-    assert len(err_line) > 500
-    assert np.median(err_curve) < 0.8 * np.median(err_line)          # 0.044 against 0.080
+    e = pair_errors(s, test, {"linear": lambda c, gi, gt: c * gt / gi, "curve": through(r)})
+    assert len(e["linear"]) > 1500
+    assert np.median(e["curve"]) < 0.8 * np.median(e["linear"])          # 0.044 against 0.080

@@ -6,9 +6,12 @@ their mean colours over the shared pixels is regressed on the log ratio of their
 (through the origin). A slope of 1 per channel says one factor per photo explains the
 differences; the same regression per brightness bin (luma of 9x9-pixel means, the two photos'
 geometric mean) shows the camera's tone curve (1 everywhere would be a straight line). Prints one
-JSON line per channel and per bin.
+JSON line per channel and per bin. With `--moves`, also how well each way of moving a value to
+another exposure (`bench/real_response.py`'s: ignored, one factor, the run's plan's response,
+the warp bins' curve) predicts the first photo's 9x9-pixel means from the warped second's: one
+line per way, the PSNR pooled over all pairs' shared pixels (every pixel, not only SfM points).
 
-    .venv/bin/python bench/real_exposure.py /tmp/giga_real/ex3000"""
+    .venv/bin/python bench/real_exposure.py /tmp/giga_real/ex3000 [--moves]"""
 from __future__ import annotations
 
 import argparse
@@ -44,6 +47,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path, help="a run folder of bench/real.py")
     ap.add_argument("--overlap", type=float, default=0.3)
+    ap.add_argument("--moves", action="store_true", help="score the ways of moving values between exposures")
     a = ap.parse_args(argv)
     cfg = load_config(a.run / "config.yaml")
     scene, plan = scene_from_config(cfg), load_plan(a.run)
@@ -54,6 +58,15 @@ def main(argv=None):
     test = set(scene.test_indices(cfg.scene.test_every))
     views = plan_views(scene, plan, [i for i in range(len(scene.cameras)) if i not in test])
     xs, ys, binned = [], [], {k: ([], []) for k in range(len(BINS) - 1)}
+    moves = {}
+    if a.moves:
+        from real_response import through, warp_curve
+        r = plan.tone() or __import__("core.exposure", fromlist=["response_from_tracks"]).response_from_tracks(
+            scene, sorted(test))
+        moves = {"ignore": lambda c, gi, gt: c, "linear": lambda c, gi, gt: c * gt / gi,
+                 "exif (tracks' response)": through(r), "warp bins' curve": through(warp_curve())}
+    sq = {k: 0.0 for k in moves}
+    count = 0
     for v in views:
         with torch.no_grad():
             depth = merged.render(v).depth[..., 0].numpy()
@@ -69,6 +82,12 @@ def main(argv=None):
             lx = float(np.log(exposure[v.index] / exposure[t.index]))
             xs.append(lx)
             ys.append(np.log(gt[ok].mean(0) / w[ok].mean(0)))
+            if moves:
+                inner = cv2.erode(ok.astype(np.uint8), np.ones((11, 11), np.uint8)) > 0     # no blur past the frame
+                gb, wb = cv2.blur(gt, (9, 9))[inner], np.clip(cv2.blur(w, (9, 9))[inner], 0.02, 1.0)
+                for k, move in moves.items():
+                    sq[k] += float(((move(wb, exposure[t.index], exposure[v.index]) - gb) ** 2).sum())
+                count += int(inner.sum()) * 3
             la, lb = cv2.blur(gt.mean(-1), (9, 9)), cv2.blur(w.mean(-1), (9, 9))
             mid = np.sqrt(np.clip(la * lb, 1e-6, None))
             for k in binned:
@@ -79,6 +98,9 @@ def main(argv=None):
     xs, ys = np.array(xs), np.array(ys)
     for c, name in enumerate("RGB"):
         print(json.dumps({"case": "brighton_exposure", "run": a.run.name, "channel": name, **fit(xs, ys[:, c])}))
+    for k, e in sq.items():
+        print(json.dumps({"case": "brighton_exposure_moves", "run": a.run.name, "move": k, "pairs": int(len(xs)),
+                          "psnr": round(float(-10 * np.log10(e / max(count, 1))), 3)}))
     for k, (x, y) in binned.items():
         if len(x) >= 10:
             print(json.dumps({"case": "brighton_exposure", "run": a.run.name,

@@ -61,19 +61,28 @@ def through(r):
     return lambda c, gi, gt: r.at_exposure(r.to_median(c, gi), gt)
 
 
+WARP_SLOPES = "0.15:1.265,0.25:1.645,0.375:1.283,0.525:0.892,0.8:0.55"
+
+
+def warp_curve(slopes: str = WARP_SLOPES):
+    """A response with one slope for all channels, through the luma:slope pairs."""
+    from core.exposure import LEVELS, Response
+    at, sl = zip(*[(float(x), float(y)) for x, y in (p.split(":") for p in slopes.split(","))])
+    return Response(np.tile(np.interp(np.log(LEVELS), np.log(at), sl), (3, 1)))
+
+
 def main(argv=None):
-    from core.exposure import LEVELS, Response, response_from_tracks
+    from core.exposure import response_from_tracks
     from core.scene import load_scene
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--test-every", type=int, default=6)
-    ap.add_argument("--warp-slopes", default="0.15:1.265,0.25:1.645,0.375:1.283,0.525:0.892,0.8:0.55",
+    ap.add_argument("--warp-slopes", default=WARP_SLOPES,
                     help="luma:slope pairs (bench/results/real_exposure.jsonl, ex3000's bins)")
     a = ap.parse_args(argv)
     s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=2)
     test = s.test_indices(a.test_every)
     r = response_from_tracks(s, test)
-    at, sl = zip(*[(float(x), float(y)) for x, y in (p.split(":") for p in a.warp_slopes.split(","))])
-    warp = Response(np.tile(np.interp(np.log(LEVELS), np.log(at), sl), (3, 1)))
+    warp = warp_curve(a.warp_slopes)
     moves = {"ignore": lambda c, gi, gt: c, "linear": lambda c, gi, gt: c * gt / gi,
              "exif (tracks' response)": through(r), "warp bins' curve": through(warp)}
     for k, e in pair_errors(s, test, moves).items():

@@ -189,8 +189,9 @@ def background_colour(setting, scene: "Scene", indices, max_photos: int = 32, re
     the mean colour of the photos `indices` (masked pixels left out),
     over at most `max_photos` of them evenly spaced: where no photo taught the model anything
     (the ground past a survey's edge, sky), the photos' average is the constant that errs least,
-    and 32 photos pin it to well under 1 % whatever the survey's size. At the survey's exposure:
-    renders multiply it by their photo's, with the model."""
+    and 32 photos pin it to well under 1 % whatever the survey's size. At the survey's exposure
+    (through the camera's `response`, `core.exposure.at_median`): renders move it to their
+    photo's, with the model."""
     from .exposure import at_median
     if setting == "black":
         return None

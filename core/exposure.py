@@ -177,7 +177,8 @@ def response_from_tracks(scene, exclude=(), max_photos: int = 96, window: int = 
     flight) spread evenly over the survey, so the cost stays one pass over ~100 photos."""
     import cv2
     n = len(scene.cameras)
-    keep = [i for i in range(n) if i not in set(exclude)]
+    held = set(exclude)
+    keep = [i for i in range(n) if i not in held]
     if len(keep) > max_photos:
         starts = np.linspace(0, len(keep) - window, max_photos // window).round().astype(int)
         keep = sorted({keep[s + j] for s in starts for j in range(window)})

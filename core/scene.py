@@ -206,8 +206,8 @@ def background_colour(setting, scene: "Scene", indices, max_photos: int = 32, re
         img, m = scene.image_u8(i), scene.mask_u8(i)
         px = img.reshape(-1, 3) if m is None else img[m > 0]
         g = scene.gain(i)
-        sums += (px.sum(0, dtype=np.float64) / g if response is None or g == 1.0 else
-                 255.0 * at_median(px / 255.0, g, response).sum(0))      # at the survey's exposure
+        sums += (px.sum(0, dtype=np.float64) / g if response is None else     # at the survey's exposure
+                 255.0 * at_median(px / 255.0, g, response).sum(0))
         count += len(px)
     return (sums / max(count, 1) / 255.0).astype(np.float32) if count else None
 

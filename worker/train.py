@@ -59,7 +59,7 @@ def aligned_views(scene, T: np.ndarray, indices, device=None, response=None) -> 
     camera's `response` (`core.exposure.Response`; None: one factor). `plan_views` takes both
     from a plan."""
     Ti = np.linalg.inv(T)
-    tone = None if response is None else Tone(response)
+    tone = None if response is None else Tone(response, device)     # one copy, shared by the views
     out = []
     for i in indices:
         c = scene.cameras[i]

@@ -7,7 +7,8 @@ on the Brighton Beach drone flight, then what a user would look at.
 
 Both give 400x225 training images (the issue's `downscale: 4` of the 1600x900 flight). Prints one
 JSON line per test view (PSNR, SSIM, the fraction of the image that renders black or flat where
-the photo is textured) and one summary line (test and train PSNR, times), and writes the test
+the photo is textured, and the share and PSNR of the pixels seen by 0, 1, 2, 3 or 4+ training
+photos) and one summary line (test and train PSNR, times), and writes the test
 renders next to their photos, with the bad pixels in red, to bench/results/real_<tag>.png."""
 from __future__ import annotations
 
@@ -44,11 +45,11 @@ def bad_pixels(render: np.ndarray, photo: np.ndarray) -> dict:
             "bad_frac": float((black | flat).mean())}
 
 
-def seen_by_training(scene, test_index: int, train_idx, depth: np.ndarray) -> np.ndarray:
-    """[H,W] bool: the test view's pixels whose surface point some training photo sees (inside its
-    frame). The surface point is the render's depth where it has one, else the ground plane fitted
-    to the SfM points. Pixels no training photo sees are extrapolation: nothing can be learned
-    there, so they are scored apart."""
+def views_seeing(scene, test_index: int, train_idx, depth: np.ndarray) -> np.ndarray:
+    """[H,W] int: how many training photos see (frame) each pixel's surface point of the test
+    view. The surface point is the render's depth where it has one, else the ground plane fitted
+    to the SfM points. A point one photo sees has no parallax to place it: how well a held-out
+    pixel can be drawn depends first on this count."""
     P = scene.points
     c0 = P.mean(0)
     n = np.linalg.svd(P - c0, full_matrices=False)[2][2]
@@ -61,12 +62,45 @@ def seen_by_training(scene, test_index: int, train_idx, depth: np.ndarray) -> np
     z = depth.reshape(-1)
     lam = np.where(z > 0, z, lam)
     X = cam.center + lam[:, None] * dw
-    seen = np.zeros(len(X), bool)
+    count = np.zeros(len(X), np.int32)
     for j in train_idx:
         uv, zc = scene.cameras[j].project(X)
         cj = scene.cameras[j]
-        seen |= (zc > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cj.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cj.height)
-    return seen.reshape(H, W)
+        count += (zc > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cj.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cj.height)
+    return count.reshape(H, W)
+
+
+def seen_by_training(scene, test_index: int, train_idx, depth: np.ndarray) -> np.ndarray:
+    """[H,W] bool: the test view's pixels whose surface point some training photo sees (inside its
+    frame). Pixels no training photo sees are extrapolation: nothing can be learned there, so they
+    are scored apart."""
+    return views_seeing(scene, test_index, train_idx, depth) > 0
+
+
+VIEW_BINS = ("0", "1", "2", "3", "4+")
+
+
+def by_views(render: np.ndarray, photo: np.ndarray, count: np.ndarray) -> dict:
+    """Share of the image and squared error per number of training photos that see a pixel
+    (0, 1, 2, 3, 4 or more): {bin: [fraction, mse]}; `pooled_by_views` turns them into PSNR."""
+    err = ((render.astype(np.float64) - photo) ** 2).mean(-1)
+    out = {}
+    for k, b in enumerate(VIEW_BINS):
+        m = count >= 4 if b == "4+" else count == k
+        out[b] = [float(m.mean()), float(err[m].mean()) if m.any() else None]
+    return out
+
+
+def pooled_by_views(bins: list[dict]) -> dict:
+    """{bin: {"frac", "psnr"}} over several views' `by_views`, their pixels pooled."""
+    out = {}
+    for b in VIEW_BINS:
+        fr = [x[b][0] for x in bins]
+        se = sum(f * e for f, e in ((x[b][0], x[b][1]) for x in bins) if e is not None)
+        n = sum(fr)
+        out[b] = {"frac": round(n / len(bins), 3),
+                  "psnr": round(float(-10 * np.log10(max(se / n, 1e-12))), 2) if n > 0 else None}
+    return out
 
 
 def psnr_np(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> float | None:
@@ -229,12 +263,13 @@ def main(argv=None) -> dict:
     test = scene.test_indices(cfg.scene.test_every)
     train = [i for i in range(len(scene.cameras)) if i not in set(test)]
     renders = render_all(cfg, scene, plan, run, range(len(scene.cameras)))
-    rows, lines = [], []
+    rows, lines, bins = [], [], []
     for i in test:
         name = scene.cameras[i].name
         photo, (render, depth) = scene.image(i), renders[i]
         bad = bad_pixels(render.astype(np.float32), photo)
-        seen = seen_by_training(scene, i, train, depth)
+        count = views_seeing(scene, i, train, depth)
+        seen = count > 0
         bad["seen"] = seen
         bad["psnr"] = m["views"][name]["psnr"]
         rows.append((name, photo, render, bad))
@@ -246,6 +281,9 @@ def main(argv=None) -> dict:
                 "black_frac": round(bad["black_frac"], 4), "flat_frac": round(bad["flat_frac"], 4),
                 "bad_frac_seen": round(float(((bad["black"] | bad["flat"]) & seen).sum() / max(seen.sum(), 1)), 4),
                 "exposure": exposure_matched(render.astype(np.float32), photo)}
+        bins.append(by_views(render, photo, count))
+        line["by_views"] = {b: {"frac": round(f, 3), "psnr": None if e is None else round(float(-10 * np.log10(max(e, 1e-12))), 2)}
+                            for b, (f, e) in bins[-1].items()}
         lines.append(line)
         print(json.dumps(line), flush=True)
     png = Path(args.results) / f"real_{args.tag}.png"
@@ -257,6 +295,7 @@ def main(argv=None) -> dict:
                "min_view_psnr": round(min(x["psnr"] for x in lines), 2),
                "test_psnr_seen": round(float(np.mean([10 * np.log10(1 / e) for e in seen_mse])), 2),
                "test_psnr_seen_pooled": round(float(-10 * np.log10(np.mean(seen_mse))), 2),
+               "test_by_views": pooled_by_views(bins),
                "train_psnr": round(float(np.mean(tr)), 2),
                "max_bad_frac": round(max(x["black_frac"] + x["flat_frac"] for x in lines), 4),
                "max_bad_frac_seen": round(max(x["bad_frac_seen"] for x in lines), 4),

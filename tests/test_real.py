@@ -41,6 +41,25 @@ def test_seen_by_training_is_what_the_other_photos_frame():
     assert far.mean() < strip.mean()
 
 
+def test_pixels_are_binned_by_the_training_photos_that_see_them():
+    from core.scene import load_scene
+    from bench.real import by_views, pooled_by_views, seen_by_training, views_seeing
+    s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=8)
+    H, W = s.cameras[17].height, s.cameras[17].width
+    no_depth = np.zeros((H, W))
+    count = views_seeing(s, 17, [16, 17], no_depth)
+    assert count.min() == 1 and np.array_equal(count == 2, seen_by_training(s, 17, [16], no_depth))
+    photo = np.full((H, W, 3), 0.5)
+    render = photo + np.where(count == 1, 0.1, 0.01)[..., None]       # 20 dB and 40 dB
+    b = by_views(render, photo, count)
+    assert b["0"] == [0.0, None] and b["3"][0] == 0 and b["4+"][0] == 0
+    assert abs(b["1"][0] + b["2"][0] - 1) < 1e-9 and 0 < b["2"][0] < 1
+    p = pooled_by_views([b, b])
+    assert p["1"]["psnr"] == 20.0 and p["2"]["psnr"] == 40.0 and p["0"]["psnr"] is None
+    assert p["2"]["frac"] == round(b["2"][0], 3)
+    half = by_views(photo + 0.1, photo, count)                         # a worse view pools in
+    assert 20 < pooled_by_views([b, half])["2"]["psnr"] < 40
+
 def test_exposure_matching_takes_out_a_gain_and_only_a_gain():
     """A render that is the photo at 0.8 / 0.9 / 1.1 exposure: matched on the left half, the right
     half scores as the photo itself; a render with the wrong texture gains (almost) nothing."""

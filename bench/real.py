@@ -78,6 +78,8 @@ def seen_by_training(scene, test_index: int, train_idx, depth: np.ndarray) -> np
 
 
 VIEW_BINS = ("0", "1", "2", "3", "4+")
+# the picture's colour per bin: none and one photo warm, four or more green
+COUNT_RGB = np.array([[0.85, 0.1, 0.1], [1.0, 0.55, 0.0], [1.0, 0.95, 0.2], [0.55, 0.9, 0.3], [0.1, 0.7, 0.25]])
 
 
 def by_views(render: np.ndarray, photo: np.ndarray, count: np.ndarray) -> dict:
@@ -145,7 +147,8 @@ def write_config(path: Path, out: Path, full: bool, iterations: int, sets: list[
 
 def picture(rows: list[tuple[str, np.ndarray, np.ndarray, dict]], dst: Path) -> None:
     """Photo | render | render with black (red) and flat (magenta) pixels and what no training
-    photo sees tinted cyan, one row per view."""
+    photo sees tinted cyan | (with `bad["count"]`) the photo tinted by how many training photos
+    see each pixel, one row per view."""
     import cv2
     out = []
     for name, photo, render, bad in rows:
@@ -154,10 +157,25 @@ def picture(rows: list[tuple[str, np.ndarray, np.ndarray, dict]], dst: Path) -> 
         marked[bad["flat"]] = (1, 0, 1)
         if "seen" in bad:                 # what no training photo sees: tinted cyan
             marked[~bad["seen"]] = 0.5 * marked[~bad["seen"]] + 0.5 * np.array([0, 1, 1])
-        row = np.concatenate([photo, render, marked], 1)
+        panels = [photo, render, marked]
+        if "count" in bad:
+            gray = (photo @ np.array([0.299, 0.587, 0.114]))[..., None]
+            panels.append(0.4 * gray + 0.6 * COUNT_RGB[np.minimum(bad["count"], 4)])
+        row = np.concatenate(panels, 1)
         img = (np.clip(row, 0, 1)[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
         cv2.putText(img, f"{name}  photo | render {bad['psnr']:.2f} dB | black/flat {100 * bad['bad_frac']:.1f} %",
                     (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        if "count" in bad:
+            x = 3 * photo.shape[1] + 6
+            cv2.putText(img, "training photos that see it:", (x, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                        (255, 255, 255), 1, cv2.LINE_AA)
+            for k, label in enumerate(VIEW_BINS):
+                c = tuple(int(255 * v) for v in COUNT_RGB[k][::-1])
+                # outlined (shifted black copies: readable on any tint), then the bin's colour
+                for dx, dy, colour in ((-1, 0, (0, 0, 0)), (1, 0, (0, 0, 0)), (0, -1, (0, 0, 0)), (0, 1, (0, 0, 0)),
+                                       (0, 0, c)):
+                    cv2.putText(img, label, (x + 36 * k + dx, 38 + dy), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 2,
+                                cv2.LINE_AA)
         out.append(img)
     dst.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(dst), np.concatenate(out, 0))
@@ -270,7 +288,7 @@ def main(argv=None) -> dict:
         bad = bad_pixels(render.astype(np.float32), photo)
         count = views_seeing(scene, i, train, depth)
         seen = count > 0
-        bad["seen"] = seen
+        bad["seen"], bad["count"] = seen, count
         bad["psnr"] = m["views"][name]["psnr"]
         rows.append((name, photo, render, bad))
         line = {"case": "brighton_test_view", "tag": args.tag, "view": name, "psnr": round(bad["psnr"], 2),

@@ -149,6 +149,11 @@ class TrainCfg(Strict):
     max_anchors: Optional[PosInt] = Field(None, description="cap on a block's anchors: growth stops there, "
                                           "keeping the largest gradients (default: 4 x the block's planned anchors)")
     grad_threshold: PosFloat = 0.0002
+    densify_min_views: PosFloat = Field(1.5, description="an offset may grow an anchor (an anchor may be "
+                                        "pruned) once it was rendered more often in a densification window "
+                                        "than this many training photos are (at most Scaffold-GS's 40 % of the "
+                                        "window): a survey sees each place in a few photos, and at 40 % nothing "
+                                        "seen by fewer than 6 of Brighton's 14 block photos could ever grow")
     prune_opacity: PosFloat = 0.005
     checkpoint_every: PosInt = 500
     log_every: PosInt = 50

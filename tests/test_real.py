@@ -108,6 +108,10 @@ def test_real_benchmark_short_run(tmp_path):
         assert 5 < v["psnr"] < 40 and 0 <= v["black_frac"] <= 1 and 0 <= v["unseen_frac"] < 0.5
         e = v["exposure"]          # the property itself: test_exposure_matching_takes_out_a_gain_and_only_a_gain
         assert len(e["gain"]) == 3 and all(g > 0 for g in e["gain"]) and 5 < e["psnr_right"] < 60
+        assert abs(sum(b["frac"] for b in v["by_views"].values()) - 1) < 0.01
+        assert abs(v["by_views"]["0"]["frac"] - v["unseen_frac"]) < 0.001
     assert lines[-1] == summary and summary["train_psnr"] > 5 and set(summary["train_s"]) == {"0", "1"}
+    pooled = summary["test_by_views"]
+    assert abs(pooled["0"]["frac"] - np.mean([v["unseen_frac"] for v in views])) < 0.002
     img = cv2.imread(summary["picture"])
-    assert img.shape == (3 * 112, 3 * 200, 3)
+    assert img.shape == (3 * 112, 4 * 200, 3)         # photo | render | marked | photos that see it

@@ -64,6 +64,40 @@ def test_grow_and_prune():
     assert info2["grown"] == 0 or [1.5, 0.5, 0.5] not in m.xyz.tolist()[n:]   # no duplicate anchor
 
 
+
+def test_a_place_few_photos_see_grows_and_prunes():
+    """In a survey each place is in a few of a block's photos. An offset seen in two photos'
+    renders of the window (15 of 100 iterations with 14 photos) is trusted by the photo-count
+    rule: it grows, and a transparent anchor seen as often is pruned. Scaffold-GS's 40 % of the
+    window would leave both alone."""
+    grown = {}
+    for rule in (None, 1.5 * 100 / 14):
+        m = model_at([[0.5, 0.5, 0.5], [5.5, 0.5, 0.5], [9.5, 9.5, 0.5]], [0, 0, 0])
+        with torch.no_grad():
+            m.offsets[0, 2] = torch.tensor([1.0, 0, 0])
+        opt = make_optimizer(m, None)
+        st = DensifyStats(3, 4)
+        st.denom[:] = 15; st.anchor_denom[:] = 15
+        st.grad[0, 2] = 15 * 1e-3
+        st.opacity[:] = 15 * 0.5
+        st.opacity[2] = 15 * 0.001
+        info = grow_and_prune(m, opt, st, LV, every=100, grad_threshold=2e-4, prune_opacity=0.005, min_anchors=1,
+                              min_seen=rule)
+        grown[rule is None] = info
+        assert ([1.5, 0.5, 0.5] in m.xyz.tolist()) == (rule is not None)
+    assert grown[True] == {"grown": 0, "pruned": 0, "anchors": 3}
+    assert grown[False]["grown"] >= 1 and grown[False]["pruned"] == 1
+
+
+def test_the_trust_rule_counts_the_blocks_photos(tiny_run, tmp_path):
+    from worker.train import BlockTrainer
+    cfg, scene, run = tiny_run
+    cfg.train.coverage = False
+    t = BlockTrainer(run / "plan", 0, scene, cfg, tmp_path / "b")
+    n = len(t.views)
+    assert t.min_seen == pytest.approx(min(0.4, 1.5 / n) * cfg.train.densify_every)
+
+
 @pytest.fixture()
 def tiny_run(tiny_scene, tmp_path):
     from core.config import load_config

@@ -64,15 +64,19 @@ def _not_in(keys: torch.Tensor, existing: torch.Tensor) -> torch.Tensor:
 @torch.no_grad()
 def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_threshold: float,
                    prune_opacity: float, min_anchors: int = 16, max_anchors: int | None = None,
-                   finest: Callable[[torch.Tensor], torch.Tensor] | None = None) -> dict:
+                   finest: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                   min_seen: float | None = None) -> dict:
     """One densification step. Returns counts of grown and pruned anchors. With `max_anchors`,
     growth fills only the room left below it, with the candidates of largest gradient.
     `finest(points [N,3]) -> [N]` is the finest level any training camera renders at those points:
     an anchor grown finer than that is never rendered, never trained and never pruned (it only
-    takes room under the cap), so none is grown there."""
+    takes room under the cap), so none is grown there. An offset's gradient (an anchor's opacity)
+    is trusted once it was seen in more than `min_seen` of the window's renders (default 40 % of
+    them, Scaffold-GS's rule)."""
     K, fork, v0 = levels.K, levels.fork, levels.v0
     A = model.num_anchors
-    ok = stats.denom > every * 0.4
+    min_seen = every * 0.4 if min_seen is None else min_seen
+    ok = stats.denom > min_seen
     mean_grad = torch.where(ok, stats.grad / stats.denom.clamp_min(1), torch.zeros_like(stats.grad))
     lev = model.level
     sc = torch.exp(model.scaling.data)
@@ -120,7 +124,7 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
     n_total = model.num_anchors
     seen = torch.zeros(n_total, device=stats.device); op = torch.zeros(n_total, device=stats.device)
     seen[:A] = stats.anchor_denom; op[:A] = stats.opacity
-    low = (seen > every * 0.4) & (op / seen.clamp_min(1) < prune_opacity)
+    low = (seen > min_seen) & (op / seen.clamp_min(1) < prune_opacity)
     if (n_total - low.sum()) < min_anchors:
         low[:] = False
     pruned = int(low.sum())

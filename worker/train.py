@@ -202,6 +202,9 @@ class BlockTrainer:
         views = plan_views(scene, self.plan, train_idx)
         self.nbrs = neighbours(views)
         self.views = [v.to(self.device) for v in views]
+        # renders of one photo in a densification window: each photo is drawn once per pass
+        per_photo = self.tc.densify_every / max(1, len(self.views))
+        self.min_seen = min(0.4 * self.tc.densify_every, self.tc.densify_min_views * per_photo)
         self._view_at = {v.index: v for v in self.views}
         self._has_far: dict[int, bool] = {}        # per training view: any far pixel?
         self._near: dict[int, torch.Tensor] = {}
@@ -398,7 +401,7 @@ class BlockTrainer:
         if self.d_from < it < self.d_until and it % tc.densify_every == 0:
             grow_and_prune(self.model, self.opt, self.stats, self.levels, tc.densify_every,
                            tc.grad_threshold, tc.prune_opacity, max_anchors=self.max_anchors,
-                           finest=self.finest_level)
+                           finest=self.finest_level, min_seen=self.min_seen)
             # holes left after the first half of densification get no more seeds: by then what
             # stays thin is semi-transparent canopy that growth and pruning shape, and seeding it
             # again only adds anchors (and render time)

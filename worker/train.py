@@ -202,9 +202,8 @@ class BlockTrainer:
         views = plan_views(scene, self.plan, train_idx)
         self.nbrs = neighbours(views)
         self.views = [v.to(self.device) for v in views]
-        # renders of one photo in a densification window: each photo is drawn once per pass
-        per_photo = self.tc.densify_every / max(1, len(self.views))
-        self.min_seen = min(0.4 * self.tc.densify_every, self.tc.densify_min_views * per_photo)
+        # each photo is drawn once a pass: a window renders it densify_every / photos times
+        self.min_seen = self.tc.densify_every * min(0.4, self.tc.densify_min_views / max(1, len(self.views)))
         self._view_at = {v.index: v for v in self.views}
         self._has_far: dict[int, bool] = {}        # per training view: any far pixel?
         self._near: dict[int, torch.Tensor] = {}

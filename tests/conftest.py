@@ -19,7 +19,11 @@ def write_config(path: Path, scene_dir: Path, out: Path, **over) -> Path:
                      "gt_mesh": str(scene_dir / "gt_mesh.ply"), "test_every": 5},
            "partition": {"cells": [2, 1]},
            "train": {"iterations": 40, "checkpoint_every": 10, "log_every": 10, "n_offsets": 4},
-           "cluster": {"workers": 2}, "output": str(out)}
+           "cluster": {"workers": 2}, "output": str(out),
+           # room for one TSDF grid: in a test process (Ray, torch, open3d loaded) the default 1.5 GB
+           # leaves tens of MB and the tiny scene's fusion splits into 50-150 tiles (3-4x the time);
+           # tiling has its own tests (test_merger, test_scale)
+           "merge": {"memory_budget_mb": 4000}}
     for k, v in over.items():
         cfg.setdefault(k, {}).update(v) if isinstance(v, dict) else cfg.__setitem__(k, v)
     path.write_text(yaml.safe_dump(cfg))

@@ -4,6 +4,7 @@ its default temp folder with that cluster and the job agent would not answer."""
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from conftest import ROOT, write_config
@@ -19,15 +20,38 @@ def _free_port():
     return p
 
 
-def _kill_started(temp_dir):
-    """Stop only the Ray processes this test started (they carry its temp dir)."""
+def _ray_pids():
     import psutil
+    out = []
+    for p in psutil.process_iter(["name", "cmdline"]):
+        try:
+            if "ray" in (p.info["name"] or "") or any("ray::" in a for a in (p.info["cmdline"] or [])):
+                out.append(p.pid)
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            pass
+    return out
+
+
+def _kill_started(temp_dir):
+    """Stop only the Ray processes this test started: those that carry its temp dir and their
+    children (the dashboard agent renames itself `ray::DashboardAgent`, so its command line no
+    longer names the folder; left behind, it spins a core for the rest of the suite)."""
+    import psutil
+    procs = {}
     for proc in psutil.process_iter(["cmdline"]):
         try:
             if any(str(temp_dir) in a for a in (proc.info["cmdline"] or [])):
-                proc.kill()
+                for p in [proc, *proc.children(recursive=True)]:
+                    procs[p.pid] = p
         except (psutil.NoSuchProcess, psutil.AccessDenied):
             pass
+    for p in procs.values():
+        try:
+            p.kill()
+        except psutil.NoSuchProcess:
+            pass
+    psutil.wait_procs(list(procs.values()), timeout=10)
+    return procs
 
 
 def test_submit_job_two_nodes(tiny_scene, tmp_path):
@@ -38,6 +62,7 @@ def test_submit_job_two_nodes(tiny_scene, tmp_path):
     port, dash = _free_port(), _free_port()
     env = {**os.environ, "RAY_AUTH_MODE": "token"}
     ray_bin = str(Path(PY).with_name("ray"))
+    before = set(_ray_pids())
     try:
         subprocess.run([ray_bin, "start", "--head", f"--port={port}", "--num-cpus=1", "--dashboard-host=127.0.0.1",
                         f"--dashboard-port={dash}", "--include-dashboard=true", "--disable-usage-stats",
@@ -62,3 +87,5 @@ def test_submit_job_two_nodes(tiny_scene, tmp_path):
         cur = Path("/tmp/ray/ray_current_cluster")      # `ray start` records itself here; undo ours
         if cur.exists() and f":{port}" in cur.read_text():
             cur.unlink()
+    time.sleep(1.0)
+    assert not set(_ray_pids()) - before, "Ray processes of this test outlive it"

@@ -98,7 +98,8 @@ def test_shipped_demo_config_runs_on_the_demo_scene(demo_scene_dir, tmp_path):
     os.symlink(demo_scene_dir, tmp_path / ".demo" / "scene")
     cfg = tmp_path / "configs" / "demo.yaml"
     assert cli("validate", cfg).returncode == 0
-    r = cli("run", cfg, "--set", "train.iterations=10", "--set", "partition.cells=[2,1]", "-q")
+    r = cli("run", cfg, "--set", "train.iterations=10", "--set", "partition.cells=[2,1]", "-q",
+            "--set", "merge.voxel=0.3")                # a coarse mesh: the config sets none of merge
     assert r.returncode == 0, r.stderr[-3000:]
     assert (tmp_path / "runs" / "demo" / "metrics.json").is_file()
 

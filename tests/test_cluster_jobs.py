@@ -2,6 +2,7 @@
 runs before any test that starts the session's Ray cluster: a second `ray start` node would share
 its default temp folder with that cluster and the job agent would not answer."""
 import os
+import secrets
 import subprocess
 import sys
 import time
@@ -60,15 +61,18 @@ def test_submit_job_two_nodes(tiny_scene, tmp_path):
     temp = Path("/tmp") / f"rt{os.getpid()}"      # Ray's socket paths must stay short
     shutil.rmtree(temp, ignore_errors=True)
     port, dash = _free_port(), _free_port()
-    env = {**os.environ, "RAY_AUTH_MODE": "token"}
+    # The cluster's token travels in RAY_AUTH_TOKEN, as the README tells users: on a fresh machine
+    # there is no ~/.ray/auth_token yet, and `ray start --head` refuses to start without a token.
+    env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+    env.pop("RAY_AUTH_TOKEN_PATH", None)
     ray_bin = str(Path(PY).with_name("ray"))
     before = set(_ray_pids())
     try:
-        subprocess.run([ray_bin, "start", "--head", f"--port={port}", "--num-cpus=1", "--dashboard-host=127.0.0.1",
-                        f"--dashboard-port={dash}", "--include-dashboard=true", "--disable-usage-stats",
-                        f"--temp-dir={temp}"], check=True, env=env, capture_output=True, timeout=120)
-        subprocess.run([ray_bin, "start", f"--address=127.0.0.1:{port}", "--num-cpus=1", "--disable-usage-stats"],
-                       check=True, env=env, capture_output=True, timeout=120)
+        for args in (["--head", f"--port={port}", "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}",
+                      "--include-dashboard=true", f"--temp-dir={temp}"], [f"--address=127.0.0.1:{port}"]):
+            r = subprocess.run([ray_bin, "start", *args, "--num-cpus=1", "--disable-usage-stats"], env=env,
+                               capture_output=True, text=True, timeout=120)
+            assert r.returncode == 0, f"ray start {args[0]}: " + r.stdout[-2000:] + r.stderr[-2000:]
         cfg = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run", train={"iterations": 40},
                            cluster={"workers": 2})
         r = subprocess.run(CLI + ["submit", str(cfg), "--address", f"http://127.0.0.1:{dash}"], cwd=ROOT, env=env,

@@ -90,6 +90,37 @@ def test_a_displaced_texture_scores_as_displaced_not_as_missing():
     assert best_shift_psnr(other, photo, inner) < psnr_where(moved, photo, inner) + 5
 
 
+def test_blend_ceiling_matches_a_direct_least_squares_fit_per_window():
+    """bench/real_ceiling.py's per-window blend: at an interior window its error is that of
+    numpy's least squares over the window's pixels; a photo that does not frame a window takes
+    no part there; the blend is never worse than one photo with a gain, and recovers an exact
+    mix; scored on held-out pixels it is worse than on the ones it was fitted to."""
+    from bench.real_ceiling import blend_error
+    g = np.random.default_rng(3)
+    H, W, win = 24, 28, 7
+    warps = [g.random((H, W, 3)).astype(np.float32) for _ in range(3)]
+    valid = [np.ones((H, W), bool) for _ in range(3)]
+    valid[2][:, : W // 2] = False
+    gt = (0.3 * warps[0] + 0.5 * warps[1] + 0.1 * g.random((H, W, 3))).astype(np.float32)
+    ones = np.ones((H, W), np.float32)
+    err, same, single = blend_error(warps, valid, gt, win, ones, ones)
+    assert np.array_equal(err, same) and (err <= single + 1e-5).all()
+    r = win // 2
+    for (y, x), photos in (((10, 5), [0, 1]), ((12, 20), [0, 1, 2])):
+        sl = np.s_[y - r:y + r + 1, x - r:x + r + 1]
+        X = np.stack([warps[i][sl].ravel() for i in photos], 1).astype(np.float64)
+        t = gt[sl].ravel().astype(np.float64)
+        w = np.linalg.lstsq(X, t, rcond=None)[0]
+        assert abs(err[y, x] - ((X @ w - t) ** 2).mean()) < 1e-5
+        one = min(((X[:, [i]] @ np.linalg.lstsq(X[:, [i]], t, rcond=None)[0] - t) ** 2).mean() for i in range(len(photos)))
+        assert abs(single[y, x] - one) < 1e-5
+    exact, _, _ = blend_error(warps, valid, 0.4 * warps[0] + 0.6 * warps[1], win, ones, ones)
+    assert exact.max() < 1e-6
+    half = ((np.add.outer(np.arange(H), np.arange(W)) % 2) == 0).astype(np.float32)
+    fitted, held, _ = blend_error(warps, valid, gt, win, half, 1 - half)
+    assert np.median(held) > np.median(fitted)
+
+
 def test_real_benchmark_short_run(tmp_path):
     """The benchmark end to end on the real flight at 200x112, 40 iterations: a JSON line per
     test view and a summary, the picture with one row per test view."""

@@ -1,0 +1,173 @@
+"""How high can a held-out Brighton view score from these training photos at all? (issue 13)
+
+`bench/real_depth.py` bounds what draws each pixel from *one* photo. A 3D model can do more: it
+can blend what several photos saw. This is a ceiling for that, chosen with the answer (a cheat
+twice over): per window (31x31 by default) one surface depth, the best of 41 in 0.6-1.4x the
+model's, and the best linear blend of every training photo that frames the whole window, warped
+through that depth, with the blend's weights fitted by least squares to the held-out photo
+itself (one weight a photo, shared by the channels: exposure and mixing, no colour invention).
+Beside it: the best single photo with one gain a window (what mixing adds), and the render itself
+with one gain a window (how much of its loss is local brightness rather than structure).
+Where no training photo frames a window the render's own error counts, so each view's figure is
+directly comparable with its test PSNR and with issue 13's targets (>= 22 dB on average, no
+view below 19). Prints one JSON line per view and a summary line.
+
+    .venv/bin/python bench/real_ceiling.py RUN [--data tests/data/brighton_beach] [--window 31]"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from bench.real_depth import view_rays, warp  # noqa: E402
+
+
+def db(mse: float) -> float:
+    return round(float(-10 * np.log10(max(mse, 1e-12))), 2)
+
+
+def blend_error(warps: list[np.ndarray], valid: list[np.ndarray], gt: np.ndarray, window: int,
+                fit: np.ndarray, score: np.ndarray, ridge: float = 1e-6
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per window (centred at each pixel): the least-squares blend sum_t w_t * warps[t] of the
+    photos valid there (weights shared by the channels) fitted on the pixels `fit` [H,W] marks,
+    and its mean squared error per channel on the fitted pixels and on those `score` marks
+    (inf where no photo is valid); with `score is fit` the blend is scored on what it was fitted
+    to. Third: the best single valid photo times one gain, fitted and scored on `fit`."""
+    import cv2
+    box = lambda x: cv2.blur(x.astype(np.float32), (window, window))
+    n = len(warps)
+    H, W = gt.shape[:2]
+    V = np.stack(valid, -1)                                   # [H,W,n] photo frames the whole window
+    any_v = V.any(-1)
+    mask2 = V[any_v][:, :, None] & V[any_v][:, None, :]
+    out = []
+    systems = []
+    for m in ((fit,) if score is fit else (fit, score)):
+        G = np.zeros((H, W, n, n), np.float32)
+        b = np.zeros((H, W, n), np.float32)
+        for i in range(n):
+            b[..., i] = box((warps[i] * gt).sum(-1) * m)
+            for j in range(i, n):
+                G[..., i, j] = G[..., j, i] = box((warps[i] * warps[j]).sum(-1) * m)
+        systems.append((G[any_v].astype(np.float64), b[any_v].astype(np.float64),
+                        box((gt * gt).sum(-1) * m)[any_v].astype(np.float64), box(m.astype(np.float32))[any_v]))
+    Gf, bf, _, _ = systems[0]
+    Vv = V[any_v]
+    # photos not valid in a window drop out of its system: identity rows, zero right-hand side
+    A = np.where(mask2, Gf, 0) + np.eye(n) * np.where(Vv, ridge, 1.0)[..., None]
+    w = np.linalg.solve(A, np.where(Vv, bf, 0)[..., None])[..., 0]
+    g2f, frac_f = systems[0][2], systems[0][3]
+    diag = np.maximum(np.einsum("kii->ki", Gf), 1e-12)
+    single = np.where(Vv, g2f[:, None] - np.where(Vv, bf, 0) ** 2 / diag, np.inf).min(-1)
+    single_err = np.full((H, W), np.inf, np.float32)
+    single_err[any_v] = np.maximum(single, 0) / 3 / np.maximum(frac_f, 1e-6)
+    for G, b, g2, frac in systems:
+        G, b = np.where(mask2, G, 0), np.where(Vv, b, 0)
+        res = g2 - 2 * (w * b).sum(-1) + np.einsum("ki,kij,kj->k", w, G, w)
+        err = np.full((H, W), np.inf, np.float32)
+        err[any_v] = np.maximum(res, 0) / 3 / np.maximum(frac, 1e-6)
+        out.append(err)
+    return out[0], out[-1], single_err
+
+
+def main(argv=None) -> list[dict]:
+    import cv2
+    import torch
+    from core.config import load_config
+    from core.scene import scene_from_config
+    from merger.merge import load_merged
+    from planner.plan import load_plan
+    from worker.train import plan_views
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", type=Path, help="a run folder of bench/real.py (or giga-orchestrate run)")
+    ap.add_argument("--window", type=int, default=31)
+    ap.add_argument("--depths", type=int, default=41, help="depth ratios tried in 0.6-1.4x the model's")
+    ap.add_argument("--cross", action="store_true", help="also fit on a checkerboard half of the "
+                    "pixels and score on the other (3x the time)")
+    ap.add_argument("--data", type=Path, help="read the flight from DATA/sparse/0 and DATA/images instead "
+                                              "of where the run's config says (a run made in another checkout)")
+    a = ap.parse_args(argv)
+    cfg = load_config(a.run / "config.yaml")
+    if a.data:
+        cfg.scene.colmap, cfg.scene.images = a.data / "sparse" / "0", a.data / "images"
+    scene, plan = scene_from_config(cfg), load_plan(a.run)
+    merged = load_merged(a.run / "merged" / "model.pt", cfg)
+    test = scene.test_indices(cfg.scene.test_every)
+    train = plan_views(scene, plan, [i for i in range(len(scene.cameras)) if i not in set(test)])
+    photos = {t.index: scene.image(t.index) for t in train}
+    ratios = np.linspace(0.6, 1.4, a.depths)
+    box = lambda x: cv2.blur(x.astype(np.float32), (a.window, a.window))
+    erode = lambda m: cv2.erode(m.astype(np.uint8), np.ones((a.window, a.window), np.uint8)) > 0
+    out = []
+    for v in plan_views(scene, plan, test):
+        with torch.no_grad():
+            r = merged.render(v)
+        render, depth = r.image.clamp(0, 1).numpy(), r.depth[..., 0].numpy()
+        depth = np.where(depth > 0, depth, np.median(depth[depth > 0]))
+        gt = scene.image(v.index)
+        rays_w, centre = view_rays(v)
+        render_err = box(((render - gt) ** 2).mean(-1))
+        # the render itself times one gain per window, fitted to the answer: how much of its loss
+        # is local brightness rather than structure
+        render_gain = np.maximum(box((gt * gt).sum(-1)) - box((render * gt).sum(-1)) ** 2
+                                 / np.maximum(box((render * render).sum(-1)), 1e-9), 0) / 3
+        H, W = depth.shape
+        A = ((np.add.outer(np.arange(H), np.arange(W)) % 2) == 0).astype(np.float32)   # a checkerboard
+        ones = np.ones_like(A)
+        inf = lambda: np.full(depth.shape, np.inf, np.float32)
+        best_in, best_single, fit_a, fit_b, test_a, test_b = inf(), inf(), inf(), inf(), inf(), inf()
+        for ratio in ratios:
+            warps, valid = [], []
+            for t in train:
+                w = warp(photos[t.index], t, rays_w, centre, depth * ratio)
+                ok = w[..., 0] >= 0
+                if not ok.any():
+                    continue
+                warps.append(np.where(ok[..., None], w, 0))
+                valid.append(erode(ok))
+            if not warps:
+                continue
+            e_blend, _, e_single = blend_error(warps, valid, gt, a.window, ones, ones)
+            best_in, best_single = np.minimum(best_in, e_blend), np.minimum(best_single, e_single)
+            # cross-validated: depth and weights chosen on one half of the pixels, scored on the other
+            for (fit, held), m in (((fit_a, test_a), A), ((fit_b, test_b), 1 - A)) if a.cross else ():
+                e_fit, e_test, _ = blend_error(warps, valid, gt, a.window, m, 1 - m)
+                up = e_fit < fit
+                fit[up], held[up] = e_fit[up], e_test[up]
+        covered = np.isfinite(best_in)
+        cross = (test_a + test_b) / 2
+        view = lambda e: db(float(np.where(covered, np.minimum(e, render_err), render_err).mean()))
+        line = {"case": "brighton_ceiling", "run": str(a.run), "view": scene.cameras[v.index].name,
+                "window": a.window, "covered": round(float(covered.mean()), 3),
+                "render_psnr": db(float(((render - gt) ** 2).mean())),
+                "render_psnr_covered": db(float(render_err[covered].mean())),
+                "render_gain_view_psnr": db(float(render_gain.mean())),
+                "blend_psnr_covered": db(float(best_in[covered].mean())),
+                "one_photo_gain_psnr_covered": db(float(best_single[covered].mean())),
+                # the whole view: the oracle where it has a window and beats the render, the render elsewhere
+                "ceiling_view_psnr": view(best_in), "one_photo_gain_view_psnr": view(best_single)}
+        if a.cross:
+            line |= {"blend_cross_psnr_covered": db(float(cross[covered].mean())),
+                     "ceiling_cross_view_psnr": view(cross)}
+        out.append(line)
+        print(json.dumps(line), flush=True)
+    kinds = ("ceiling", "one_photo_gain", "render_gain") + (("ceiling_cross",) if a.cross else ())
+    summary = {"case": "brighton_ceiling_summary", "run": str(a.run), "window": a.window,
+              
+               "render_psnr": round(float(np.mean([l["render_psnr"] for l in out])), 2),
+               **{f"{k}_psnr": round(float(np.mean([l[f"{k}_view_psnr"] for l in out])), 2)
+                  for k in kinds},
+               **{f"{k}_worst_view": min(l[f"{k}_view_psnr"] for l in out) for k in kinds}}
+    print(json.dumps(summary), flush=True)
+    return out + [summary]
+
+
+if __name__ == "__main__":
+    main()

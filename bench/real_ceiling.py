@@ -77,6 +77,23 @@ def blend_error(warps: list[np.ndarray], valid: list[np.ndarray], gt: np.ndarray
     return out[0], out[-1], single_err
 
 
+def draw_gain(rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]], dst: Path, stops: float = 0.5) -> None:
+    """photo | render | the render's local gain (log2 of the per-window gain that best brings it
+    to the photo; blue: the render too bright there, red: too dark, +-`stops` full scale), a row a view."""
+    import cv2
+    out = []
+    for name, photo, render, log2_gain in rows:
+        c = (np.clip((log2_gain + stops) / (2 * stops), 0, 1) * 255).astype(np.uint8)
+        gain = cv2.applyColorMap(c, cv2.COLORMAP_JET).astype(np.float32) / 255          # BGR
+        row = np.concatenate([photo[..., ::-1], render[..., ::-1], gain], 1)
+        img = (np.clip(row, 0, 1) * 255 + 0.5).astype(np.uint8)
+        cv2.putText(img, f"{name}  photo | render | render's local gain: blue too bright, red too dark "
+                    f"(+-{stops} stops)", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        out.append(img)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(dst), np.concatenate(out, 0))
+
+
 def main(argv=None) -> list[dict]:
     import cv2
     import torch
@@ -91,6 +108,7 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--depths", type=int, default=41, help="depth ratios tried in 0.6-1.4x the model's")
     ap.add_argument("--cross", action="store_true", help="also fit on a checkerboard half of the "
                     "pixels and score on the other (3x the time)")
+    ap.add_argument("--png", type=Path, help="draw photo | render | the render's local gain here")
     ap.add_argument("--data", type=Path, help="read the flight from DATA/sparse/0 and DATA/images instead "
                                               "of where the run's config says (a run made in another checkout)")
     a = ap.parse_args(argv)
@@ -105,7 +123,7 @@ def main(argv=None) -> list[dict]:
     ratios = np.linspace(0.6, 1.4, a.depths)
     box = lambda x: cv2.blur(x.astype(np.float32), (a.window, a.window))
     erode = lambda m: cv2.erode(m.astype(np.uint8), np.ones((a.window, a.window), np.uint8)) > 0
-    out = []
+    out, pictures = [], []
     for v in plan_views(scene, plan, test):
         with torch.no_grad():
             r = merged.render(v)
@@ -116,8 +134,9 @@ def main(argv=None) -> list[dict]:
         render_err = box(((render - gt) ** 2).mean(-1))
         # the render itself times one gain per window, fitted to the answer: how much of its loss
         # is local brightness rather than structure
-        render_gain = np.maximum(box((gt * gt).sum(-1)) - box((render * gt).sum(-1)) ** 2
-                                 / np.maximum(box((render * render).sum(-1)), 1e-9), 0) / 3
+        rg, rr = box((render * gt).sum(-1)), np.maximum(box((render * render).sum(-1)), 1e-9)
+        render_gain = np.maximum(box((gt * gt).sum(-1)) - rg ** 2 / rr, 0) / 3
+        pictures.append((scene.cameras[v.index].name, gt, render, np.log2(np.maximum(rg, 1e-9) / rr)))
         H, W = depth.shape
         A = ((np.add.outer(np.arange(H), np.arange(W)) % 2) == 0).astype(np.float32)   # a checkerboard
         ones = np.ones_like(A)
@@ -166,6 +185,8 @@ def main(argv=None) -> list[dict]:
                   for k in kinds},
                **{f"{k}_worst_view": min(l[f"{k}_view_psnr"] for l in out) for k in kinds}}
     print(json.dumps(summary), flush=True)
+    if a.png:
+        draw_gain(pictures, a.png)
     return out + [summary]
 
 

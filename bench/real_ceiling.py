@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.real_depth import view_rays, warp  # noqa: E402
+from bench.real_depth import load_run, run_args, view_rays, warp  # noqa: E402
 
 
 def db(mse: float) -> float:
@@ -97,34 +97,21 @@ def draw_gain(rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]], dst: P
 def main(argv=None) -> list[dict]:
     import cv2
     import torch
-    from core.config import load_config
-    from core.scene import scene_from_config
-    from merger.merge import load_merged
-    from planner.plan import load_plan
-    from worker.train import plan_views
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run", type=Path, help="a run folder of bench/real.py (or giga-orchestrate run)")
+    run_args(ap)
     ap.add_argument("--window", type=int, default=31)
     ap.add_argument("--depths", type=int, default=41, help="depth ratios tried in 0.6-1.4x the model's")
     ap.add_argument("--cross", action="store_true", help="also fit on a checkerboard half of the "
                     "pixels and score on the other (3x the time)")
     ap.add_argument("--png", type=Path, help="draw photo | render | the render's local gain here")
-    ap.add_argument("--data", type=Path, help="read the flight from DATA/sparse/0 and DATA/images instead "
-                                              "of where the run's config says (a run made in another checkout)")
     a = ap.parse_args(argv)
-    cfg = load_config(a.run / "config.yaml")
-    if a.data:
-        cfg.scene.colmap, cfg.scene.images = a.data / "sparse" / "0", a.data / "images"
-    scene, plan = scene_from_config(cfg), load_plan(a.run)
-    merged = load_merged(a.run / "merged" / "model.pt", cfg)
-    test = scene.test_indices(cfg.scene.test_every)
-    train = plan_views(scene, plan, [i for i in range(len(scene.cameras)) if i not in set(test)])
+    scene, plan, merged, tests, train = load_run(a)
     photos = {t.index: scene.image(t.index) for t in train}
     ratios = np.linspace(0.6, 1.4, a.depths)
     box = lambda x: cv2.blur(x.astype(np.float32), (a.window, a.window))
     erode = lambda m: cv2.erode(m.astype(np.uint8), np.ones((a.window, a.window), np.uint8)) > 0
     out, pictures = [], []
-    for v in plan_views(scene, plan, test):
+    for v in tests:
         with torch.no_grad():
             r = merged.render(v)
         render, depth = r.image.clamp(0, 1).numpy(), r.depth[..., 0].numpy()

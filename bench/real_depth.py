@@ -50,20 +50,20 @@ def warp(src: np.ndarray, src_view, rays_w: np.ndarray, centre: np.ndarray, dept
     return cv2.remap(src, u, v, cv2.INTER_LINEAR, borderValue=(outside, outside, outside))
 
 
-def main(argv=None):
-    import cv2
-    import torch
+def run_args(ap) -> None:
+    """The arguments naming a finished run: its folder, and where to read its flight from."""
+    ap.add_argument("run", type=Path, help="a run folder of bench/real.py (or giga-orchestrate run)")
+    ap.add_argument("--data", type=Path, help="read the flight from DATA/sparse/0 and DATA/images instead "
+                                              "of where the run's config says (a run made in another checkout)")
+
+
+def load_run(a):
+    """(scene, plan, merged model, held-out views, training views) of the run `a` names (`run_args`)."""
     from core.config import load_config
     from core.scene import scene_from_config
     from merger.merge import load_merged
     from planner.plan import load_plan
     from worker.train import plan_views
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run", type=Path, help="a run folder of bench/real.py (or giga-orchestrate run)")
-    ap.add_argument("--window", type=int, default=31)
-    ap.add_argument("--data", type=Path, help="read the flight from DATA/sparse/0 and DATA/images instead "
-                                              "of where the run's config says (a run made in another checkout)")
-    a = ap.parse_args(argv)
     cfg = load_config(a.run / "config.yaml")
     if a.data:
         cfg.scene.colmap, cfg.scene.images = a.data / "sparse" / "0", a.data / "images"
@@ -71,8 +71,19 @@ def main(argv=None):
     merged = load_merged(a.run / "merged" / "model.pt", cfg)
     test = scene.test_indices(cfg.scene.test_every)
     train = plan_views(scene, plan, [i for i in range(len(scene.cameras)) if i not in set(test)])
+    return scene, plan, merged, plan_views(scene, plan, test), train
+
+
+def main(argv=None):
+    import cv2
+    import torch
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    run_args(ap)
+    ap.add_argument("--window", type=int, default=31)
+    a = ap.parse_args(argv)
+    scene, plan, merged, tests, train = load_run(a)
     ratios = np.linspace(0.6, 1.4, 41)
-    for v in plan_views(scene, plan, test):
+    for v in tests:
         with torch.no_grad():
             depth = merged.render(v).depth[..., 0].numpy()
         depth = np.where(depth > 0, depth, np.median(depth[depth > 0]))

@@ -33,48 +33,42 @@ def db(mse: float) -> float:
 
 
 def blend_error(warps: list[np.ndarray], valid: list[np.ndarray], gt: np.ndarray, window: int,
-                fit: np.ndarray, score: np.ndarray, ridge: float = 1e-6
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                masks: list[np.ndarray], ridge: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
     """Per window (centred at each pixel): the least-squares blend sum_t w_t * warps[t] of the
-    photos valid there (weights shared by the channels) fitted on the pixels `fit` [H,W] marks,
-    and its mean squared error per channel on the fitted pixels and on those `score` marks
-    (inf where no photo is valid); with `score is fit` the blend is scored on what it was fitted
-    to. Third: the best single valid photo times one gain, fitted and scored on `fit`."""
+    photos valid there (weights shared by the channels), fitted on the pixels each of `masks`
+    [H,W] marks. Returns err [k,k,H,W], the blend fitted on masks[i] scored on masks[j] (mean
+    squared error per channel; inf where no photo is valid), and single [k,H,W], the best valid
+    photo times one gain, fitted and scored on masks[i]. Each mask's sums are made once."""
     import cv2
     box = lambda x: cv2.blur(x.astype(np.float32), (window, window))
-    n = len(warps)
+    n, k = len(warps), len(masks)
     H, W = gt.shape[:2]
     V = np.stack(valid, -1)                                   # [H,W,n] photo frames the whole window
     any_v = V.any(-1)
-    mask2 = V[any_v][:, :, None] & V[any_v][:, None, :]
-    out = []
-    systems = []
-    for m in ((fit,) if score is fit else (fit, score)):
-        G = np.zeros((H, W, n, n), np.float32)
-        b = np.zeros((H, W, n), np.float32)
-        for i in range(n):
-            b[..., i] = box((warps[i] * gt).sum(-1) * m)
-            for j in range(i, n):
-                G[..., i, j] = G[..., j, i] = box((warps[i] * warps[j]).sum(-1) * m)
-        systems.append((G[any_v].astype(np.float64), b[any_v].astype(np.float64),
-                        box((gt * gt).sum(-1) * m)[any_v].astype(np.float64), box(m.astype(np.float32))[any_v]))
-    Gf, bf, _, _ = systems[0]
     Vv = V[any_v]
-    # photos not valid in a window drop out of its system: identity rows, zero right-hand side
-    A = np.where(mask2, Gf, 0) + np.eye(n) * np.where(Vv, ridge, 1.0)[..., None]
-    w = np.linalg.solve(A, np.where(Vv, bf, 0)[..., None])[..., 0]
-    g2f, frac_f = systems[0][2], systems[0][3]
-    diag = np.maximum(np.einsum("kii->ki", Gf), 1e-12)
-    single = np.where(Vv, g2f[:, None] - np.where(Vv, bf, 0) ** 2 / diag, np.inf).min(-1)
-    single_err = np.full((H, W), np.inf, np.float32)
-    single_err[any_v] = np.maximum(single, 0) / 3 / np.maximum(frac_f, 1e-6)
-    for G, b, g2, frac in systems:
-        G, b = np.where(mask2, G, 0), np.where(Vv, b, 0)
-        res = g2 - 2 * (w * b).sum(-1) + np.einsum("ki,kij,kj->k", w, G, w)
-        err = np.full((H, W), np.inf, np.float32)
-        err[any_v] = np.maximum(res, 0) / 3 / np.maximum(frac, 1e-6)
-        out.append(err)
-    return out[0], out[-1], single_err
+    both = Vv[:, :, None] & Vv[:, None, :]
+    systems = []
+    for m in masks:
+        G = np.zeros((int(any_v.sum()), n, n))
+        b = np.zeros((int(any_v.sum()), n))
+        for i in range(n):
+            b[:, i] = box((warps[i] * gt).sum(-1) * m)[any_v]
+            for j in range(i, n):
+                G[:, i, j] = G[:, j, i] = box((warps[i] * warps[j]).sum(-1) * m)[any_v]
+        # photos not valid in a window drop out of its system
+        systems.append((np.where(both, G, 0), np.where(Vv, b, 0), box((gt * gt).sum(-1) * m)[any_v].astype(np.float64),
+                        np.maximum(box(m.astype(np.float32))[any_v], 1e-6)))
+    err = np.full((k, k, H, W), np.inf, np.float32)
+    single = np.full((k, H, W), np.inf, np.float32)
+    for i, (G, b, g2, frac) in enumerate(systems):
+        A = G + np.eye(n) * np.where(Vv, ridge, 1.0)[..., None]          # identity rows for the dropped
+        w = np.linalg.solve(A, b[..., None])[..., 0]
+        for j, (Gs, bs, g2s, fs) in enumerate(systems):
+            res = g2s - 2 * (w * bs).sum(-1) + np.einsum("ki,kij,kj->k", w, Gs, w)
+            err[i, j][any_v] = np.maximum(res, 0) / 3 / fs
+        one = np.where(Vv, g2[:, None] - b ** 2 / np.maximum(np.einsum("kii->ki", G), 1e-12), np.inf).min(-1)
+        single[i][any_v] = np.maximum(one, 0) / 3 / frac
+    return err, single
 
 
 def draw_gain(rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]], dst: Path, stops: float = 0.5) -> None:
@@ -102,7 +96,7 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--window", type=int, default=31)
     ap.add_argument("--depths", type=int, default=41, help="depth ratios tried in 0.6-1.4x the model's")
     ap.add_argument("--cross", action="store_true", help="also fit on a checkerboard half of the "
-                    "pixels and score on the other (3x the time)")
+                    "pixels and score on the other (about 2x the time)")
     ap.add_argument("--png", type=Path, help="draw photo | render | the render's local gain here")
     a = ap.parse_args(argv)
     scene, plan, merged, tests, train = load_run(a)
@@ -140,13 +134,14 @@ def main(argv=None) -> list[dict]:
                 valid.append(erode(ok))
             if not warps:
                 continue
-            e_blend, _, e_single = blend_error(warps, valid, gt, a.window, ones, ones)
-            best_in, best_single = np.minimum(best_in, e_blend), np.minimum(best_single, e_single)
-            # cross-validated: depth and weights chosen on one half of the pixels, scored on the other
-            for (fit, held), m in (((fit_a, test_a), A), ((fit_b, test_b), 1 - A)) if a.cross else ():
-                e_fit, e_test, _ = blend_error(warps, valid, gt, a.window, m, 1 - m)
-                up = e_fit < fit
-                fit[up], held[up] = e_fit[up], e_test[up]
+            err, single = blend_error(warps, valid, gt, a.window, [ones])
+            best_in, best_single = np.minimum(best_in, err[0, 0]), np.minimum(best_single, single[0])
+            if a.cross:
+                # cross-validated: depth and weights chosen on one half of the pixels, scored on the other
+                err, _ = blend_error(warps, valid, gt, a.window, [A, 1 - A])
+                for fit, held, i in ((fit_a, test_a, 0), (fit_b, test_b, 1)):
+                    up = err[i, i] < fit
+                    fit[up], held[up] = err[i, i][up], err[i, 1 - i][up]
         covered = np.isfinite(best_in)
         cross = (test_a + test_b) / 2
         view = lambda e: db(float(np.where(covered, np.minimum(e, render_err), render_err).mean()))
@@ -166,7 +161,6 @@ def main(argv=None) -> list[dict]:
         print(json.dumps(line), flush=True)
     kinds = ("ceiling", "one_photo_gain", "render_gain") + (("ceiling_cross",) if a.cross else ())
     summary = {"case": "brighton_ceiling_summary", "run": str(a.run), "window": a.window,
-              
                "render_psnr": round(float(np.mean([l["render_psnr"] for l in out])), 2),
                **{f"{k}_psnr": round(float(np.mean([l[f"{k}_view_psnr"] for l in out])), 2)
                   for k in kinds},

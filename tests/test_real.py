@@ -103,7 +103,8 @@ def test_blend_ceiling_matches_a_direct_least_squares_fit_per_window():
     valid[2][:, : W // 2] = False
     gt = (0.3 * warps[0] + 0.5 * warps[1] + 0.1 * g.random((H, W, 3))).astype(np.float32)
     ones = np.ones((H, W), np.float32)
-    err, same, single = blend_error(warps, valid, gt, win, ones, ones)
+    errs, singles = blend_error(warps, valid, gt, win, [ones, ones])
+    err, same, single = errs[0, 0], errs[0, 1], singles[0]
     assert np.array_equal(err, same) and (err <= single + 1e-5).all()
     r = win // 2
     for (y, x), photos in (((10, 5), [0, 1]), ((12, 20), [0, 1, 2])):
@@ -114,10 +115,11 @@ def test_blend_ceiling_matches_a_direct_least_squares_fit_per_window():
         assert abs(err[y, x] - ((X @ w - t) ** 2).mean()) < 1e-5
         one = min(((X[:, [i]] @ np.linalg.lstsq(X[:, [i]], t, rcond=None)[0] - t) ** 2).mean() for i in range(len(photos)))
         assert abs(single[y, x] - one) < 1e-5
-    exact, _, _ = blend_error(warps, valid, 0.4 * warps[0] + 0.6 * warps[1], win, ones, ones)
+    exact = blend_error(warps, valid, 0.4 * warps[0] + 0.6 * warps[1], win, [ones])[0][0, 0]
     assert exact.max() < 1e-6
     half = ((np.add.outer(np.arange(H), np.arange(W)) % 2) == 0).astype(np.float32)
-    fitted, held, _ = blend_error(warps, valid, gt, win, half, 1 - half)
+    halves = blend_error(warps, valid, gt, win, [half, 1 - half])[0]
+    fitted, held = halves[0, 0], halves[0, 1]
     assert np.median(held) > np.median(fitted)
 
 

@@ -54,7 +54,7 @@ def geometry(run: Path) -> dict:
     rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(gt))
     de, ne, dw, nw = [], [], [], []
     with torch.no_grad():
-        for v in plan_views(scene, plan, scene.test_indices(cfg.scene.test_every)):
+        for v in plan_views(scene, plan, scene.held_out(cfg.scene)):
             vm = v.viewmat.numpy().astype(np.float64)
             z, n = raycast_depth(rs, v.K.numpy().astype(np.float64), vm, v.width, v.height)
             out = merged.render(v)

@@ -210,7 +210,7 @@ def appearance_gains(cfg, scene, plan, run: Path) -> dict | None:
     if not cfg.train.appearance_dim:
         return None
     names = scene._name_to_idx()
-    test = set(scene.test_indices(cfg.scene.test_every))
+    test = set(scene.held_out(cfg.scene))
     shown, learned = [], []
     for b in plan.blocks:
         d = run / "blocks" / str(b.id)
@@ -278,7 +278,7 @@ def main(argv=None) -> dict:
         stage_eval(cfg, scene, plan, run, quiet=True)
     wall = time.perf_counter() - t0
     m = json.loads((run / "metrics.json").read_text())
-    test = scene.test_indices(cfg.scene.test_every)
+    test = scene.held_out(cfg.scene)
     train = [i for i in range(len(scene.cameras)) if i not in set(test)]
     renders = render_all(cfg, scene, plan, run, range(len(scene.cameras)))
     rows, lines, bins = [], [], []

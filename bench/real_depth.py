@@ -69,7 +69,7 @@ def load_run(a):
         cfg.scene.colmap, cfg.scene.images = a.data / "sparse" / "0", a.data / "images"
     scene, plan = scene_from_config(cfg), load_plan(a.run)
     merged = load_merged(a.run / "merged" / "model.pt", cfg)
-    test = scene.test_indices(cfg.scene.test_every)
+    test = scene.held_out(cfg.scene)
     train = plan_views(scene, plan, [i for i in range(len(scene.cameras)) if i not in set(test)])
     return scene, plan, merged, plan_views(scene, plan, test), train
 

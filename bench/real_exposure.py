@@ -55,7 +55,7 @@ def main(argv=None):
     exposure = relative_exposures([c.image_path for c in scene.cameras])     # whatever the run's setting
     if np.all(exposure == 1):
         sys.exit(f"{cfg.scene.images}: the photos record no EXIF exposure")
-    test = set(scene.test_indices(cfg.scene.test_every))
+    test = set(scene.held_out(cfg.scene))
     views = plan_views(scene, plan, [i for i in range(len(scene.cameras)) if i not in test])
     xs, ys, binned = [], [], {k: ([], []) for k in range(len(BINS) - 1)}
     moves = {}

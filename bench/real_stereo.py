@@ -39,7 +39,7 @@ def main():
     cfg = load_config(run / "config.yaml")
     scene, plan = scene_from_config(cfg), load_plan(run)
     merged = load_merged(run / "merged" / "model.pt", cfg)
-    test = scene.test_indices(cfg.scene.test_every)
+    test = scene.held_out(cfg.scene)
     tr_idx = [i for i in range(len(scene.cameras)) if i not in set(test)]
     train = plan_views(scene, plan, tr_idx)
     nb = neighbours(train)

@@ -65,7 +65,7 @@ def score(run: Path) -> dict:
         a, b = far_pixels(v, h), far_field(v, h, planned, cfg.train.coverage_cell)
         tot, far_all, far_left = tot + a.numel(), far_all + int(a.sum()), far_left + int(b.sum())
     views = []
-    for v in plan_views(scene, plan, scene.test_indices(cfg.scene.test_every)):
+    for v in plan_views(scene, plan, scene.held_out(cfg.scene)):
         gt = scene.image(v.index)
         with torch.no_grad():
             out = m.render(v).image.clamp(0, 1).numpy()

@@ -29,6 +29,10 @@ class SceneCfg(Strict):
     test_every: NonNegInt = Field(8, description="hold out the images whose index in name order is a multiple of k "
                                                   "(0, k, 2k, ...: the 3DGS / Mip-NeRF 360 convention); 0 = none; "
                                                   "1 is refused (it would hold out every image)")
+    test_images: Optional[list[str]] = Field(
+        None, description="hold out these images instead (names as in the COLMAP model, e.g. [DJI_0021.JPG]): "
+        "a split chosen by hand, say views inside the flight rather than at a strip's end; test_every is then "
+        "not used; [] = none")
     masks: Optional[Path] = Field(None, description="optional folder of per-image masks (COLMAP: <name>.png, "
                                   "or nerfstudio: <stem>.png; black = leave the pixel out of every loss "
                                   "and of the mesh)")
@@ -62,6 +66,14 @@ class SceneCfg(Strict):
     def _exposure_switch(cls, v):
         # YAML 1.1 reads `off` / `no` as false and `on` / `yes` as true
         return {False: "ignore", True: "exif"}.get(v, v) if isinstance(v, bool) else v
+
+    @field_validator("test_images")
+    @classmethod
+    def _names_once(cls, v):
+        if v is not None and len(set(v)) != len(v):
+            dup = sorted({n for n in v if v.count(n) > 1})
+            raise ValueError(f"names {', '.join(dup)} more than once")
+        return v
 
     @field_validator("test_every")
     @classmethod
@@ -240,8 +252,9 @@ class Config(Strict):
 # apart: raising it continues.
 STAGE_KEYS = {
     # the plan holds the camera's response, fitted on the training photos' tracks
-    "plan": ("scene.downscale", "scene.distorted", "partition.", "seed", "scene.exposure", "scene.test_every"),
-    "train": ("train.", "scene.test_every", "scene.downscale", "scene.distorted", "scene.masks", "scene.exposure",
+    "plan": ("scene.downscale", "scene.distorted", "partition.", "seed", "scene.exposure", "scene.test_every",
+             "scene.test_images"),
+    "train": ("train.", "scene.test_every", "scene.test_images", "scene.downscale", "scene.distorted", "scene.masks", "scene.exposure",
               "seed"),
     "merge": ("merge.", "scene.masks", "scene.background", "scene.exposure"),
 }

@@ -150,6 +150,22 @@ class Scene:
                 else np.ones(len(self.cameras))
         return float(self._gains[i])
 
+    def held_out(self, sc) -> list[int]:
+        """The held-out images of the config's scene section `sc` (a `core.config.SceneCfg`):
+        `test_images` by name where given, else every `test_every`-th (`test_indices`). A name the
+        model lacks, or a list that leaves nothing to train on, is an input error naming the key."""
+        if sc.test_images is None:
+            return self.test_indices(sc.test_every)
+        idx = self._name_to_idx()
+        missing = [n for n in sc.test_images if n not in idx]
+        if missing:
+            near = sorted(idx)[:3]
+            raise SceneError(f"scene.test_images: {', '.join(map(repr, missing))} not in the COLMAP model "
+                             f"({len(idx)} registered images, names such as {', '.join(near)})")
+        if len(sc.test_images) >= len(self.cameras):
+            raise SceneError("scene.test_images holds out every image and leaves nothing to train on")
+        return sorted(idx[n] for n in sc.test_images)
+
     def test_indices(self, every: int) -> list[int]:
         """Held-out images: index % every == 0 in name order, the 3DGS / Mip-NeRF 360 convention
         that published numbers use (the first image is always a test view)."""

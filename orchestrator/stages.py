@@ -39,7 +39,7 @@ def stage_plan(cfg, scene, run_dir: Path, force: bool = False, quiet: bool = Fal
         task = prog.add_task("planning: camera visibility", total=len(scene.cameras))
         p, arrays, extras = make_plan(scene, cfg.partition, h, seed=cfg.seed,
                                       progress=lambda i, n: prog.update(task, completed=i),
-                                      held_out=(scene.test_indices(cfg.scene.test_every)
+                                      held_out=(scene.held_out(cfg.scene)
                                                 if cfg.scene.exposure == "exif" else None))
     if p.response is not None:
         log.info("plan: %s", p.tone().describe())
@@ -140,7 +140,7 @@ def camera_tuples(views) -> list[tuple]:
 
 
 def training_indices(scene, cfg) -> list[int]:
-    test = set(scene.test_indices(cfg.scene.test_every))
+    test = set(scene.held_out(cfg.scene))
     return [i for i in range(len(scene.cameras)) if i not in test]
 
 
@@ -282,7 +282,7 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
     dev = driver_device(cfg)
     check_merged(run_dir, plan)
     merged = load_merged(run_dir / "merged" / "model.pt", cfg).to(dev)
-    test = scene.test_indices(cfg.scene.test_every)
+    test = scene.held_out(cfg.scene)
     views = plan_views(scene, plan, test, dev)
     per = {}
     with atomic_dir(run_dir / "eval") as tmp:

@@ -100,7 +100,7 @@ def test_merged_model_shows_the_backdrop_and_keeps_it_on_disk(tiny_scene, tmp_pa
     m = AnchorModel(torch.from_numpy(z["xyz"]).float()[:200], torch.from_numpy(z["level"].astype(np.int64))[:200],
                     torch.full((200,), 0.05), cfg.train.feat_dim, cfg.train.n_offsets)
     merged = Merged([(0, m)], plan.T, plan.lv(), bg, bd)
-    v = plan_views(scene, plan, scene.test_indices(cfg.scene.test_every))[0]
+    v = plan_views(scene, plan, scene.held_out(cfg.scene))[0]
     over, bare = merged.render(v), merged.render(v, background=None)
     a = over.alpha.numpy()
     np.testing.assert_allclose(over.image.numpy(), bare.image.numpy() + (1 - a) * bd.image(v).numpy(), atol=1e-5)

@@ -64,7 +64,7 @@ def test_exported_ply_in_a_plain_3dgs_render_scores_like_the_model(trained, tmp_
     from worker.train import plan_views
     cfg, scene, plan = trained
     merged = merge_blocks(cfg.output, cfg, plan)
-    test = scene.test_indices(cfg.scene.test_every)
+    test = scene.held_out(cfg.scene)
     assert test
     gt = {i: torch.from_numpy(scene.image(i)) for i in test}
     model = np.mean([psnr(merged.render(v).image, gt[v.index]) for v in plan_views(scene, plan, test)])
@@ -233,7 +233,7 @@ def test_merged_renders_over_the_background_and_keeps_it_on_disk(trained, tmp_pa
     np.testing.assert_allclose(bg, want, atol=1e-4)
     merged = merge_blocks(cfg.output, cfg, plan)
     merged.background = bg
-    v = plan_views(scene, plan, scene.test_indices(cfg.scene.test_every))[0]
+    v = plan_views(scene, plan, scene.held_out(cfg.scene))[0]
     over, black = merged.render(v), merged.render(v, background=None)
     a = over.alpha.numpy()
     np.testing.assert_allclose(over.image.numpy(), black.image.numpy() + (1 - a) * bg, atol=1e-5)

@@ -188,7 +188,7 @@ class BlockTrainer:
         self.device = torch.device(device) if device is not None else resolve_device(self.tc.device)
         if self.tc.threads:
             torch.set_num_threads(self.tc.threads)
-        test = set(scene.test_indices(cfg.scene.test_every))
+        test = set(scene.held_out(cfg.scene))
         names = scene._name_to_idx()
         cam_idx = [names[n] for n in self.block.cameras]
         train_idx = [i for i in cam_idx if i not in test] or cam_idx

@@ -173,3 +173,30 @@ def test_demo_on_a_fresh_clone_writes_the_small_scene_then_runs(tmp_path, monkey
     (a, kw), = calls
     assert a[0] == tmp_path / "configs" / "demo.yaml"
     assert not any(isinstance(v, OptionInfo) for v in [*a, *kw.values()]), kw
+
+
+def test_held_out_images_by_name():
+    """scene.test_images picks the held-out views by name (what the trainer leaves out and eval
+    scores); validate lists them; a name the model lacks, a repeated name or a list of every image
+    is one line naming the key, exit 2."""
+    from core.config import load_config, stage_of
+    from core.scene import scene_from_config
+    cfg_path = ROOT / "configs" / "brighton_beach.yaml"
+    names = ["DJI_0033.JPG", "DJI_0021.JPG"]
+    cfg = load_config(cfg_path, overrides=[f"scene.test_images=[{', '.join(names)}]"])
+    scene = scene_from_config(cfg, check_images=False)
+    held = scene.held_out(cfg.scene)
+    assert held == sorted(held) and [scene.cameras[i].name for i in held] == sorted(names)
+    every6 = scene.held_out(load_config(cfg_path).scene)              # the shipped split: test_every 6
+    assert [scene.cameras[i].name for i in every6] == ["DJI_0018.JPG", "DJI_0024.JPG", "DJI_0030.JPG"]
+    assert scene.held_out(load_config(cfg_path, overrides=["scene.test_images=[]"]).scene) == []
+    assert stage_of("scene.test_images") == "plan"                     # a new split redoes the work
+    r = runner.invoke(app, ["validate", str(cfg_path), "--no-decode", "--set", "scene.test_images=[DJI_0027.JPG]"])
+    assert r.exit_code == 0 and "held out for evaluation: 1 images (DJI_0027.JPG)" in r.output, r.output
+    bad = {"[DJI_0027.jpg]": ("scene.test_images", "'DJI_0027.jpg' not in the COLMAP model"),
+           "[DJI_0021.JPG, DJI_0021.JPG]": ("scene.test_images", "DJI_0021.JPG more than once"),
+           "[" + ", ".join(f"DJI_00{i}.JPG" for i in range(18, 36)) + "]": ("scene.test_images", "every image")}
+    for value, needles in bad.items():
+        r = runner.invoke(app, ["validate", str(cfg_path), "--no-decode", "--set", f"scene.test_images={value}"])
+        assert r.exit_code == 2 and "Traceback" not in r.output and len(r.output.strip().splitlines()) <= 3, r.output
+        assert all(n in r.output for n in needles), r.output

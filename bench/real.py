@@ -82,6 +82,12 @@ VIEW_BINS = ("0", "1", "2", "3", "4+")
 COUNT_RGB = np.array([[0.85, 0.1, 0.1], [1.0, 0.55, 0.0], [1.0, 0.95, 0.2], [0.55, 0.9, 0.3], [0.1, 0.7, 0.25]])
 
 
+def rounded(bins: dict) -> dict:
+    """`by_views` for a JSON line: {bin: {"frac", "psnr"}}."""
+    return {b: {"frac": round(f, 3), "psnr": None if e is None else round(float(-10 * np.log10(max(e, 1e-12))), 2)}
+            for b, (f, e) in bins.items()}
+
+
 def by_views(render: np.ndarray, photo: np.ndarray, count: np.ndarray) -> dict:
     """Share of the image and squared error per number of training photos that see a pixel
     (0, 1, 2, 3, 4 or more): {bin: [fraction, mse]}; `pooled_by_views` turns them into PSNR."""
@@ -91,6 +97,12 @@ def by_views(render: np.ndarray, photo: np.ndarray, count: np.ndarray) -> dict:
         m = count >= 4 if b == "4+" else count == k
         out[b] = [float(m.mean()), float(err[m].mean()) if m.any() else None]
     return out
+
+
+def textured(photo: np.ndarray) -> np.ndarray:
+    """[H,W] bool: the photo's textured pixels, 7x7 luma deviation over 0.05 (on Brighton the
+    forest: 55-59 % of the forest views; `bench/real_diagnose.py` uses the same cut)."""
+    return local_std(photo.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)) > 0.05
 
 
 def pooled_by_views(bins: list[dict]) -> dict:
@@ -281,7 +293,7 @@ def main(argv=None) -> dict:
     test = scene.held_out(cfg.scene)
     train = [i for i in range(len(scene.cameras)) if i not in set(test)]
     renders = render_all(cfg, scene, plan, run, range(len(scene.cameras)))
-    rows, lines, bins = [], [], []
+    rows, lines, bins, bins_tex = [], [], [], {}
     for i in test:
         name = scene.cameras[i].name
         photo, (render, depth) = scene.image(i), renders[i]
@@ -300,8 +312,14 @@ def main(argv=None) -> dict:
                 "bad_frac_seen": round(float(((bad["black"] | bad["flat"]) & seen).sum() / max(seen.sum(), 1)), 4),
                 "exposure": exposure_matched(render.astype(np.float32), photo)}
         bins.append(by_views(render, photo, count))
-        line["by_views"] = {b: {"frac": round(f, 3), "psnr": None if e is None else round(float(-10 * np.log10(max(e, 1e-12))), 2)}
-                            for b, (f, e) in bins[-1].items()}
+        line["by_views"] = rounded(bins[-1])
+        # the same bins over the textured pixels (the forest) and the rest: how many photos see a
+        # pixel and what it shows are not independent (the forest is where few photos see)
+        tex = textured(photo)
+        for part, sel in (("textured", tex), ("smooth", ~tex)):
+            split = by_views(render, photo, np.where(sel, count, -1))
+            bins_tex.setdefault(part, []).append(split)
+            line[f"by_views_{part}"] = rounded(split)
         lines.append(line)
         print(json.dumps(line), flush=True)
     png = Path(args.results) / f"real_{args.tag}.png"
@@ -314,6 +332,7 @@ def main(argv=None) -> dict:
                "test_psnr_seen": round(float(np.mean([10 * np.log10(1 / e) for e in seen_mse])), 2),
                "test_psnr_seen_pooled": round(float(-10 * np.log10(np.mean(seen_mse))), 2),
                "test_by_views": pooled_by_views(bins),
+               **{f"test_by_views_{part}": pooled_by_views(b) for part, b in bins_tex.items()},
                "train_psnr": round(float(np.mean(tr)), 2),
                "max_bad_frac": round(max(x["black_frac"] + x["flat_frac"] for x in lines), 4),
                "max_bad_frac_seen": round(max(x["bad_frac_seen"] for x in lines), 4),

@@ -60,6 +60,18 @@ def test_pixels_are_binned_by_the_training_photos_that_see_them():
     half = by_views(photo + 0.1, photo, count)                         # a worse view pools in
     assert 20 < pooled_by_views([b, half])["2"]["psnr"] < 40
 
+
+def test_textured_pixels_are_the_photos_texture():
+    """`textured`: the pixels whose 7x7 luma deviation passes 0.05 — a noisy half, not a flat one
+    nor a smooth ramp; what splits `by_views` into the forest and the rest."""
+    from bench.real import textured
+    rng = np.random.default_rng(0)
+    photo = np.zeros((60, 80, 3), np.float32)
+    photo[:, :40] = rng.uniform(0.2, 0.8, (60, 40, 1))                 # grey noise: textured
+    photo[:, 40:] = np.linspace(0.2, 0.8, 40)[None, :, None]           # a ramp: smooth
+    t = textured(photo)
+    assert t[:, :36].all() and not t[:, 44:].any()
+
 def test_exposure_matching_takes_out_a_gain_and_only_a_gain():
     """A render that is the photo at 0.8 / 0.9 / 1.1 exposure: matched on the left half, the right
     half scores as the photo itself; a render with the wrong texture gains (almost) nothing."""
@@ -143,8 +155,16 @@ def test_real_benchmark_short_run(tmp_path):
         assert len(e["gain"]) == 3 and all(g > 0 for g in e["gain"]) and 5 < e["psnr_right"] < 60
         assert abs(sum(b["frac"] for b in v["by_views"].values()) - 1) < 0.01
         assert abs(v["by_views"]["0"]["frac"] - v["unseen_frac"]) < 0.001
+        for b, whole in v["by_views"].items():       # textured and smooth pixels split each bin
+            parts = [v[f"by_views_{p}"][b] for p in ("textured", "smooth")]
+            assert abs(sum(x["frac"] for x in parts) - whole["frac"]) < 0.002
+            if whole["psnr"] is not None and all(x["frac"] > 0.01 for x in parts):
+                mse = sum(x["frac"] * 10 ** (-x["psnr"] / 10) for x in parts) / sum(x["frac"] for x in parts)
+                assert abs(-10 * np.log10(mse) - whole["psnr"]) < 0.05
     assert lines[-1] == summary and summary["train_psnr"] > 5 and set(summary["train_s"]) == {"0", "1"}
     pooled = summary["test_by_views"]
+    assert abs(sum(summary["test_by_views_textured"][b]["frac"] + summary["test_by_views_smooth"][b]["frac"]
+                   for b in pooled) - 1) < 0.01
     assert abs(pooled["0"]["frac"] - np.mean([v["unseen_frac"] for v in views])) < 0.002
     img = cv2.imread(summary["picture"])
     assert img.shape == (3 * 112, 4 * 200, 3)         # photo | render | marked | photos that see it

@@ -48,8 +48,9 @@ def bad_pixels(render: np.ndarray, photo: np.ndarray) -> dict:
 def views_seeing(scene, test_index: int, train_idx, depth: np.ndarray) -> np.ndarray:
     """[H,W] int: how many training photos see (frame) each pixel's surface point of the test
     view. The surface point is the render's depth where it has one, else the ground plane fitted
-    to the SfM points. A point one photo sees has no parallax to place it: how well a held-out
-    pixel can be drawn depends first on this count."""
+    to the SfM points. A point one photo sees has no parallax to place it; on Brighton the count
+    matters for smooth ground (27-30 dB where 4+ photos see), much less in the forest (18-22 dB
+    however many see: `textured`)."""
     P = scene.points
     c0 = P.mean(0)
     n = np.linalg.svd(P - c0, full_matrices=False)[2][2]

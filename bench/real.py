@@ -4,6 +4,8 @@ on the Brighton Beach drone flight, then what a user would look at.
     .venv/bin/python bench/real.py                          # repository copy (800x450), downscale 2
     .venv/bin/python bench/real.py --full                   # ../shared 1600x900 photos, downscale 4
     .venv/bin/python bench/real.py --set train.appearance_dim=0 --tag no_appearance
+    .venv/bin/python bench/real.py --set 'scene.test_images=[DJI_0021.JPG, DJI_0027.JPG, DJI_0033.JPG]' --tag mid3000
+                                                            # other held-out views (default: test_every 6)
 
 Both give 400x225 training images (the issue's `downscale: 4` of the 1600x900 flight). Prints one
 JSON line per test view (PSNR, SSIM, the fraction of the image that renders black or flat where

@@ -254,8 +254,8 @@ STAGE_KEYS = {
     # the plan holds the camera's response, fitted on the training photos' tracks
     "plan": ("scene.downscale", "scene.distorted", "partition.", "seed", "scene.exposure", "scene.test_every",
              "scene.test_images"),
-    "train": ("train.", "scene.test_every", "scene.test_images", "scene.downscale", "scene.distorted", "scene.masks", "scene.exposure",
-              "seed"),
+    "train": ("train.", "scene.test_every", "scene.test_images", "scene.downscale", "scene.distorted", "scene.masks",
+              "scene.exposure", "seed"),
     "merge": ("merge.", "scene.masks", "scene.background", "scene.exposure"),
 }
 NO_RESULT_KEYS = frozenset({"train.device", "train.threads", "train.log_every", "train.checkpoint_every",

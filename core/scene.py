@@ -493,4 +493,5 @@ def scene_from_config(cfg, check_images: bool = True, tracks: bool = True) -> Sc
     scene = load_scene(s.colmap, s.images, s.downscale, s.distorted, s.image_cache_mb, check_images, tracks,
                        s.masks)
     scene.use_exposure = s.exposure != "ignore"
+    scene.held_out(s)           # a scene.test_images name the model lacks fails here, before any work
     return scene

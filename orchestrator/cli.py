@@ -129,7 +129,6 @@ def validate(config: Path = typer.Argument(..., help="scene YAML"),
              decode: bool = typer.Option(True, help="also decode every image and check its size"),
              set_: list[str] = typer.Option([], "--set", help=SET_HELP)):
     """Check a scene YAML and the scene it points at; every error names its key/file. Exit 2 on error."""
-    from core.scene import SceneError
     cfg, scene = _load(config, overrides=set_)
     errors = []
     if decode:
@@ -139,16 +138,13 @@ def validate(config: Path = typer.Argument(..., help="scene YAML"),
     cells = cfg.partition.cells[0] * cfg.partition.cells[1]
     if cells > len(scene.cameras):
         errors.append(f"{config}: partition.cells: {cells} cells but only {len(scene.cameras)} cameras")
-    try:
-        held = scene.held_out(cfg.scene)
-    except SceneError as e:
-        errors.append(f"{config}: {e}")
     if errors:
         _fail("\n".join(errors))
     masks = sum(c.mask_path is not None for c in scene.cameras)
     typer.echo(f"{config}: OK ({len(scene.cameras)} cameras, {len(scene.points)} points"
                + (f", masks for {masks} of them" if cfg.scene.masks is not None else "") + ")")
     typer.echo(f"{config}: photo exposure: {scene.exposure_summary()}")
+    held = scene.held_out(cfg.scene)                   # its names were checked when the scene loaded
     names = [scene.cameras[i].name for i in held]
     typer.echo(f"{config}: held out for evaluation: {len(held)} images"
                + (f" ({', '.join(names[:6])}{', ...' if len(names) > 6 else ''})" if names else ""))

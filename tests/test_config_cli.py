@@ -175,7 +175,7 @@ def test_demo_on_a_fresh_clone_writes_the_small_scene_then_runs(tmp_path, monkey
     assert not any(isinstance(v, OptionInfo) for v in [*a, *kw.values()]), kw
 
 
-def test_held_out_images_by_name():
+def test_held_out_images_by_name(tmp_path):
     """scene.test_images picks the held-out views by name (what the trainer leaves out and eval
     scores); validate lists them; a name the model lacks, a repeated name or a list of every image
     is one line naming the key, exit 2."""
@@ -200,3 +200,6 @@ def test_held_out_images_by_name():
         r = runner.invoke(app, ["validate", str(cfg_path), "--no-decode", "--set", f"scene.test_images={value}"])
         assert r.exit_code == 2 and "Traceback" not in r.output and len(r.output.strip().splitlines()) <= 3, r.output
         assert all(n in r.output for n in needles), r.output
+    out = tmp_path / "run"                                # refused when the scene loads: no run folder
+    r = runner.invoke(app, ["plan", str(cfg_path), "--set", "scene.test_images=[DJI_0027.jpg]", "--set", f"output={out}"])
+    assert r.exit_code == 2 and "scene.test_images" in r.output and not out.exists(), r.output

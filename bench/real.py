@@ -104,7 +104,7 @@ def by_views(render: np.ndarray, photo: np.ndarray, count: np.ndarray) -> dict:
 
 def textured(photo: np.ndarray) -> np.ndarray:
     """[H,W] bool: the photo's textured pixels, 7x7 luma deviation over 0.05 (on Brighton the
-    forest: 55-59 % of the forest views; `bench/real_diagnose.py` uses the same cut)."""
+    forest: 55-59 % of the forest views; `bench/real_diagnose.py`'s forest too)."""
     return local_std(photo.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)) > 0.05
 
 

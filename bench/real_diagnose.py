@@ -50,7 +50,7 @@ def best_shift_psnr(render: np.ndarray, photo: np.ndarray, m: np.ndarray, r: int
 def main(argv=None) -> list[dict]:
     import cv2
     import torch
-    from bench.real import local_std, seen_by_training
+    from bench.real import seen_by_training, textured
     from core.config import load_config
     from core.scene import scene_from_config
     from merger.merge import load_merged
@@ -101,7 +101,7 @@ def main(argv=None) -> list[dict]:
             photo = scene.image(i).astype(np.float32)
             img, dep = render(v)
             seen = seen_by_training(scene, i, train, dep)
-            forest = seen & (local_std(photo @ np.array([0.299, 0.587, 0.114], np.float32)) > 0.05)
+            forest = seen & textured(photo)
             centres = torch.stack([views[j].center for j in train])
             nearest = centres[(centres - v.center).norm(dim=1).argmin()]
             blur = lambda x, s: cv2.GaussianBlur(x, (0, 0), s)

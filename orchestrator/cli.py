@@ -146,7 +146,7 @@ def validate(config: Path = typer.Argument(..., help="scene YAML"),
     typer.echo(f"{config}: photo exposure: {scene.exposure_summary()}")
     held = scene.held_out(cfg.scene)                   # its names were checked when the scene loaded
     names = [scene.cameras[i].name for i in held]
-    typer.echo(f"{config}: held out for evaluation: {len(held)} images"
+    typer.echo(f"{config}: held out for evaluation: {len(held)} image{'' if len(held) == 1 else 's'}"
                + (f" ({', '.join(names[:6])}{', ...' if len(names) > 6 else ''})" if names else ""))
     if cfg.scene.exposure == "exif" and decode:
         from core.exposure import response_from_tracks       # what the plan will hold

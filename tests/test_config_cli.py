@@ -192,7 +192,7 @@ def test_held_out_images_by_name(tmp_path):
     assert scene.held_out(load_config(cfg_path, overrides=["scene.test_images=[]"]).scene) == []
     assert stage_of("scene.test_images") == "plan"                     # a new split redoes the work
     r = runner.invoke(app, ["validate", str(cfg_path), "--no-decode", "--set", "scene.test_images=[DJI_0027.JPG]"])
-    assert r.exit_code == 0 and "held out for evaluation: 1 images (DJI_0027.JPG)" in r.output, r.output
+    assert r.exit_code == 0 and "held out for evaluation: 1 image (DJI_0027.JPG)" in r.output, r.output
     bad = {"[DJI_0027.jpg]": ("scene.test_images", "'DJI_0027.jpg' not in the COLMAP model"),
            "[DJI_0021.JPG, DJI_0021.JPG]": ("scene.test_images", "DJI_0021.JPG more than once"),
            "[" + ", ".join(f"DJI_00{i}.JPG" for i in range(18, 36)) + "]": ("scene.test_images", "every image")}

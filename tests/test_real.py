@@ -72,6 +72,7 @@ def test_textured_pixels_are_the_photos_texture():
     t = textured(photo)
     assert t[:, :36].all() and not t[:, 44:].any()
 
+
 def test_exposure_matching_takes_out_a_gain_and_only_a_gain():
     """A render that is the photo at 0.8 / 0.9 / 1.1 exposure: matched on the left half, the right
     half scores as the photo itself; a render with the wrong texture gains (almost) nothing."""

@@ -14,9 +14,9 @@ needs for Python 3.12 on x86_64 Linux, with exactly this command:
         pydantic-core typing-extensions annotated-types typing-inspection pyyaml \
         pytest pluggy iniconfig packaging
 """
+
 from __future__ import annotations
 
-import json
 import shutil
 import subprocess
 import sys
@@ -27,9 +27,25 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 BUNDLE = ROOT / "bench" / "gpu_bundle"
-WHEELS = ["gsplat==1.5.3", "jaxtyping", "wadler-lindig", "rich", "markdown-it-py", "mdurl", "pygments",
-          "pydantic", "pydantic-core", "typing-extensions", "annotated-types", "typing-inspection", "pyyaml",
-          "pytest", "pluggy", "iniconfig", "packaging"]
+WHEELS = [
+    "gsplat==1.5.3",
+    "jaxtyping",
+    "wadler-lindig",
+    "rich",
+    "markdown-it-py",
+    "mdurl",
+    "pygments",
+    "pydantic",
+    "pydantic-core",
+    "typing-extensions",
+    "annotated-types",
+    "typing-inspection",
+    "pyyaml",
+    "pytest",
+    "pluggy",
+    "iniconfig",
+    "packaging",
+]
 
 
 def pack(out: Path = BUNDLE, wheels: bool = True) -> Path:
@@ -37,6 +53,7 @@ def pack(out: Path = BUNDLE, wheels: bool = True) -> Path:
     from core.demo_scene import DemoSpec, write_demo_scene
     from core.scene import scene_from_config
     from orchestrator.stages import stage_plan
+
     scene_dir = ROOT / ".demo" / "scene"
     if not (scene_dir / "demo.json").exists():
         write_demo_scene(scene_dir, DemoSpec(seed=0))
@@ -48,19 +65,46 @@ def pack(out: Path = BUNDLE, wheels: bool = True) -> Path:
     shutil.rmtree(out / "images", ignore_errors=True)
     shutil.copytree(cfg.scene.images, out / "images")
     cams = scene.cameras
-    np.savez(out / "scene.npz", names=np.array([c.name for c in cams]), K=np.stack([c.K for c in cams]),
-             R=np.stack([c.R for c in cams]), t=np.stack([c.t for c in cams]),
-             wh=np.array([[c.width, c.height] for c in cams]), points=scene.points, colors=scene.colors,
-             track_offsets=scene.track_offsets, track_cams=scene.track_cams, track_xy=scene.track_xy)
+    np.savez(
+        out / "scene.npz",
+        names=np.array([c.name for c in cams]),
+        K=np.stack([c.K for c in cams]),
+        R=np.stack([c.R for c in cams]),
+        t=np.stack([c.t for c in cams]),
+        wh=np.array([[c.width, c.height] for c in cams]),
+        points=scene.points,
+        colors=scene.colors,
+        track_offsets=scene.track_offsets,
+        track_cams=scene.track_cams,
+        track_xy=scene.track_xy,
+    )
     cfg.output = out / "run"
     stage_plan(cfg, scene, cfg.output, quiet=True)
     (out / "config.json").write_text(cfg.model_dump_json(indent=1))
     if wheels:
         w = out / "wheels"
         w.mkdir(exist_ok=True)
-        subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--only-binary=:all:", "--python-version", "3.12",
-                        "--platform", "manylinux2014_x86_64", "--platform", "manylinux_2_28_x86_64", "--no-deps",
-                        "-d", str(w), *WHEELS], check=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "pip",
+                "download",
+                "-q",
+                "--only-binary=:all:",
+                "--python-version",
+                "3.12",
+                "--platform",
+                "manylinux2014_x86_64",
+                "--platform",
+                "manylinux_2_28_x86_64",
+                "--no-deps",
+                "-d",
+                str(w),
+                *WHEELS,
+            ],
+            check=True,
+        )
     size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     print(f"wrote {out} ({size / 2**20:.1f} MiB)")
     return out
@@ -70,14 +114,25 @@ def load_bundle(folder: Path = BUNDLE):
     """(config, scene) of a packed bundle, without pycolmap or Open3D."""
     from core.config import Config
     from core.scene import Camera, ImageCache, Scene
+
     folder = Path(folder)
     cfg = Config.model_validate_json((folder / "config.json").read_text())
     cfg.output = folder / "run"
     z = np.load(folder / "scene.npz")
-    cams = [Camera(str(n), K, R, t, int(w), int(h), folder / "images" / str(n))
-            for n, K, R, t, (w, h) in zip(z["names"], z["K"], z["R"], z["t"], z["wh"])]
-    scene = Scene(cams, z["points"], z["colors"], z["track_offsets"], z["track_cams"], z["track_xy"],
-                  ["PINHOLE"] * len(cams), ImageCache(cfg.scene.image_cache_mb))
+    cams = [
+        Camera(str(n), K, R, t, int(w), int(h), folder / "images" / str(n))
+        for n, K, R, t, (w, h) in zip(z["names"], z["K"], z["R"], z["t"], z["wh"])
+    ]
+    scene = Scene(
+        cams,
+        z["points"],
+        z["colors"],
+        z["track_offsets"],
+        z["track_cams"],
+        z["track_xy"],
+        ["PINHOLE"] * len(cams),
+        ImageCache(cfg.scene.image_cache_mb),
+    )
     scene._num_images = len(cams)
     return cfg, scene
 

@@ -9,6 +9,7 @@ multi-view losses every second iteration as in training, densification off so th
 on a textured plane seen by three nadir cameras, with about `--gaussians` decoded Gaussians: the
 paper's 4x-downscaled 4K aerial views. Imports nothing beyond torch, numpy, OpenCV, pydantic,
 PyYAML (and gsplat on CUDA)."""
+
 from __future__ import annotations
 
 import argparse
@@ -38,9 +39,10 @@ def _peak_mb(dev):
 def demo(args):
     from bench.gpu_bundle import load_bundle
     from worker.train import train_block
+
     cfg, scene = load_bundle(Path(args.bundle))
     cfg.train.iterations = args.iterations
-    cfg.train.checkpoint_every = 10 ** 9
+    cfg.train.checkpoint_every = 10**9
     dev = torch.device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -52,17 +54,32 @@ def demo(args):
     _sync(dev)
     dt = time.perf_counter() - t0
     shutil.rmtree(out, ignore_errors=True)
-    print(json.dumps({"bench": "demo_block", "device": r["device"], "block": args.block,
-                      "iterations": args.iterations, "seconds": round(dt, 1),
-                      "it_per_s": round(args.iterations / dt, 2), "peak_gpu_mb": _peak_mb(dev),
-                      "test_psnr": r["test_psnr"], "anchors": r["anchors"], "gaussians": r["gaussians"],
-                      "threads": torch.get_num_threads()}), flush=True)
+    print(
+        json.dumps(
+            {
+                "bench": "demo_block",
+                "device": r["device"],
+                "block": args.block,
+                "iterations": args.iterations,
+                "seconds": round(dt, 1),
+                "it_per_s": round(args.iterations / dt, 2),
+                "peak_gpu_mb": _peak_mb(dev),
+                "test_psnr": r["test_psnr"],
+                "anchors": r["anchors"],
+                "gaussians": r["gaussians"],
+                "threads": torch.get_num_threads(),
+            }
+        ),
+        flush=True,
+    )
 
 
 def synthetic_scene(folder: Path, W: int, H: int, n_anchors: int):
     """A textured plane (random blobs) under three nadir cameras; one SfM point per anchor."""
     import cv2
+
     from core.scene import Camera, ImageCache, Scene
+
     side = int(np.ceil(np.sqrt(n_anchors)))
     spacing = 0.1
     L = side * spacing
@@ -73,7 +90,7 @@ def synthetic_scene(folder: Path, W: int, H: int, n_anchors: int):
     h = 40.0
     f = 0.5 * W * h / (0.5 * L) * 0.95
     K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
-    R = np.diag([1.0, -1.0, -1.0])                 # looking down (-z), image y along -y
+    R = np.diag([1.0, -1.0, -1.0])  # looking down (-z), image y along -y
     cams = []
     folder.mkdir(parents=True, exist_ok=True)
     tex = cv2.GaussianBlur(g.integers(0, 255, (H, W, 3), dtype=np.uint8), (0, 0), 3)
@@ -99,17 +116,27 @@ def synthetic(args):
     from core.config import Config
     from orchestrator.stages import stage_plan
     from worker.train import BlockTrainer
+
     dev = torch.device(args.device)
     tmp = Path(tempfile.mkdtemp(prefix="giga-syn-"))
     try:
-        n_anchors = int(args.gaussians / (0.5 * 10))          # about half of the 10 offsets decode
+        n_anchors = int(args.gaussians / (0.5 * 10))  # about half of the 10 offsets decode
         scene, spacing = synthetic_scene(tmp / "images", args.width, args.height, n_anchors)
-        cfg = Config.model_validate({
-            "scene": {"colmap": str(tmp), "images": str(tmp / "images"), "test_every": 0},
-            "partition": {"cells": [1, 1], "levels": 1, "v0": spacing},
-            "train": {"iterations": args.iterations, "densify_from": 0.0, "densify_until": 0.0,
-                      "local_from": 0.0, "multiview_from": 0.0, "flatten_from": 0.0},
-            "output": str(tmp / "run")})
+        cfg = Config.model_validate(
+            {
+                "scene": {"colmap": str(tmp), "images": str(tmp / "images"), "test_every": 0},
+                "partition": {"cells": [1, 1], "levels": 1, "v0": spacing},
+                "train": {
+                    "iterations": args.iterations,
+                    "densify_from": 0.0,
+                    "densify_until": 0.0,
+                    "local_from": 0.0,
+                    "multiview_from": 0.0,
+                    "flatten_from": 0.0,
+                },
+                "output": str(tmp / "run"),
+            }
+        )
         stage_plan(cfg, scene, cfg.output, quiet=True)
         t = BlockTrainer(cfg.output / "plan", 0, scene, cfg, tmp / "blk", device=dev)
         warm = min(5, args.iterations // 2)
@@ -125,11 +152,25 @@ def synthetic(args):
         _sync(dev)
         dt = time.perf_counter() - t0
         n = args.iterations - warm
-        print(json.dumps({"bench": "synthetic_iteration", "device": str(dev), "width": args.width,
-                          "height": args.height, "gaussians": int(t._last[2]), "anchors": t.model.num_anchors,
-                          "iterations": n, "it_per_s": round(n / dt, 2), "ms_per_it": round(dt / n * 1e3, 1),
-                          "multiview_iterations": mv, "peak_gpu_mb": _peak_mb(dev),
-                          "hours_for_120k": round(120000 / (n / dt) / 3600, 2)}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "bench": "synthetic_iteration",
+                    "device": str(dev),
+                    "width": args.width,
+                    "height": args.height,
+                    "gaussians": int(t._last[2]),
+                    "anchors": t.model.num_anchors,
+                    "iterations": n,
+                    "it_per_s": round(n / dt, 2),
+                    "ms_per_it": round(dt / n * 1e3, 1),
+                    "multiview_iterations": mv,
+                    "peak_gpu_mb": _peak_mb(dev),
+                    "hours_for_120k": round(120000 / (n / dt) / 3600, 2),
+                }
+            ),
+            flush=True,
+        )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -139,6 +180,7 @@ def roundtrip(args):
     from bench.gpu_bundle import load_bundle
     from worker.checkpoint import load
     from worker.train import train_block
+
     cfg, scene = load_bundle(Path(args.bundle))
     cfg.train.iterations, cfg.train.checkpoint_every = 30, 15
     plan = cfg.output / "plan"
@@ -154,10 +196,22 @@ def roundtrip(args):
         m = load(out / "ckpt.pt")["model"]
         same_shape = all(m[k].shape == ref[b][k].shape for k in m)
         diff = max(float((m[k].float() - ref[b][k].float()).abs().max()) for k in m) if same_shape else None
-        print(json.dumps({"bench": "checkpoint_roundtrip", "saved_on": a, "resumed_on": b,
-                          "resumed_from": r["resumed_from"], "device": r["device"], "test_psnr": r["test_psnr"],
-                          "finite": all(bool(torch.isfinite(v.float()).all()) for v in m.values()),
-                          "same_shapes_as_uninterrupted": same_shape, "max_abs_diff": diff}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "bench": "checkpoint_roundtrip",
+                    "saved_on": a,
+                    "resumed_on": b,
+                    "resumed_from": r["resumed_from"],
+                    "device": r["device"],
+                    "test_psnr": r["test_psnr"],
+                    "finite": all(bool(torch.isfinite(v.float()).all()) for v in m.values()),
+                    "same_shapes_as_uninterrupted": same_shape,
+                    "max_abs_diff": diff,
+                }
+            ),
+            flush=True,
+        )
     shutil.rmtree(root, ignore_errors=True)
 
 

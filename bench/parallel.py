@@ -2,6 +2,7 @@
 Wall-clock of the training stage from the journal, and scheduling overhead per block (time from
 submission to done that is not spent in train_block) as a fraction of block time. One JSON line
 per worker count, then the ratio. `--iterations N` shortens training (default: the demo's)."""
+
 import argparse
 import json
 import subprocess
@@ -17,6 +18,7 @@ sys.path.insert(0, str(ROOT))
 
 def one(workers, iterations, tmp):
     from orchestrator.journal import read_events
+
     cfg = yaml.safe_load((ROOT / "configs" / "demo.yaml").read_text())
     for k in ("colmap", "images", "gt_mesh"):
         cfg["scene"][k] = str((ROOT / "configs" / cfg["scene"][k]).resolve())
@@ -27,8 +29,9 @@ def one(workers, iterations, tmp):
     cfg["output"] = str(run)
     p = Path(tmp) / f"w{workers}.yaml"
     p.write_text(yaml.safe_dump(cfg))
-    subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(p), "--quiet"], cwd=ROOT, check=True,
-                   capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "orchestrator.cli", "run", str(p), "--quiet"], cwd=ROOT, check=True, capture_output=True
+    )
     ev = read_events(run)
     t_start = next(e["time"] for e in ev if e["event"] == "stage_started" and e.get("stage") == "train")
     t_done = next(e["time"] for e in ev if e["event"] == "stage_done" and e.get("stage") == "train")
@@ -52,9 +55,18 @@ def main():
         for w in (1, 2):
             wall, over = one(w, a.iterations, tmp)
             res[w] = wall
-            print(json.dumps({"bench": "parallel", "workers": w, "train_wall_s": round(wall, 1),
-                              "overhead_per_block_max": round(max(over), 4),
-                              "overhead_per_block_mean": round(sum(over) / len(over), 4)}), flush=True)
+            print(
+                json.dumps(
+                    {
+                        "bench": "parallel",
+                        "workers": w,
+                        "train_wall_s": round(wall, 1),
+                        "overhead_per_block_max": round(max(over), 4),
+                        "overhead_per_block_mean": round(sum(over) / len(over), 4),
+                    }
+                ),
+                flush=True,
+            )
         print(json.dumps({"bench": "parallel", "speedup_2_vs_1": round(res[1] / res[2], 2)}), flush=True)
 
 

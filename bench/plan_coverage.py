@@ -1,6 +1,7 @@
 """GigaGS's visibility assignment against VastGaussian's 25 % rule on the demo scene (2x2 cells):
 per rule and cell, the fraction of core anchors seen by >= 3 assigned cameras, cameras per block
 and time. One JSON line per rule."""
+
 import json
 import sys
 import time
@@ -64,8 +65,18 @@ def main():
                 cnt[seen_by[c]] += 1
             core = acell == k
             cov.append(float((cnt[core] >= 3).mean()))
-        print(json.dumps({"bench": "plan_coverage", "rule": name, "coverage_ge3_per_cell": [round(x, 3) for x in cov],
-                          "cameras_per_block": A.sum(0).tolist(), "seconds": round(t, 3)}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "bench": "plan_coverage",
+                    "rule": name,
+                    "coverage_ge3_per_cell": [round(x, 3) for x in cov],
+                    "cameras_per_block": A.sum(0).tolist(),
+                    "seconds": round(t, 3),
+                }
+            ),
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

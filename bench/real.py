@@ -12,6 +12,7 @@ JSON line per test view (PSNR, SSIM, the fraction of the image that renders blac
 the photo is textured, and the share and PSNR of the pixels seen by 0, 1, 2, 3 or 4+ training
 photos) and one summary line (test and train PSNR, times), and writes the test
 renders next to their photos, with the bad pixels in red, to bench/results/real_<tag>.png."""
+
 from __future__ import annotations
 
 import argparse
@@ -31,6 +32,7 @@ FULL = ROOT.parent / "shared" / "data" / "brighton_beach"
 
 def local_std(gray: np.ndarray, k: int = 7) -> np.ndarray:
     import cv2
+
     m = cv2.blur(gray, (k, k))
     return np.sqrt(np.maximum(cv2.blur(gray * gray, (k, k)) - m * m, 0))
 
@@ -43,8 +45,13 @@ def bad_pixels(render: np.ndarray, photo: np.ndarray) -> dict:
     sr, sp = local_std(lr), local_std(lp)
     black = (lr < 0.03) & (lp > 0.1)
     flat = (sr < 0.004) & (sp > 0.02) & ~black
-    return {"black": black, "flat": flat, "black_frac": float(black.mean()), "flat_frac": float(flat.mean()),
-            "bad_frac": float((black | flat).mean())}
+    return {
+        "black": black,
+        "flat": flat,
+        "black_frac": float(black.mean()),
+        "flat_frac": float(flat.mean()),
+        "bad_frac": float((black | flat).mean()),
+    }
 
 
 def views_seeing(scene, test_index: int, train_idx, depth: np.ndarray) -> np.ndarray:
@@ -60,7 +67,7 @@ def views_seeing(scene, test_index: int, train_idx, depth: np.ndarray) -> np.nda
     H, W = cam.height, cam.width
     vv, uu = np.mgrid[0:H, 0:W]
     d = np.stack([uu + 0.5, vv + 0.5, np.ones_like(uu)], -1).reshape(-1, 3) @ np.linalg.inv(cam.K).T
-    dw = d @ cam.R                                     # world directions with camera z = 1
+    dw = d @ cam.R  # world directions with camera z = 1
     lam = ((c0 - cam.center) @ n) / np.where(np.abs(dw @ n) < 1e-9, 1e-9, dw @ n)
     z = depth.reshape(-1)
     lam = np.where(z > 0, z, lam)
@@ -87,8 +94,10 @@ COUNT_RGB = np.array([[0.85, 0.1, 0.1], [1.0, 0.55, 0.0], [1.0, 0.95, 0.2], [0.5
 
 def rounded(bins: dict) -> dict:
     """`by_views` for a JSON line: {bin: {"frac", "psnr"}}."""
-    return {b: {"frac": round(f, 3), "psnr": None if e is None else round(float(-10 * np.log10(max(e, 1e-12))), 2)}
-            for b, (f, e) in bins.items()}
+    return {
+        b: {"frac": round(f, 3), "psnr": None if e is None else round(float(-10 * np.log10(max(e, 1e-12))), 2)}
+        for b, (f, e) in bins.items()
+    }
 
 
 def by_views(render: np.ndarray, photo: np.ndarray, count: np.ndarray) -> dict:
@@ -115,8 +124,10 @@ def pooled_by_views(bins: list[dict]) -> dict:
         fr = [x[b][0] for x in bins]
         se = sum(f * e for f, e in ((x[b][0], x[b][1]) for x in bins) if e is not None)
         n = sum(fr)
-        out[b] = {"frac": round(n / len(bins), 3),
-                  "psnr": round(float(-10 * np.log10(max(se / n, 1e-12))), 2) if n > 0 else None}
+        out[b] = {
+            "frac": round(n / len(bins), 3),
+            "psnr": round(float(-10 * np.log10(max(se / n, 1e-12))), 2) if n > 0 else None,
+        }
     return out
 
 
@@ -136,23 +147,33 @@ def exposure_matched(render: np.ndarray, photo: np.ndarray) -> dict:
     gain = (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-12)
     r, p = render[:, half:], photo[:, half:]
     every = np.ones(r.shape[:2], bool)
-    return {"gain": [round(float(x), 3) for x in gain], "psnr_right": round(psnr_np(r, p, every), 2),
-            "psnr_right_matched": round(psnr_np(np.clip(r * gain, 0, 1), p, every), 2)}
+    return {
+        "gain": [round(float(x), 3) for x in gain],
+        "psnr_right": round(psnr_np(r, p, every), 2),
+        "psnr_right_matched": round(psnr_np(np.clip(r * gain, 0, 1), p, every), 2),
+    }
 
 
 def write_config(path: Path, out: Path, full: bool, iterations: int, sets: list[str], downscale: int = 1) -> None:
     import yaml
+
     data = FULL if full else DATA
-    cfg = {"scene": {"colmap": str(data / "sparse" / "0"), "images": str(data / "images"),
-                     "downscale": (4 if full else 2) * downscale, "test_every": 6,
-                     "background": "ground"},        # as configs/brighton_beach.yaml
-           "partition": {"cells": [2, 1]},
-           "train": {"iterations": iterations},
-           "cluster": {"workers": 2},
-           "output": str(out)}
+    cfg = {
+        "scene": {
+            "colmap": str(data / "sparse" / "0"),
+            "images": str(data / "images"),
+            "downscale": (4 if full else 2) * downscale,
+            "test_every": 6,
+            "background": "ground",
+        },  # as configs/brighton_beach.yaml
+        "partition": {"cells": [2, 1]},
+        "train": {"iterations": iterations},
+        "cluster": {"workers": 2},
+        "output": str(out),
+    }
     for s in sets:
         key, val = s.split("=", 1)
-        *secs, k = key.split(".")                  # "seed=1" or "train.lambda_local=0"
+        *secs, k = key.split(".")  # "seed=1" or "train.lambda_local=0"
         d = cfg
         for sec in secs:
             d = d.setdefault(sec, {})
@@ -165,12 +186,13 @@ def picture(rows: list[tuple[str, np.ndarray, np.ndarray, dict]], dst: Path) -> 
     photo sees tinted cyan | (with `bad["count"]`) the photo tinted by how many training photos
     see each pixel, one row per view."""
     import cv2
+
     out = []
     for name, photo, render, bad in rows:
         marked = render.copy()
         marked[bad["black"]] = (0, 0, 1)
         marked[bad["flat"]] = (1, 0, 1)
-        if "seen" in bad:                 # what no training photo sees: tinted cyan
+        if "seen" in bad:  # what no training photo sees: tinted cyan
             marked[~bad["seen"]] = 0.5 * marked[~bad["seen"]] + 0.5 * np.array([0, 1, 1])
         panels = [photo, render, marked]
         if "count" in bad:
@@ -178,19 +200,41 @@ def picture(rows: list[tuple[str, np.ndarray, np.ndarray, dict]], dst: Path) -> 
             panels.append(0.4 * gray + 0.6 * COUNT_RGB[np.minimum(bad["count"], 4)])
         row = np.concatenate(panels, 1)
         img = (np.clip(row, 0, 1)[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
-        cv2.putText(img, f"{name}  photo | render {bad['psnr']:.2f} dB | black/flat {100 * bad['bad_frac']:.1f} %",
-                    (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            f"{name}  photo | render {bad['psnr']:.2f} dB | black/flat {100 * bad['bad_frac']:.1f} %",
+            (6, 18),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.5,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
         if "count" in bad:
             x = 3 * photo.shape[1] + 6
-            cv2.putText(img, "training photos that see it:", (x, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                        (255, 255, 255), 1, cv2.LINE_AA)
+            cv2.putText(
+                img,
+                "training photos that see it:",
+                (x, 18),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.45,
+                (255, 255, 255),
+                1,
+                cv2.LINE_AA,
+            )
             for k, label in enumerate(VIEW_BINS):
                 c = tuple(int(255 * v) for v in COUNT_RGB[k][::-1])
                 # outlined (shifted black copies: readable on any tint), then the bin's colour
-                for dx, dy, colour in ((-1, 0, (0, 0, 0)), (1, 0, (0, 0, 0)), (0, -1, (0, 0, 0)), (0, 1, (0, 0, 0)),
-                                       (0, 0, c)):
-                    cv2.putText(img, label, (x + 36 * k + dx, 38 + dy), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 2,
-                                cv2.LINE_AA)
+                for dx, dy, colour in (
+                    (-1, 0, (0, 0, 0)),
+                    (1, 0, (0, 0, 0)),
+                    (0, -1, (0, 0, 0)),
+                    (0, 1, (0, 0, 0)),
+                    (0, 0, c),
+                ):
+                    cv2.putText(
+                        img, label, (x + 36 * k + dx, 38 + dy), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 2, cv2.LINE_AA
+                    )
         out.append(img)
     dst.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(dst), np.concatenate(out, 0))
@@ -199,8 +243,10 @@ def picture(rows: list[tuple[str, np.ndarray, np.ndarray, dict]], dst: Path) -> 
 def render_all(cfg, scene, plan, run: Path, indices):
     """{index: (image [H,W,3] float, depth [H,W] with 0 where alpha < 0.5)} of the merged model."""
     import torch
+
     from merger.merge import load_merged
     from worker.train import plan_views
+
     merged = load_merged(run / "merged" / "model.pt", cfg)
     out = {}
     with torch.no_grad():
@@ -219,9 +265,10 @@ def appearance_gains(cfg, scene, plan, run: Path) -> dict | None:
     the correlation of their logs over all photos and channels (1 = it absorbs them), and the
     spread of the photos' own gains (how much there is to absorb)."""
     import torch
+
     from worker.appearance import Appearance
-    from worker.checkpoint import load
-    from worker.train import level_fn, load_block_model, render_view, plan_views
+    from worker.train import level_fn, load_block_model, plan_views, render_view
+
     if not cfg.train.appearance_dim:
         return None
     names = scene._name_to_idx()
@@ -250,13 +297,16 @@ def appearance_gains(cfg, scene, plan, run: Path) -> dict | None:
     # the photos' mean gain over the clean render, per channel: 1 = renders without appearance
     # (test views, the PLY) show the photos' average exposure
     bias = np.exp(np.stack(shown).mean(0))
-    return {"gain_log_corr": round(float(np.corrcoef(a, b)[0, 1]), 3),
-            "photo_gain_spread": round(float(np.exp(a.std())), 3), "photos": len(shown),
-            "photo_over_render": [round(float(x), 3) for x in bias]}
+    return {
+        "gain_log_corr": round(float(np.corrcoef(a, b)[0, 1]), 3),
+        "photo_gain_spread": round(float(np.exp(a.std())), 3),
+        "photos": len(shown),
+        "photo_over_render": [round(float(x), 3) for x in bias],
+    }
 
 
 def main(argv=None) -> dict:
-    import cv2
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--full", action="store_true", help="the 1600x900 photos in ../shared (downscale 4)")
     ap.add_argument("--iterations", type=int, default=3000)
@@ -265,23 +315,31 @@ def main(argv=None) -> dict:
     ap.add_argument("--tag", default="brighton")
     ap.add_argument("--out", default="/tmp/giga_real", help="run folders go to OUT/<tag>")
     ap.add_argument("--results", default=str(ROOT / "bench" / "results"))
-    ap.add_argument("--score-only", action="store_true",
-                    help="score an existing run folder without training (no Ray cluster): merge again if the "
-                         "merge settings changed (scene.background, merge.*), evaluate, score")
+    ap.add_argument(
+        "--score-only",
+        action="store_true",
+        help="score an existing run folder without training (no Ray cluster): merge again if the "
+        "merge settings changed (scene.background, merge.*), evaluate, score",
+    )
     args = ap.parse_args(argv)
     if args.full and not FULL.is_dir():
         sys.exit(f"{FULL}: not found (the full-resolution flight lives in ../shared beside the checkout)")
     from core.config import load_config
     from core.scene import scene_from_config
     from planner.plan import Plan
+
     run = Path(args.out) / args.tag
     run.parent.mkdir(parents=True, exist_ok=True)
     cfg_path = run.parent / f"{args.tag}.yaml"
     write_config(cfg_path, run, args.full, args.iterations, args.set, args.smaller)
     t0 = time.perf_counter()
     if not args.score_only:
-        p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(cfg_path), "-q"], cwd=ROOT,
-                           capture_output=True, text=True)
+        p = subprocess.run(
+            [sys.executable, "-m", "orchestrator.cli", "run", str(cfg_path), "-q"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+        )
         if p.returncode != 0:
             sys.exit(f"giga-orchestrate run failed ({p.returncode}):\n{(p.stdout + p.stderr)[-3000:]}")
     cfg = load_config(cfg_path)
@@ -289,7 +347,8 @@ def main(argv=None) -> dict:
     plan = Plan.model_validate_json((run / "plan" / "plan.json").read_text())
     if args.score_only:
         from orchestrator.stages import stage_eval, stage_merge
-        stage_merge(cfg, scene, plan, run, quiet=True)       # skipped when up to date
+
+        stage_merge(cfg, scene, plan, run, quiet=True)  # skipped when up to date
         stage_eval(cfg, scene, plan, run, quiet=True)
     wall = time.perf_counter() - t0
     m = json.loads((run / "metrics.json").read_text())
@@ -306,14 +365,20 @@ def main(argv=None) -> dict:
         bad["seen"], bad["count"] = seen, count
         bad["psnr"] = m["views"][name]["psnr"]
         rows.append((name, photo, render, bad))
-        line = {"case": "brighton_test_view", "tag": args.tag, "view": name, "psnr": round(bad["psnr"], 2),
-                "ssim": round(m["views"][name]["ssim"], 3),
-                "psnr_seen": round(psnr_np(render, photo, seen), 2) if seen.any() else None,
-                "psnr_unseen": round(psnr_np(render, photo, ~seen), 2) if (~seen).any() else None,
-                "unseen_frac": round(float((~seen).mean()), 4),
-                "black_frac": round(bad["black_frac"], 4), "flat_frac": round(bad["flat_frac"], 4),
-                "bad_frac_seen": round(float(((bad["black"] | bad["flat"]) & seen).sum() / max(seen.sum(), 1)), 4),
-                "exposure": exposure_matched(render.astype(np.float32), photo)}
+        line = {
+            "case": "brighton_test_view",
+            "tag": args.tag,
+            "view": name,
+            "psnr": round(bad["psnr"], 2),
+            "ssim": round(m["views"][name]["ssim"], 3),
+            "psnr_seen": round(psnr_np(render, photo, seen), 2) if seen.any() else None,
+            "psnr_unseen": round(psnr_np(render, photo, ~seen), 2) if (~seen).any() else None,
+            "unseen_frac": round(float((~seen).mean()), 4),
+            "black_frac": round(bad["black_frac"], 4),
+            "flat_frac": round(bad["flat_frac"], 4),
+            "bad_frac_seen": round(float(((bad["black"] | bad["flat"]) & seen).sum() / max(seen.sum(), 1)), 4),
+            "exposure": exposure_matched(render.astype(np.float32), photo),
+        }
         bins.append(by_views(render, photo, count))
         line["by_views"] = rounded(bins[-1])
         # the same bins over the textured pixels (the forest) and the rest: how many photos see a
@@ -329,22 +394,32 @@ def main(argv=None) -> dict:
     picture(rows, png)
     tr = [psnr_np(renders[i][0], scene.image(i), np.ones(renders[i][1].shape, bool)) for i in train]
     seen_mse = [10 ** (-x["psnr_seen"] / 10) for x in lines if x["psnr_seen"] is not None]
-    summary = {"case": "brighton", "tag": args.tag, "full": args.full, "iterations": args.iterations,
-               "sets": args.set, "test_psnr": round(m["psnr"], 2), "test_ssim": round(m["ssim"], 3),
-               "min_view_psnr": round(min(x["psnr"] for x in lines), 2),
-               "test_psnr_seen": round(float(np.mean([10 * np.log10(1 / e) for e in seen_mse])), 2),
-               "test_psnr_seen_pooled": round(float(-10 * np.log10(np.mean(seen_mse))), 2),
-               "test_by_views": pooled_by_views(bins),
-               **{f"test_by_views_{part}": pooled_by_views(b) for part, b in bins_tex.items()},
-               "train_psnr": round(float(np.mean(tr)), 2),
-               "max_bad_frac": round(max(x["black_frac"] + x["flat_frac"] for x in lines), 4),
-               "max_bad_frac_seen": round(max(x["bad_frac_seen"] for x in lines), 4),
-               "train_s": {k: round(v, 1) for k, v in m["timings"]["train_s"].items()},
-               "wall_s": round(wall, 1), "gaussians": m["gaussians"],
-               "anchors": {r.parent.name: json.loads(r.read_text()).get("anchors")
-                           for r in sorted(Path(run).glob("blocks/*/result.json"))},
-               "picture": str(png),
-               "appearance": appearance_gains(cfg, scene, plan, run)}
+    summary = {
+        "case": "brighton",
+        "tag": args.tag,
+        "full": args.full,
+        "iterations": args.iterations,
+        "sets": args.set,
+        "test_psnr": round(m["psnr"], 2),
+        "test_ssim": round(m["ssim"], 3),
+        "min_view_psnr": round(min(x["psnr"] for x in lines), 2),
+        "test_psnr_seen": round(float(np.mean([10 * np.log10(1 / e) for e in seen_mse])), 2),
+        "test_psnr_seen_pooled": round(float(-10 * np.log10(np.mean(seen_mse))), 2),
+        "test_by_views": pooled_by_views(bins),
+        **{f"test_by_views_{part}": pooled_by_views(b) for part, b in bins_tex.items()},
+        "train_psnr": round(float(np.mean(tr)), 2),
+        "max_bad_frac": round(max(x["black_frac"] + x["flat_frac"] for x in lines), 4),
+        "max_bad_frac_seen": round(max(x["bad_frac_seen"] for x in lines), 4),
+        "train_s": {k: round(v, 1) for k, v in m["timings"]["train_s"].items()},
+        "wall_s": round(wall, 1),
+        "gaussians": m["gaussians"],
+        "anchors": {
+            r.parent.name: json.loads(r.read_text()).get("anchors")
+            for r in sorted(Path(run).glob("blocks/*/result.json"))
+        },
+        "picture": str(png),
+        "appearance": appearance_gains(cfg, scene, plan, run),
+    }
     print(json.dumps(summary), flush=True)
     return summary
 

@@ -12,6 +12,7 @@ one photo, per window the best of every training photo at every ratio, chosen ag
 photo (a cheat twice over). Prints one JSON line per view.
 
     .venv/bin/python bench/real_depth.py /tmp/giga_real/brighton"""
+
 from __future__ import annotations
 
 import argparse
@@ -31,17 +32,19 @@ def psnr(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> float:
 
 def view_rays(v) -> tuple[np.ndarray, np.ndarray]:
     """World directions [H,W,3] (camera z = 1) through the pixel centres of `v`, and its centre."""
-    vv, uu = np.mgrid[0:v.height, 0:v.width]
+    vv, uu = np.mgrid[0 : v.height, 0 : v.width]
     Rt = v.viewmat.numpy()
     rays_w = (np.stack([uu + 0.5, vv + 0.5, np.ones_like(uu)], -1) @ np.linalg.inv(v.K.numpy()).T) @ Rt[:3, :3]
     return rays_w, -Rt[:3, :3].T @ Rt[:3, 3]
 
 
-def warp(src: np.ndarray, src_view, rays_w: np.ndarray, centre: np.ndarray, depth: np.ndarray,
-         outside: float = -1.0) -> np.ndarray:
+def warp(
+    src: np.ndarray, src_view, rays_w: np.ndarray, centre: np.ndarray, depth: np.ndarray, outside: float = -1.0
+) -> np.ndarray:
     """`src` [H,W,3] (or [H,W]) seen at the points centre + depth * rays_w of another view
     (`outside` where a sample reaches past its frame)."""
     import cv2
+
     M, K = src_view.viewmat.numpy(), src_view.K.numpy()
     p = (centre + rays_w * depth[..., None]) @ M[:3, :3].T + M[:3, 3]
     p = p @ K.T
@@ -53,8 +56,12 @@ def warp(src: np.ndarray, src_view, rays_w: np.ndarray, centre: np.ndarray, dept
 def run_args(ap) -> None:
     """The arguments naming a finished run: its folder, and where to read its flight from."""
     ap.add_argument("run", type=Path, help="a run folder of bench/real.py (or giga-orchestrate run)")
-    ap.add_argument("--data", type=Path, help="read the flight from DATA/sparse/0 and DATA/images instead "
-                                              "of where the run's config says (a run made in another checkout)")
+    ap.add_argument(
+        "--data",
+        type=Path,
+        help="read the flight from DATA/sparse/0 and DATA/images instead "
+        "of where the run's config says (a run made in another checkout)",
+    )
 
 
 def load_run(a):
@@ -64,6 +71,7 @@ def load_run(a):
     from merger.merge import load_merged
     from planner.plan import load_plan
     from worker.train import plan_views
+
     cfg = load_config(a.run / "config.yaml")
     if a.data:
         cfg.scene.colmap, cfg.scene.images = a.data / "sparse" / "0", a.data / "images"
@@ -77,6 +85,7 @@ def load_run(a):
 def main(argv=None):
     import cv2
     import torch
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     run_args(ap)
     ap.add_argument("--window", type=int, default=31)
@@ -124,14 +133,20 @@ def main(argv=None):
             w = warp(scene.image(t.index), t, rays_w, centre, depth)
             ok = w[..., 0] >= 0
             if ok.mean() >= 0.05:
-                per.append({"from": scene.cameras[t.index].name, "distance": round(float((t.center - v.center).norm()), 2),
-                            "overlap": round(float(ok.mean()), 3), "warp_psnr": round(psnr(w, gt, ok), 2),
-                            "render_psnr": round(psnr(render, gt, ok), 2)})
+                per.append(
+                    {
+                        "from": scene.cameras[t.index].name,
+                        "distance": round(float((t.center - v.center).norm()), 2),
+                        "overlap": round(float(ok.mean()), 3),
+                        "warp_psnr": round(psnr(w, gt, ok), 2),
+                        "render_psnr": round(psnr(render, gt, ok), 2),
+                    }
+                )
         # a ceiling for anything that draws a pixel from one photo: per window, the best of every
         # training photo at every depth ratio, chosen against the test photo itself (a cheat twice)
         err_any = np.full((H, W), np.inf, np.float32)
         best_any = np.zeros_like(gt)
-        err_gain = np.full((H, W), np.inf, np.float32)           # ... and with a gain per window and channel
+        err_gain = np.full((H, W), np.inf, np.float32)  # ... and with a gain per window and channel
         box = lambda x: cv2.blur(x, (a.window, a.window))
         gt2 = box(gt * gt)
         for t in train:
@@ -148,23 +163,35 @@ def main(argv=None):
                 eg[np.isinf(e)] = np.inf
                 err_gain = np.minimum(err_gain, eg)
         any_ok = np.isfinite(err_any)
-        halves = {"left": np.s_[:, : W // 2], "right": np.s_[:, W // 2:]}
-        print(json.dumps({
-            "case": "brighton_depth", "run": str(a.run), "view": scene.cameras[v.index].name,
-            "from": scene.cameras[src_v.index].name, "overlap": round(float(inside.mean()), 3),
-            "warp_psnr_model_depth": round(psnr(model, gt, inside), 2),
-            "warp_psnr_oracle_depth": round(psnr(best, gt, inside), 2),
-            "render_psnr_same_pixels": round(psnr(render, gt, inside), 2),
-            "ibr4_covered": round(float(covered.mean()), 3),
-            "ibr4_psnr_model_depth": round(psnr(ibr, gt, covered), 2),
-            "render_psnr_ibr4_pixels": round(psnr(render, gt, covered), 2),
-            "oracle_any_covered": round(float(any_ok.mean()), 3),
-            "oracle_any_psnr": round(psnr(best_any, gt, any_ok), 2),
-            "render_psnr_oracle_any_pixels": round(psnr(render, gt, any_ok), 2),
-            "neighbours": per,
-            "oracle_any_gain_psnr": round(float(-10 * np.log10(np.maximum(err_gain[any_ok], 0).mean())), 2),
-            **{f"oracle_ratio_median_{k}": round(float(np.median(pick[s][inside[s]])), 3) for k, s in halves.items()},
-            **{f"depth_median_{k}": round(float(np.median(depth[s])), 3) for k, s in halves.items()}}), flush=True)
+        halves = {"left": np.s_[:, : W // 2], "right": np.s_[:, W // 2 :]}
+        print(
+            json.dumps(
+                {
+                    "case": "brighton_depth",
+                    "run": str(a.run),
+                    "view": scene.cameras[v.index].name,
+                    "from": scene.cameras[src_v.index].name,
+                    "overlap": round(float(inside.mean()), 3),
+                    "warp_psnr_model_depth": round(psnr(model, gt, inside), 2),
+                    "warp_psnr_oracle_depth": round(psnr(best, gt, inside), 2),
+                    "render_psnr_same_pixels": round(psnr(render, gt, inside), 2),
+                    "ibr4_covered": round(float(covered.mean()), 3),
+                    "ibr4_psnr_model_depth": round(psnr(ibr, gt, covered), 2),
+                    "render_psnr_ibr4_pixels": round(psnr(render, gt, covered), 2),
+                    "oracle_any_covered": round(float(any_ok.mean()), 3),
+                    "oracle_any_psnr": round(psnr(best_any, gt, any_ok), 2),
+                    "render_psnr_oracle_any_pixels": round(psnr(render, gt, any_ok), 2),
+                    "neighbours": per,
+                    "oracle_any_gain_psnr": round(float(-10 * np.log10(np.maximum(err_gain[any_ok], 0).mean())), 2),
+                    **{
+                        f"oracle_ratio_median_{k}": round(float(np.median(pick[s][inside[s]])), 3)
+                        for k, s in halves.items()
+                    },
+                    **{f"depth_median_{k}": round(float(np.median(depth[s])), 3) for k, s in halves.items()},
+                }
+            ),
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

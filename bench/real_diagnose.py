@@ -17,6 +17,7 @@ one JSON line per test view, over the pixels a training photo sees:
     .venv/bin/python bench/real_diagnose.py def1500            # /tmp/giga_real/def1500
     .venv/bin/python bench/real_diagnose.py RUN --out DIR
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,6 +40,7 @@ def best_shift_psnr(render: np.ndarray, photo: np.ndarray, m: np.ndarray, r: int
     """PSNR when each window may shift the render by up to `r` pixels (the best shift per pixel's
     window-averaged error)."""
     import cv2
+
     best = np.full(render.shape[:2], np.inf, np.float32)
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
@@ -50,6 +52,7 @@ def best_shift_psnr(render: np.ndarray, photo: np.ndarray, m: np.ndarray, r: int
 def main(argv=None) -> list[dict]:
     import cv2
     import torch
+
     from bench.real import seen_by_training, textured
     from core.config import load_config
     from core.scene import scene_from_config
@@ -57,6 +60,7 @@ def main(argv=None) -> list[dict]:
     from planner.plan import Plan
     from worker.model import AnchorModel
     from worker.train import plan_views
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("tag", help="the run's --tag")
     ap.add_argument("--out", default="/tmp/giga_real", help="bench/real.py's --out")
@@ -72,11 +76,11 @@ def main(argv=None) -> list[dict]:
     original = AnchorModel._mlp_input
     direction = {"centre": None}
 
-    def fed(self, idx, cam_center):            # the decoders' view direction, swapped at will
+    def fed(self, idx, cam_center):  # the decoders' view direction, swapped at will
         c = direction["centre"]
         if c is None:
             return original(self, idx, cam_center)
-        if isinstance(c, str):                 # straight down the aligned frame's z
+        if isinstance(c, str):  # straight down the aligned frame's z
             d = torch.zeros(len(idx), 3)
             d[:, 2] = -1
             return torch.cat([self.anchor_feat[idx], d], -1)
@@ -105,20 +109,27 @@ def main(argv=None) -> list[dict]:
             centres = torch.stack([views[j].center for j in train])
             nearest = centres[(centres - v.center).norm(dim=1).argmin()]
             blur = lambda x, s: cv2.GaussianBlur(x, (0, 0), s)
-            line = {"case": "brighton_diagnosis", "tag": args.tag, "view": scene.cameras[i].name,
-                    "psnr_seen": psnr_where(img, photo, seen),
-                    "forest_frac": round(float(forest.mean()), 3),
-                    "psnr_forest": psnr_where(img, photo, forest), "psnr_rest": psnr_where(img, photo, seen & ~forest),
-                    "psnr_both_blurred4": psnr_where(blur(img, 4), blur(photo, 4), seen),
-                    "psnr_best_shift3": best_shift_psnr(img, photo, seen),
-                    "psnr_render_blurred": {str(s): psnr_where(blur(img, s), photo, seen) for s in (1, 2, 3, 4, 8)},
-                    "psnr_photo_blurred": {str(s): psnr_where(blur(photo, s), photo, seen) for s in (2, 4, 8, 16)},
-                    "psnr_render_coarse_fixed": {str(s): psnr_where(np.clip(img - blur(img, s) + blur(photo, s), 0, 1),
-                                                                    photo, seen) for s in (2, 4, 8, 16)},
-                    "forest_std_photo": round(float(photo[forest].std(0).mean()), 3),
-                    "forest_std_render": round(float(img[forest].std(0).mean()), 3),
-                    "psnr_nearest_direction": psnr_where(render(v, nearest)[0], photo, seen),
-                    "psnr_nadir_direction": psnr_where(render(v, "nadir")[0], photo, seen)}
+            line = {
+                "case": "brighton_diagnosis",
+                "tag": args.tag,
+                "view": scene.cameras[i].name,
+                "psnr_seen": psnr_where(img, photo, seen),
+                "forest_frac": round(float(forest.mean()), 3),
+                "psnr_forest": psnr_where(img, photo, forest),
+                "psnr_rest": psnr_where(img, photo, seen & ~forest),
+                "psnr_both_blurred4": psnr_where(blur(img, 4), blur(photo, 4), seen),
+                "psnr_best_shift3": best_shift_psnr(img, photo, seen),
+                "psnr_render_blurred": {str(s): psnr_where(blur(img, s), photo, seen) for s in (1, 2, 3, 4, 8)},
+                "psnr_photo_blurred": {str(s): psnr_where(blur(photo, s), photo, seen) for s in (2, 4, 8, 16)},
+                "psnr_render_coarse_fixed": {
+                    str(s): psnr_where(np.clip(img - blur(img, s) + blur(photo, s), 0, 1), photo, seen)
+                    for s in (2, 4, 8, 16)
+                },
+                "forest_std_photo": round(float(photo[forest].std(0).mean()), 3),
+                "forest_std_render": round(float(img[forest].std(0).mean()), 3),
+                "psnr_nearest_direction": psnr_where(render(v, nearest)[0], photo, seen),
+                "psnr_nadir_direction": psnr_where(render(v, "nadir")[0], photo, seen),
+            }
             out.append(line)
             print(json.dumps(line), flush=True)
     finally:

@@ -12,6 +12,7 @@ the warp bins' curve) predicts the first photo's 9x9-pixel means from the warped
 line per way, the PSNR pooled over all pairs' shared pixels (every pixel, not only SfM points).
 
     .venv/bin/python bench/real_exposure.py /tmp/giga_real/ex3000 [--moves]"""
+
 from __future__ import annotations
 
 import argparse
@@ -29,21 +30,27 @@ BINS = (0.0, 0.1, 0.2, 0.3, 0.45, 0.6, 1.01)
 
 
 def fit(x: np.ndarray, y: np.ndarray) -> dict:
-    return {"pairs": int(len(x)), "slope": round(float(x @ y / (x @ x)), 3),
-            "corr": round(float(np.corrcoef(x, y)[0, 1]), 3),
-            "spread": round(float(y.std()), 3), "left": round(float((y - x * (x @ y / (x @ x))).std()), 3)}
+    return {
+        "pairs": int(len(x)),
+        "slope": round(float(x @ y / (x @ x)), 3),
+        "corr": round(float(np.corrcoef(x, y)[0, 1]), 3),
+        "spread": round(float(y.std()), 3),
+        "left": round(float((y - x * (x @ y / (x @ x))).std()), 3),
+    }
 
 
 def main(argv=None):
     import cv2
     import torch
+    from real_depth import view_rays, warp
+
     from core.config import load_config
     from core.exposure import relative_exposures
     from core.scene import scene_from_config
     from merger.merge import load_merged
     from planner.plan import load_plan
-    from real_depth import view_rays, warp
     from worker.train import plan_views
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path, help="a run folder of bench/real.py")
     ap.add_argument("--overlap", type=float, default=0.3)
@@ -52,7 +59,7 @@ def main(argv=None):
     cfg = load_config(a.run / "config.yaml")
     scene, plan = scene_from_config(cfg), load_plan(a.run)
     merged = load_merged(a.run / "merged" / "model.pt", cfg)
-    exposure = relative_exposures([c.image_path for c in scene.cameras])     # whatever the run's setting
+    exposure = relative_exposures([c.image_path for c in scene.cameras])  # whatever the run's setting
     if np.all(exposure == 1):
         sys.exit(f"{cfg.scene.images}: the photos record no EXIF exposure")
     test = set(scene.held_out(cfg.scene))
@@ -61,10 +68,16 @@ def main(argv=None):
     moves = {}
     if a.moves:
         from real_response import through, warp_curve
+
         r = plan.tone() or __import__("core.exposure", fromlist=["response_from_tracks"]).response_from_tracks(
-            scene, sorted(test))
-        moves = {"ignore": lambda c, gi, gt: c, "linear": lambda c, gi, gt: c * gt / gi,
-                 "exif (tracks' response)": through(r), "warp bins' curve": through(warp_curve())}
+            scene, sorted(test)
+        )
+        moves = {
+            "ignore": lambda c, gi, gt: c,
+            "linear": lambda c, gi, gt: c * gt / gi,
+            "exif (tracks' response)": through(r),
+            "warp bins' curve": through(warp_curve()),
+        }
     sq = {k: 0.0 for k in moves}
     count = 0
     for v in views:
@@ -83,7 +96,7 @@ def main(argv=None):
             xs.append(lx)
             ys.append(np.log(gt[ok].mean(0) / w[ok].mean(0)))
             if moves:
-                inner = cv2.erode(ok.astype(np.uint8), np.ones((11, 11), np.uint8)) > 0     # no blur past the frame
+                inner = cv2.erode(ok.astype(np.uint8), np.ones((11, 11), np.uint8)) > 0  # no blur past the frame
                 gb, wb = cv2.blur(gt, (9, 9))[inner], np.clip(cv2.blur(w, (9, 9))[inner], 0.02, 1.0)
                 for k, move in moves.items():
                     sq[k] += float(((move(wb, exposure[t.index], exposure[v.index]) - gb) ** 2).sum())
@@ -99,12 +112,29 @@ def main(argv=None):
     for c, name in enumerate("RGB"):
         print(json.dumps({"case": "brighton_exposure", "run": a.run.name, "channel": name, **fit(xs, ys[:, c])}))
     for k, e in sq.items():
-        print(json.dumps({"case": "brighton_exposure_moves", "run": a.run.name, "move": k, "pairs": int(len(xs)),
-                          "psnr": round(float(-10 * np.log10(e / max(count, 1))), 3)}))
+        print(
+            json.dumps(
+                {
+                    "case": "brighton_exposure_moves",
+                    "run": a.run.name,
+                    "move": k,
+                    "pairs": int(len(xs)),
+                    "psnr": round(float(-10 * np.log10(e / max(count, 1))), 3),
+                }
+            )
+        )
     for k, (x, y) in binned.items():
         if len(x) >= 10:
-            print(json.dumps({"case": "brighton_exposure", "run": a.run.name,
-                              "luma": [BINS[k], min(BINS[k + 1], 1.0)], **fit(np.array(x), np.array(y))}))
+            print(
+                json.dumps(
+                    {
+                        "case": "brighton_exposure",
+                        "run": a.run.name,
+                        "luma": [BINS[k], min(BINS[k + 1], 1.0)],
+                        **fit(np.array(x), np.array(y)),
+                    }
+                )
+            )
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ line per run (PSNR of the view, anchors per cell where the photo is textured, 7x
 
     .venv/bin/python bench/real_growth.py d3000 md3000 --view DJI_0019.JPG
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,12 +38,14 @@ def anchors_per_cell(merged, v, level_of) -> np.ndarray:
 def main(argv=None) -> list[dict]:
     import cv2
     import torch
+
     from bench.real import local_std, psnr_np
     from core.config import load_config
     from core.scene import scene_from_config
     from merger.merge import load_merged
     from planner.plan import Plan
     from worker.train import level_fn, plan_views
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("tags", nargs="+", help="runs' --tag")
     ap.add_argument("--view", default="DJI_0019.JPG", help="a photo of the flight")
@@ -64,11 +67,15 @@ def main(argv=None) -> list[dict]:
         cnt = anchors_per_cell(merged, v, level_fn(merged.levels))
         textured = local_std(photo @ np.array([0.299, 0.587, 0.114], np.float32)) > 0.05
         cell_textured = cv2.resize(textured.astype(np.float32), cnt.shape[::-1], interpolation=cv2.INTER_AREA) > 0.5
-        line = {"case": "brighton_growth", "tag": tag, "view": args.view,
-                "psnr": round(psnr_np(img, photo, np.ones(textured.shape, bool)), 2),
-                "anchors": merged.num_anchors,
-                "per_cell_textured": np.percentile(cnt[cell_textured], [10, 50, 90]).round(1).tolist(),
-                "per_cell_rest": np.percentile(cnt[~cell_textured], [10, 50, 90]).round(1).tolist()}
+        line = {
+            "case": "brighton_growth",
+            "tag": tag,
+            "view": args.view,
+            "psnr": round(psnr_np(img, photo, np.ones(textured.shape, bool)), 2),
+            "anchors": merged.num_anchors,
+            "per_cell_textured": np.percentile(cnt[cell_textured], [10, 50, 90]).round(1).tolist(),
+            "per_cell_rest": np.percentile(cnt[~cell_textured], [10, 50, 90]).round(1).tolist(),
+        }
         print(json.dumps(line), flush=True)
         out.append(line)
         rows.append((tag, photo, img))
@@ -79,10 +86,19 @@ def main(argv=None) -> list[dict]:
         H, W = photo.shape[:2]
         d = cv2.resize((np.clip(cnt / top, 0, 1) * 255).astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
         heat = cv2.applyColorMap(d, cv2.COLORMAP_VIRIDIS)
-        strip = np.concatenate([(photo[..., ::-1] * 255).astype(np.uint8), (img[..., ::-1] * 255).astype(np.uint8),
-                                heat], 1)
-        cv2.putText(strip, f"{tag}: photo | render | anchors per {CELL}px cell (0 to {top:.0f})", (6, 18),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        strip = np.concatenate(
+            [(photo[..., ::-1] * 255).astype(np.uint8), (img[..., ::-1] * 255).astype(np.uint8), heat], 1
+        )
+        cv2.putText(
+            strip,
+            f"{tag}: photo | render | anchors per {CELL}px cell (0 to {top:.0f})",
+            (6, 18),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.5,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
         strips.append(strip)
     Path(args.picture).parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(args.picture, np.concatenate(strips, 0))

@@ -10,6 +10,7 @@ fitted response gives (`exif`), and through a curve from the slopes `bench/real_
 found per brightness bin (`--warp-slopes`). One JSON line per way.
 
     .venv/bin/python bench/real_response.py"""
+
 from __future__ import annotations
 
 import argparse
@@ -27,6 +28,7 @@ BRIGHTON = ROOT / "tests" / "data" / "brighton_beach"
 def track_values(scene) -> dict:
     """{point: {photo: RGB}}: each SfM observation's 5x5-pixel mean colour."""
     import cv2
+
     pid = np.repeat(np.arange(len(scene.points)), np.diff(scene.track_offsets))
     out: dict = {}
     for i in range(len(scene.cameras)):
@@ -67,6 +69,7 @@ WARP_SLOPES = "0.15:1.265,0.25:1.645,0.375:1.283,0.525:0.892,0.8:0.55"
 def warp_curve(slopes: str = WARP_SLOPES):
     """A response with one slope for all channels, through the luma:slope pairs."""
     from core.exposure import LEVELS, Response
+
     at, sl = zip(*[(float(x), float(y)) for x, y in (p.split(":") for p in slopes.split(","))])
     return Response(np.tile(np.interp(np.log(LEVELS), np.log(at), sl), (3, 1)))
 
@@ -74,21 +77,35 @@ def warp_curve(slopes: str = WARP_SLOPES):
 def main(argv=None):
     from core.exposure import response_from_tracks
     from core.scene import load_scene
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--test-every", type=int, default=6)
-    ap.add_argument("--warp-slopes", default=WARP_SLOPES,
-                    help="luma:slope pairs (bench/results/real_exposure.jsonl, ex3000's bins)")
+    ap.add_argument(
+        "--warp-slopes", default=WARP_SLOPES, help="luma:slope pairs (bench/results/real_exposure.jsonl, ex3000's bins)"
+    )
     a = ap.parse_args(argv)
     s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=2)
     test = s.test_indices(a.test_every)
     r = response_from_tracks(s, test)
     warp = warp_curve(a.warp_slopes)
-    moves = {"ignore": lambda c, gi, gt: c, "linear": lambda c, gi, gt: c * gt / gi,
-             "exif (tracks' response)": through(r), "warp bins' curve": through(warp)}
+    moves = {
+        "ignore": lambda c, gi, gt: c,
+        "linear": lambda c, gi, gt: c * gt / gi,
+        "exif (tracks' response)": through(r),
+        "warp bins' curve": through(warp),
+    }
     for k, e in pair_errors(s, test, moves).items():
-        print(json.dumps({"case": "brighton_response", "move": k, "values": int(e.size),
-                          "median_log_error": round(float(np.median(e)), 4),
-                          "mean_log_error": round(float(np.mean(e)), 4)}))
+        print(
+            json.dumps(
+                {
+                    "case": "brighton_response",
+                    "move": k,
+                    "values": int(e.size),
+                    "median_log_error": round(float(np.median(e)), 4),
+                    "mean_log_error": round(float(np.mean(e)), 4),
+                }
+            )
+        )
 
 
 if __name__ == "__main__":

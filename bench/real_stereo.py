@@ -10,6 +10,7 @@ colours (all pixels the held-out view frames, and the forest: 7x7 luma deviation
 If stereo beat the model here, supervising the model with it would be worth building.
 
     .venv/bin/python bench/real_stereo.py /tmp/giga_real/b1500 [--window 11]"""
+
 import argparse
 import json
 import sys
@@ -21,13 +22,13 @@ import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from bench.real import local_std
+from bench.real_depth import view_rays, warp
 from core.config import load_config
 from core.scene import scene_from_config
 from merger.merge import load_merged
 from planner.plan import load_plan
 from worker.train import neighbours, plan_views
-from bench.real import local_std
-from bench.real_depth import view_rays, warp
 
 
 def main():
@@ -45,7 +46,8 @@ def main():
     nb = neighbours(train)
     gray = lambda im: (im @ np.array([0.299, 0.587, 0.114], np.float32)).astype(np.float32)
 
-    def box(x): return cv2.blur(x, (win, win))
+    def box(x):
+        return cv2.blur(x, (win, win))
 
     def ncc(a, b):
         ma, mb = box(a), box(b)
@@ -60,7 +62,8 @@ def main():
             dm = merged.render(ref).depth[..., 0].numpy().astype(np.float64)
         dm = np.where(dm > 0, dm, np.median(dm[dm > 0]))
         rays, c = view_rays(ref)
-        img_r = scene.image(ref.index); g_r = gray(img_r)
+        img_r = scene.image(ref.index)
+        g_r = gray(img_r)
         others = [(train[j], gray(scene.image(train[j].index))) for j in nb[k][:4]]
         scores = np.full((len(ratios),) + dm.shape, -2, np.float32)
         for ri, r in enumerate(ratios):
@@ -73,14 +76,20 @@ def main():
                 per.append(s)
             per = np.stack(per)
             per = np.where(np.isnan(per), -1, per)
-            top = -np.sort(-per, 0)[:2].mean(0)        # best two neighbours (occlusion)
+            top = -np.sort(-per, 0)[:2].mean(0)  # best two neighbours (occlusion)
             scores[ri] = top
         best = scores.argmax(0)
         ds = dm * ratios[best]
         conf = scores.max(0)
         # judge by the held-out photo: ref's pixels placed at each depth, seen in the test photo
         gt = scene.image(tv.index)
-        out = {"case": "brighton_stereo", "run": run.name, "test": scene.cameras[tv.index].name, "ref": scene.cameras[ref.index].name, "window": win}
+        out = {
+            "case": "brighton_stereo",
+            "run": run.name,
+            "test": scene.cameras[tv.index].name,
+            "ref": scene.cameras[ref.index].name,
+            "window": win,
+        }
         forest = local_std(g_r) > 0.05
         for name, d in (("model", dm), ("stereo", ds), ("stereo_conf", np.where(conf > 0.5, ds, dm))):
             s = warp(gt, tv, rays, c, d, outside=np.nan)

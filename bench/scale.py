@@ -8,6 +8,7 @@ actors report theirs, with their image cache hit rate).
     .venv/bin/python bench/scale.py 2000 --resume   # after a stop: blocks go on from their checkpoints
 
 Prints one JSON line per stage and a table with the issue's targets next to the figures."""
+
 from __future__ import annotations
 
 import argparse
@@ -38,15 +39,19 @@ def _peak_from(out: str) -> float:
     return float("nan")
 
 
-LOAD = ("import sys, time; sys.path.insert(0, {root!r}); t = time.perf_counter();"
-        "from core.config import load_config; from core.scene import scene_from_config; from core.memory import peak_rss_mb;"
-        "s = scene_from_config(load_config({cfg!r})); print('LOAD_S', time.perf_counter() - t);"
-        "print('PEAK_RSS_MB', peak_rss_mb()); print('SIZES', len(s.cameras), len(s.points), len(s.track_cams))")
-WRAP = ("import runpy, sys; sys.argv = {argv!r}; sys.path.insert(0, {root!r});\n"
-        "from core.memory import peak_rss_mb\n"
-        "try:\n    runpy.run_module('orchestrator.cli', run_name='__main__')\n"
-        "except SystemExit as e:\n    code = e.code\nelse:\n    code = 0\n"
-        "print('PEAK_RSS_MB', peak_rss_mb(), flush=True); sys.exit(code)")
+LOAD = (
+    "import sys, time; sys.path.insert(0, {root!r}); t = time.perf_counter();"
+    "from core.config import load_config; from core.scene import scene_from_config; from core.memory import peak_rss_mb;"
+    "s = scene_from_config(load_config({cfg!r})); print('LOAD_S', time.perf_counter() - t);"
+    "print('PEAK_RSS_MB', peak_rss_mb()); print('SIZES', len(s.cameras), len(s.points), len(s.track_cams))"
+)
+WRAP = (
+    "import runpy, sys; sys.argv = {argv!r}; sys.path.insert(0, {root!r});\n"
+    "from core.memory import peak_rss_mb\n"
+    "try:\n    runpy.run_module('orchestrator.cli', run_name='__main__')\n"
+    "except SystemExit as e:\n    code = e.code\nelse:\n    code = 0\n"
+    "print('PEAK_RSS_MB', peak_rss_mb(), flush=True); sys.exit(code)"
+)
 
 
 def cli(args: list[str]):
@@ -65,32 +70,64 @@ def main():
     ap.add_argument("--cache-mb", type=int, default=512)
     ap.add_argument("--budget-mb", type=int, default=1500, help="merge.memory_budget_mb")
     ap.add_argument("--scenes", type=Path, default=ROOT / "bench" / ".scale")
-    ap.add_argument("--resume", action="store_true",
-                    help="keep the run directory and its plan: blocks go on from their checkpoints (a run longer "
-                         "than one sitting); the actors' figures then cover the resumed part only")
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the run directory and its plan: blocks go on from their checkpoints (a run longer "
+        "than one sitting); the actors' figures then cover the resumed part only",
+    )
     a = ap.parse_args()
     scene = a.scenes / f"{a.n}-{a.size}"
     rows = []
 
     def emit(stage, seconds, peak, **kw):
-        row = {"bench": "scale", "n": a.n, "size": a.size, "stage": stage, "seconds": round(seconds, 2),
-               "peak_rss_mb": round(peak, 1) if peak == peak else None, **kw}
+        row = {
+            "bench": "scale",
+            "n": a.n,
+            "size": a.size,
+            "stage": stage,
+            "seconds": round(seconds, 2),
+            "peak_rss_mb": round(peak, 1) if peak == peak else None,
+            **kw,
+        }
         rows.append(row)
         print(json.dumps(row), flush=True)
+
     if not (scene / "survey.json").is_file():
         dt, peak, rc, tail = cli(["demo-scene", str(scene), "--cameras", str(a.n), "--size", a.size])
         assert rc == 0, tail
-        emit("make scene", dt, peak, **{k: v for k, v in json.loads((scene / "survey.json").read_text()).items()
-                                         if k in ("n_points", "n_observations", "image_bytes")})
+        emit(
+            "make scene",
+            dt,
+            peak,
+            **{
+                k: v
+                for k, v in json.loads((scene / "survey.json").read_text()).items()
+                if k in ("n_points", "n_observations", "image_bytes")
+            },
+        )
     run = Path(os.environ.get("SCALE_RUN", f"/tmp/giga-scale-{a.n}"))
     cfg = scene / "bench.yaml"
     m, n = (int(x) for x in a.cells.split(","))
-    cfg.write_text(json.dumps({
-        "scene": {"colmap": str(scene / "sparse" / "0"), "images": str(scene / "images"),
-                  "gt_mesh": str(scene / "gt_mesh.ply"), "downscale": a.downscale, "test_every": 50,
-                  "image_cache_mb": a.cache_mb},
-        "partition": {"cells": [m, n]}, "train": {"iterations": a.iterations, "log_every": 50},
-        "merge": {"memory_budget_mb": a.budget_mb}, "cluster": {"workers": a.workers}, "output": str(run)}))
+    cfg.write_text(
+        json.dumps(
+            {
+                "scene": {
+                    "colmap": str(scene / "sparse" / "0"),
+                    "images": str(scene / "images"),
+                    "gt_mesh": str(scene / "gt_mesh.ply"),
+                    "downscale": a.downscale,
+                    "test_every": 50,
+                    "image_cache_mb": a.cache_mb,
+                },
+                "partition": {"cells": [m, n]},
+                "train": {"iterations": a.iterations, "log_every": 50},
+                "merge": {"memory_budget_mb": a.budget_mb},
+                "cluster": {"workers": a.workers},
+                "output": str(run),
+            }
+        )
+    )
     dt, peak, rc, tail = timed([PY, "-c", LOAD.format(root=str(ROOT), cfg=str(cfg))])
     assert rc == 0, tail
     load_s = float(next(l.split()[1] for l in tail.splitlines() if l.startswith("LOAD_S")))
@@ -100,6 +137,7 @@ def main():
     emit("validate", dt, peak, target="< 60 s")
     if not (a.resume and (run / "plan" / "plan.json").is_file()):
         import shutil
+
         shutil.rmtree(run, ignore_errors=True)
         dt, peak, rc, tail = cli(["plan", str(cfg), "--out", str(run)])
         assert rc == 0, tail
@@ -110,8 +148,12 @@ def main():
     st, dm = mt["stage_seconds"], mt["driver_peak_rss_mb"]
     emit("run (driver, all stages)", dt, peak)
     for k in ("train", "merge", "eval"):
-        emit(f"{k} (driver)", st[k], dm.get(k, float("nan")),
-             **({"target": f"<= {a.budget_mb} + 500 MB"} if k == "merge" else {}))
+        emit(
+            f"{k} (driver)",
+            st[k],
+            dm.get(k, float("nan")),
+            **({"target": f"<= {a.budget_mb} + 500 MB"} if k == "merge" else {}),
+        )
     actors = {}
     for b, v in mt.get("actors", {}).items():
         actors.setdefault(v["pid"], []).append((b, v))
@@ -122,15 +164,22 @@ def main():
         model_mb = max((run / "blocks" / b / "ckpt.pt").stat().st_size for b, _ in bl) / 2**20
         peak = max(v["peak_rss_mb"] for _, v in bl)
         bound = a.cache_mb + model_mb + 1500
-        emit(f"actor pid {pid} (blocks {', '.join(b for b, _ in bl)})",
-             sum(v["train_seconds"] or 0 for _, v in bl), peak,
-             cache_hit_rate=round(hits, 3), cache_mb=round(c["bytes"] / 2**20, 1), model_mb=round(model_mb, 1),
-             target=f"<= {a.cache_mb} MB cache + {model_mb:.0f} MB model + 1500 MB = {bound:.0f} MB: "
-                    f"{'met' if peak <= bound else 'NOT met'}")
+        emit(
+            f"actor pid {pid} (blocks {', '.join(b for b, _ in bl)})",
+            sum(v["train_seconds"] or 0 for _, v in bl),
+            peak,
+            cache_hit_rate=round(hits, 3),
+            cache_mb=round(c["bytes"] / 2**20, 1),
+            model_mb=round(model_mb, 1),
+            target=f"<= {a.cache_mb} MB cache + {model_mb:.0f} MB model + 1500 MB = {bound:.0f} MB: "
+            f"{'met' if peak <= bound else 'NOT met'}",
+        )
     emit("eval psnr", 0.0, float("nan"), psnr=mt.get("psnr"), fscore=(mt.get("mesh") or {}).get("fscore@tau"))
     print(f"\n{'stage':<42}{'seconds':>10}{'peak MB':>10}  target / notes")
     for r in rows:
-        extra = ", ".join(f"{k}={v}" for k, v in r.items() if k not in ("bench", "n", "size", "stage", "seconds", "peak_rss_mb"))
+        extra = ", ".join(
+            f"{k}={v}" for k, v in r.items() if k not in ("bench", "n", "size", "stage", "seconds", "peak_rss_mb")
+        )
         pk = f"{r['peak_rss_mb']:.0f}" if r["peak_rss_mb"] is not None else "-"
         print(f"{r['stage']:<42}{r['seconds']:>10.1f}{pk:>10}  {extra}")
 

@@ -5,6 +5,7 @@ $SCALE_RUN) with `train.coverage_sweep` off and on, each in a fresh process, and
 line per case: setup seconds, the process's peak RSS, anchors, cells swept and settled.
 
     .venv/bin/python bench/seeding.py 1000"""
+
 from __future__ import annotations
 
 import argparse
@@ -16,7 +17,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
-CHILD = r'''
+CHILD = r"""
 import json, sys, tempfile, time
 sys.path.insert(0, {root!r})
 from pathlib import Path
@@ -41,7 +42,7 @@ with tempfile.TemporaryDirectory() as d:
 print(json.dumps({{"setup_s": round(time.perf_counter() - t, 1), "peak_rss_mb": round(peak_rss_mb(), 1),
                   "anchors": bt.model.num_anchors, "photos": len(bt.views),
                   "cells_swept": sum(n for n, _ in calls), "cells_settled": sum(s for _, s in calls)}}))
-'''
+"""
 
 
 def main(argv=None):
@@ -55,8 +56,11 @@ def main(argv=None):
     if not cfg.is_file() or not (plan / "plan.json").is_file():
         sys.exit(f"{cfg} or {plan}/plan.json missing: run `bench/scale.py {a.n}` first")
     for sweep in (False, True):
-        p = subprocess.run([sys.executable, "-c", CHILD.format(root=str(ROOT), cfg=str(cfg), sweep=sweep, plan=str(plan))],
-                           capture_output=True, text=True)
+        p = subprocess.run(
+            [sys.executable, "-c", CHILD.format(root=str(ROOT), cfg=str(cfg), sweep=sweep, plan=str(plan))],
+            capture_output=True,
+            text=True,
+        )
         if p.returncode:
             sys.exit(p.stderr[-2000:])
         row = {"bench": "seeding", "n": a.n, "coverage_sweep": sweep, **json.loads(p.stdout.strip().splitlines()[-1])}

@@ -7,6 +7,7 @@ after the anchor test, and whether the merge built a sky map.
     .venv/bin/python bench/sky.py                 # three runs of about 8 minutes on 2 cores
 
 Finished runs are reused from their folders under --out (delete one to train it again)."""
+
 from __future__ import annotations
 
 import argparse
@@ -46,6 +47,7 @@ output: {out}/run_{name}
 
 def score(run: Path) -> dict:
     import torch
+
     from core.config import load_config
     from core.scene import scene_from_config
     from merger.merge import load_merged
@@ -54,6 +56,7 @@ def score(run: Path) -> dict:
     from planner.plan import load_plan
     from worker.ground import far_field, far_pixels, ground_height
     from worker.train import plan_views
+
     cfg = load_config(run / "config.yaml")
     scene, plan = scene_from_config(cfg), load_plan(run)
     m = load_merged(run / "merged" / "model.pt", cfg)
@@ -72,11 +75,21 @@ def score(run: Path) -> dict:
         far = far_pixels(v, h).numpy()
         err = ((out - gt) ** 2).mean(-1)
         p = lambda msk: round(float(-10 * np.log10(err[msk].mean())), 2) if msk.any() else None
-        views.append({"view": scene.cameras[v.index].name, "psnr": p(np.ones_like(far)),
-                      "far_frac": round(float(far.mean()), 3), "psnr_far": p(far)})
-    return {"test_psnr": round(float(np.mean([x["psnr"] for x in views])), 2), "views": views,
-            "train_far_frac": round(far_all / tot, 4), "train_far_frac_after_anchors": round(far_left / tot, 4),
-            "sky_map": m.backdrop is not None and m.backdrop.sky_map is not None}
+        views.append(
+            {
+                "view": scene.cameras[v.index].name,
+                "psnr": p(np.ones_like(far)),
+                "far_frac": round(float(far.mean()), 3),
+                "psnr_far": p(far),
+            }
+        )
+    return {
+        "test_psnr": round(float(np.mean([x["psnr"] for x in views])), 2),
+        "views": views,
+        "train_far_frac": round(far_all / tot, 4),
+        "train_far_frac_after_anchors": round(far_left / tot, 4),
+        "sky_map": m.backdrop is not None and m.backdrop.sky_map is not None,
+    }
 
 
 def main(argv=None):
@@ -88,16 +101,29 @@ def main(argv=None):
     a.out.mkdir(parents=True, exist_ok=True)
     if not (a.out / "scene").exists():
         from core.demo_scene import DemoSpec, write_demo_scene
+
         write_demo_scene(a.out / "scene", DemoSpec(oblique_altitude=4.0))
     for name in a.only:
         skip, seed = RUNS[name]
         cfg = config(a.out, name, skip, seed, a.iterations)
-        p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(cfg), "-q"], cwd=ROOT,
-                           capture_output=True, text=True)
+        p = subprocess.run(
+            [sys.executable, "-m", "orchestrator.cli", "run", str(cfg), "-q"], cwd=ROOT, capture_output=True, text=True
+        )
         if p.returncode != 0:
             sys.exit(f"{cfg}: run failed\n{p.stderr[-2000:]}")
-        print(json.dumps({"bench": "sky", "run": name, "skip_far_field": skip == "true", "seed": seed,
-                          "iterations": a.iterations, **score(a.out / f"run_{name}")}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "bench": "sky",
+                    "run": name,
+                    "skip_far_field": skip == "true",
+                    "seed": seed,
+                    "iterations": a.iterations,
+                    **score(a.out / f"run_{name}"),
+                }
+            ),
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

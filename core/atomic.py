@@ -1,6 +1,7 @@
 """Atomic writes: every artifact is written to a temp file beside it, then renamed into place,
 so a killed process never leaves a half-written output and a failed stage never clobbers a
 good one."""
+
 from __future__ import annotations
 
 import json
@@ -10,7 +11,6 @@ import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
-
 
 TMP_SUFFIX = ".tmp"
 
@@ -100,7 +100,7 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield tmp
-        for dirpath, _, filenames in os.walk(tmp):      # durable before it becomes visible
+        for dirpath, _, filenames in os.walk(tmp):  # durable before it becomes visible
             for n in filenames:
                 fsync_path(Path(dirpath) / n)
         old = None

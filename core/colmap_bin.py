@@ -5,6 +5,7 @@ observations through them takes minutes and gigabytes. These functions read the 
 into flat arrays (the layout the scene model keeps) and write them from flat arrays, in seconds.
 The format is COLMAP's own (src/colmap/scene/reconstruction_io_binary.cc); tests check it against
 pycolmap both ways."""
+
 from __future__ import annotations
 
 import struct
@@ -14,9 +15,19 @@ from pathlib import Path
 import numpy as np
 
 # COLMAP camera model ids and their number of parameters
-MODELS = {0: ("SIMPLE_PINHOLE", 3), 1: ("PINHOLE", 4), 2: ("SIMPLE_RADIAL", 4), 3: ("RADIAL", 5),
-          4: ("OPENCV", 8), 5: ("OPENCV_FISHEYE", 8), 6: ("FULL_OPENCV", 12), 7: ("FOV", 5),
-          8: ("SIMPLE_RADIAL_FISHEYE", 4), 9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12)}
+MODELS = {
+    0: ("SIMPLE_PINHOLE", 3),
+    1: ("PINHOLE", 4),
+    2: ("SIMPLE_RADIAL", 4),
+    3: ("RADIAL", 5),
+    4: ("OPENCV", 8),
+    5: ("OPENCV_FISHEYE", 8),
+    6: ("FULL_OPENCV", 12),
+    7: ("FOV", 5),
+    8: ("SIMPLE_RADIAL_FISHEYE", 4),
+    9: ("RADIAL_FISHEYE", 5),
+    10: ("THIN_PRISM_FISHEYE", 12),
+}
 MODEL_IDS = {name: (i, n) for i, (name, n) in MODELS.items()}
 
 
@@ -34,20 +45,20 @@ class BinImage:
     image_id: int
     name: str
     camera_id: int
-    qvec: np.ndarray          # w, x, y, z (cam_from_world)
+    qvec: np.ndarray  # w, x, y, z (cam_from_world)
     tvec: np.ndarray
-    xy: np.ndarray            # [n,2] float64 keypoints
-    point3D_ids: np.ndarray   # [n] int64, -1 = none
+    xy: np.ndarray  # [n,2] float64 keypoints
+    point3D_ids: np.ndarray  # [n] int64, -1 = none
 
 
 @dataclass
 class BinPoints:
-    ids: np.ndarray           # [P] uint64
-    xyz: np.ndarray           # [P,3] float64
-    rgb: np.ndarray           # [P,3] uint8
-    error: np.ndarray         # [P] float64
+    ids: np.ndarray  # [P] uint64
+    xyz: np.ndarray  # [P,3] float64
+    rgb: np.ndarray  # [P,3] uint8
+    error: np.ndarray  # [P] float64
     track_offsets: np.ndarray  # [P+1] int64 (CSR)
-    track_image: np.ndarray   # [T] uint32 image ids
+    track_image: np.ndarray  # [T] uint32 image ids
     track_point2D: np.ndarray  # [T] uint32 keypoint index in that image
 
 
@@ -82,8 +93,17 @@ def read_images(path: Path) -> list[BinImage]:
         off += 8
         p = np.frombuffer(data, _P2D, k, off)
         off += 24 * k
-        out.append(BinImage(iid, name, cid, np.array([qw, qx, qy, qz]), np.array([tx, ty, tz]),
-                            np.stack([p["x"], p["y"]], 1), p["id"].copy()))
+        out.append(
+            BinImage(
+                iid,
+                name,
+                cid,
+                np.array([qw, qx, qy, qz]),
+                np.array([tx, ty, tz]),
+                np.stack([p["x"], p["y"]], 1),
+                p["id"].copy(),
+            )
+        )
     return out
 
 
@@ -98,13 +118,16 @@ def read_points3D(path: Path, chunk: int = 200_000) -> BinPoints:
     lens = np.empty(n, np.int64)
     unpack = struct.Struct("<Q").unpack_from
     off = 8
-    for i in range(n):                     # ~0.5 us per point
+    for i in range(n):  # ~0.5 us per point
         offs[i] = off
         (L,) = unpack(data, off + 43)
         lens[i] = L
         off += 51 + 8 * L
     buf = np.frombuffer(data, np.uint8)
-    ids = np.empty(n, np.uint64); xyz = np.empty((n, 3)); rgb = np.empty((n, 3), np.uint8); err = np.empty(n)
+    ids = np.empty(n, np.uint64)
+    xyz = np.empty((n, 3))
+    rgb = np.empty((n, 3), np.uint8)
+    err = np.empty(n)
     T = int(lens.sum())
     track_offsets = np.zeros(n + 1, np.int64)
     np.cumsum(lens, out=track_offsets[1:])
@@ -118,7 +141,7 @@ def read_points3D(path: Path, chunk: int = 200_000) -> BinPoints:
         within = np.arange(t1 - t0) - np.repeat(track_offsets[a:b] - t0, lens[a:b])
         pos = start + 8 * within
         tr[t0:t1] = buf[pos[:, None] + np.arange(8)].copy().view("<u4")
-    if n and np.any(ids[1:] < ids[:-1]):     # by point id, as COLMAP and pycolmap iterate them
+    if n and np.any(ids[1:] < ids[:-1]):  # by point id, as COLMAP and pycolmap iterate them
         order = np.argsort(ids, kind="stable")
         new_lens = lens[order]
         new_offs = np.zeros(n + 1, np.int64)
@@ -143,8 +166,13 @@ def write_images(path: Path, images: list[BinImage]) -> None:
     for im in images:
         p = np.empty(len(im.xy), _P2D)
         p["x"], p["y"], p["id"] = im.xy[:, 0], im.xy[:, 1], im.point3D_ids
-        parts.append(struct.pack("<I7dI", im.image_id, *im.qvec, *im.tvec, im.camera_id)
-                     + im.name.encode("utf-8") + b"\0" + struct.pack("<Q", len(p)) + p.tobytes())
+        parts.append(
+            struct.pack("<I7dI", im.image_id, *im.qvec, *im.tvec, im.camera_id)
+            + im.name.encode("utf-8")
+            + b"\0"
+            + struct.pack("<Q", len(p))
+            + p.tobytes()
+        )
     Path(path).write_bytes(b"".join(parts))
 
 
@@ -155,10 +183,24 @@ def write_points3D(path: Path, pts: BinPoints) -> None:
     parts = [struct.pack("<Q", len(lens))]
     for L in np.unique(lens):
         sel = np.nonzero(lens == L)[0]
-        dt = np.dtype([("id", "<u8"), ("xyz", "<f8", 3), ("rgb", "u1", 3), ("err", "<f8"), ("n", "<u8"),
-                       ("track", "<u4", (int(L), 2))])
+        dt = np.dtype(
+            [
+                ("id", "<u8"),
+                ("xyz", "<f8", 3),
+                ("rgb", "u1", 3),
+                ("err", "<f8"),
+                ("n", "<u8"),
+                ("track", "<u4", (int(L), 2)),
+            ]
+        )
         rec = np.empty(len(sel), dt)
-        rec["id"], rec["xyz"], rec["rgb"], rec["err"], rec["n"] = pts.ids[sel], pts.xyz[sel], pts.rgb[sel], pts.error[sel], L
+        rec["id"], rec["xyz"], rec["rgb"], rec["err"], rec["n"] = (
+            pts.ids[sel],
+            pts.xyz[sel],
+            pts.rgb[sel],
+            pts.error[sel],
+            L,
+        )
         idx = pts.track_offsets[sel, None] + np.arange(int(L))
         rec["track"][..., 0], rec["track"][..., 1] = pts.track_image[idx], pts.track_point2D[idx]
         parts.append(rec.tobytes())
@@ -167,9 +209,13 @@ def write_points3D(path: Path, pts: BinPoints) -> None:
 
 def qvec_to_rotmat(q: np.ndarray) -> np.ndarray:
     w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:

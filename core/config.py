@@ -1,5 +1,6 @@
 """The one config schema (`scene.yaml`). Paths are relative to the YAML file. Unknown keys are
 errors, so a misspelt key never silently falls back to a default."""
+
 from __future__ import annotations
 
 import hashlib
@@ -10,6 +11,7 @@ from typing import Annotated, Literal, Optional, Union
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
 from core.errors import InputError
 
 
@@ -26,33 +28,46 @@ class SceneCfg(Strict):
     colmap: Path = Field(description="COLMAP sparse model folder (cameras/images/points3D .bin or .txt)")
     images: Path = Field(description="folder with the images named in the COLMAP model")
     downscale: PosInt = Field(1, description="integer image downscale factor")
-    test_every: NonNegInt = Field(8, description="hold out the images whose index in name order is a multiple of k "
-                                                  "(0, k, 2k, ...: the 3DGS / Mip-NeRF 360 convention); 0 = none; "
-                                                  "1 is refused (it would hold out every image)")
+    test_every: NonNegInt = Field(
+        8,
+        description="hold out the images whose index in name order is a multiple of k "
+        "(0, k, 2k, ...: the 3DGS / Mip-NeRF 360 convention); 0 = none; "
+        "1 is refused (it would hold out every image)",
+    )
     test_images: Optional[list[str]] = Field(
-        None, description="hold out these images instead (names as in the COLMAP model, e.g. [DJI_0021.JPG]): "
+        None,
+        description="hold out these images instead (names as in the COLMAP model, e.g. [DJI_0021.JPG]): "
         "a split chosen by hand, say views inside the flight rather than at a strip's end; test_every is then "
-        "not used; [] = none")
-    masks: Optional[Path] = Field(None, description="optional folder of per-image masks (COLMAP: <name>.png, "
-                                  "or nerfstudio: <stem>.png; black = leave the pixel out of every loss "
-                                  "and of the mesh)")
+        "not used; [] = none",
+    )
+    masks: Optional[Path] = Field(
+        None,
+        description="optional folder of per-image masks (COLMAP: <name>.png, "
+        "or nerfstudio: <stem>.png; black = leave the pixel out of every loss "
+        "and of the mesh)",
+    )
     gt_mesh: Optional[Path] = Field(None, description="optional ground-truth mesh for evaluation")
     distorted: Literal["undistort", "reject"] = Field(
-        "undistort", description="what to do with cameras that have lens distortion")
+        "undistort", description="what to do with cameras that have lens distortion"
+    )
     image_cache_mb: PosInt = Field(512, description="RAM budget for decoded images, per process")
     exposure: Literal["exif", "linear", "ignore"] = Field(
-        "exif", description="exif = each photo's exposure (time x ISO / f-number^2, from its EXIF) over the "
+        "exif",
+        description="exif = each photo's exposure (time x ISO / f-number^2, from its EXIF) over the "
         "survey's median moves the renders of its view, in training and when a held-out photo is scored, "
         "through the camera's tone response fitted on the SfM tracks of the training photos (highlights move "
         "less than shadows), so the scene is learned at one exposure (Brighton Beach: exposure times "
         "1/546-1/279 s; see the README); linear = the exposure ratio multiplies the renders; photos without "
-        "EXIF exposure: no change; ignore = never (YAML's off / false mean the same)")
+        "EXIF exposure: no change; ignore = never (YAML's off / false mean the same)",
+    )
     background: Union[Literal["photos", "ground", "black"], tuple[float, float, float]] = Field(
-        "photos", description="what renders show where no Gaussian covers a pixel (held-out views, eval, "
+        "photos",
+        description="what renders show where no Gaussian covers a pixel (held-out views, eval, "
         "previews; training composites over a random colour instead): photos = the training photos' mean "
         "colour (Brighton Beach: test PSNR 17.2 dB black, 19.2 photos); ground = the photos projected on "
         "the ground plane, gaps filled from around with the texture's grain mirrored in, where the merged model shows past the survey's edge "
-        "(block previews and the PLY header keep the mean colour); black; or [r, g, b] in 0-1")
+        "(block previews and the PLY header keep the mean colour); black; or [r, g, b] in 0-1",
+    )
 
     @field_validator("background")
     @classmethod
@@ -86,7 +101,8 @@ class SceneCfg(Strict):
 class PartitionCfg(Strict):
     cells: tuple[PosInt, PosInt] = (2, 2)
     up: Optional[tuple[float, float, float]] = Field(
-        None, description="override the up axis (world frame); default: found from the data")
+        None, description="override the up axis (world frame); default: found from the data"
+    )
     levels: Optional[PosInt] = Field(None, description="LOD levels K; default from the scene")
     v0: Optional[PosFloat] = Field(None, description="coarsest anchor voxel size; default from the scene")
     fork: Annotated[int, Field(ge=2)] = 2
@@ -105,67 +121,117 @@ class PartitionCfg(Strict):
 class TrainCfg(Strict):
     iterations: PosInt = 3000
     device: Literal["auto", "cpu", "cuda"] = Field(
-        "auto", description="auto = a GPU per block actor when the cluster has GPUs, else CPU; "
-                            "cuda = GPUs or a clear error before any work starts")
+        "auto",
+        description="auto = a GPU per block actor when the cluster has GPUs, else CPU; "
+        "cuda = GPUs or a clear error before any work starts",
+    )
     feat_dim: PosInt = 32
     n_offsets: PosInt = 10
     appearance_dim: NonNegInt = 32
-    lambda_app_ssim: float = Field(0.25, ge=0, description="weight of 1 - SSIM beside the L1 loss (3DGS's "
-                                   "0.2 / 0.8 ratio); SSIM is taken before the appearance gain, L1 after it")
-    lambda_appearance_drift: float = Field(1.0, ge=0, description="weight that keeps the photos' mean "
-                                           "appearance gain at 1, so that renders without appearance "
-                                           "match their average exposure (0 = free)")
+    lambda_app_ssim: float = Field(
+        0.25,
+        ge=0,
+        description="weight of 1 - SSIM beside the L1 loss (3DGS's "
+        "0.2 / 0.8 ratio); SSIM is taken before the appearance gain, L1 after it",
+    )
+    lambda_appearance_drift: float = Field(
+        1.0,
+        ge=0,
+        description="weight that keeps the photos' mean "
+        "appearance gain at 1, so that renders without appearance "
+        "match their average exposure (0 = free)",
+    )
     lambda_flatten: float = 100.0
-    lambda_needle: float = Field(0.5, ge=0, description="weight of the needle loss: Gaussians longer "
-                                 "than needle_ratio times their width (spikes in new views)")
+    lambda_needle: float = Field(
+        0.5,
+        ge=0,
+        description="weight of the needle loss: Gaussians longer "
+        "than needle_ratio times their width (spikes in new views)",
+    )
     needle_ratio: float = Field(3.0, gt=1, description="largest over middle scale that is free")
-    drop_rate: float = Field(0.1, ge=0, lt=1, description="Gaussian dropout: the fraction of the decoded "
-                             "Gaussians left out of each training render, ramping from 0 to this over the run "
-                             "(the rest are made more opaque to match), so that few photos of a place cannot "
-                             "be fitted by Gaussians that only work together (Brighton Beach: +0.24 dB on "
-                             "held-out views over two seeds, the demo +0.5 dB); 0 = off")
-    flatten_from: float = Field(0.1, description="fraction of iterations where the flatten loss starts (then ramps over as long again)")
-    lambda_normal_prior: float = Field(0.05, description="weight of the SfM surface-normal prior on the "
-                                       "Gaussians' flat axis (fades to 0 at normal_prior_until); 0 = off")
+    drop_rate: float = Field(
+        0.1,
+        ge=0,
+        lt=1,
+        description="Gaussian dropout: the fraction of the decoded "
+        "Gaussians left out of each training render, ramping from 0 to this over the run "
+        "(the rest are made more opaque to match), so that few photos of a place cannot "
+        "be fitted by Gaussians that only work together (Brighton Beach: +0.24 dB on "
+        "held-out views over two seeds, the demo +0.5 dB); 0 = off",
+    )
+    flatten_from: float = Field(
+        0.1, description="fraction of iterations where the flatten loss starts (then ramps over as long again)"
+    )
+    lambda_normal_prior: float = Field(
+        0.05,
+        description="weight of the SfM surface-normal prior on the "
+        "Gaussians' flat axis (fades to 0 at normal_prior_until); 0 = off",
+    )
     normal_prior_until: float = Field(0.5, gt=0, le=1, description="fraction of iterations where the prior ends")
-    lambda_local: float = Field(0.1, description="weight of the local depth-normal consistency loss (PGSR's "
-                                "0.015 left the demo's walls as horizontal discs: wall normals 69 deg off)")
+    lambda_local: float = Field(
+        0.1,
+        description="weight of the local depth-normal consistency loss (PGSR's "
+        "0.015 left the demo's walls as horizontal discs: wall normals 69 deg off)",
+    )
     local_from: float = Field(0.1, description="fraction of iterations where the local loss starts")
     lambda_ncc: float = 0.15
     lambda_geo: float = 0.03
     multiview_from: float = Field(0.35, description="fraction of iterations where the multi-view losses start")
     multiview_every: PosInt = Field(2, description="multi-view losses every k-th iteration")
     multiview_pixels: PosInt = Field(2048, description="reference pixels sampled for the multi-view losses")
-    coverage: bool = Field(True, description="seed anchors where the sparse model leaves pixels of training "
-                                             "views unexplained (forest, water, grass: few SfM points)")
-    coverage_sweep: bool = Field(True, description="place seeded anchors at the depth where the training "
-                                 "photo agrees best with its neighbours (plane sweep), not at the filled-in "
-                                 "depth of the anchors around (a canopy stands above the ground around it)")
-    coverage_renders: bool = Field(False, description="also seed, during the first half of densification, "
-                                                      "where a training render stays transparent (more anchors, "
-                                                      "slower: see the README)")
+    coverage: bool = Field(
+        True,
+        description="seed anchors where the sparse model leaves pixels of training "
+        "views unexplained (forest, water, grass: few SfM points)",
+    )
+    coverage_sweep: bool = Field(
+        True,
+        description="place seeded anchors at the depth where the training "
+        "photo agrees best with its neighbours (plane sweep), not at the filled-in "
+        "depth of the anchors around (a canopy stands above the ground around it)",
+    )
+    coverage_renders: bool = Field(
+        False,
+        description="also seed, during the first half of densification, "
+        "where a training render stays transparent (more anchors, "
+        "slower: see the README)",
+    )
     coverage_cell: Optional[PosInt] = Field(
-        None, description="image cell (training pixels) that must hold an anchor before training; render "
-                          "seeding uses half of it; default: 1/25 of the training image's long side")
-    skip_far_field: bool = Field(False, description="oblique and kite flights: leave out of every loss, like "
-                                 "masked pixels, the pixels whose ray misses the ground plane or meets it past 10 "
-                                 "camera heights with no anchor near (clear sky, distant fields: nothing there for "
-                                 "anchors to explain); renders show scene.background there (ground: the photos' "
-                                 "sky by direction). Off by default: not measured on a real oblique flight, and "
-                                 "no better on the demo flown low (see the README)")
-    random_background: bool = Field(True, description="composite training renders over a random colour so "
-                                                      "that surfaces become opaque (the photos have no holes)")
+        None,
+        description="image cell (training pixels) that must hold an anchor before training; render "
+        "seeding uses half of it; default: 1/25 of the training image's long side",
+    )
+    skip_far_field: bool = Field(
+        False,
+        description="oblique and kite flights: leave out of every loss, like "
+        "masked pixels, the pixels whose ray misses the ground plane or meets it past 10 "
+        "camera heights with no anchor near (clear sky, distant fields: nothing there for "
+        "anchors to explain); renders show scene.background there (ground: the photos' "
+        "sky by direction). Off by default: not measured on a real oblique flight, and "
+        "no better on the demo flown low (see the README)",
+    )
+    random_background: bool = Field(
+        True,
+        description="composite training renders over a random colour so "
+        "that surfaces become opaque (the photos have no holes)",
+    )
     densify_from: float = 0.05
     densify_until: float = 0.8
     densify_every: PosInt = 100
-    max_anchors: Optional[PosInt] = Field(None, description="cap on a block's anchors: growth stops there, "
-                                          "keeping the largest gradients (default: 4 x the block's planned anchors)")
+    max_anchors: Optional[PosInt] = Field(
+        None,
+        description="cap on a block's anchors: growth stops there, "
+        "keeping the largest gradients (default: 4 x the block's planned anchors)",
+    )
     grad_threshold: PosFloat = 0.0002
-    densify_min_views: PosFloat = Field(1.5, description="an offset may grow an anchor (an anchor may be "
-                                        "pruned) once it was rendered more often in a densification window "
-                                        "than this many training photos are (at most Scaffold-GS's 40 % of the "
-                                        "window): a survey sees each place in a few photos, and at 40 % nothing "
-                                        "seen by fewer than 6 of Brighton's 14 block photos could ever grow")
+    densify_min_views: PosFloat = Field(
+        1.5,
+        description="an offset may grow an anchor (an anchor may be "
+        "pruned) once it was rendered more often in a densification window "
+        "than this many training photos are (at most Scaffold-GS's 40 % of the "
+        "window): a survey sees each place in a few photos, and at 40 % nothing "
+        "seen by fewer than 6 of Brighton's 14 block photos could ever grow",
+    )
     prune_opacity: PosFloat = 0.005
     checkpoint_every: PosInt = 500
     log_every: PosInt = 50
@@ -174,38 +240,65 @@ class TrainCfg(Strict):
 
 class MergeCfg(Strict):
     voxel: Optional[PosFloat] = Field(None, description="TSDF voxel size; default from the scene")
-    trunc_voxels: PosFloat = Field(10.0, description="TSDF truncation in voxels: a wider band fuses walls that "
-                                   "depth renders place a few decimetres off (demo: wall recall 0.31 at 4, 0.54 at 10)")
+    trunc_voxels: PosFloat = Field(
+        10.0,
+        description="TSDF truncation in voxels: a wider band fuses walls that "
+        "depth renders place a few decimetres off (demo: wall recall 0.31 at 4, 0.54 at 10)",
+    )
     max_depth: Optional[PosFloat] = None
-    min_weight: PosFloat = Field(2.0, description="the mesh keeps surface that at least this many depth frames "
-                                 "saw (Open3D's default 3 dropped the survey's edges: demo F-score 0.864 at 3, "
-                                 "0.884 at 2, 0.889 at 1)")
-    memory_budget_mb: PosInt = Field(1500, description="RAM for merging and TSDF fusion (the process, "
-                                     "frames and grid); the fusion tiles the ground to stay within it")
+    min_weight: PosFloat = Field(
+        2.0,
+        description="the mesh keeps surface that at least this many depth frames "
+        "saw (Open3D's default 3 dropped the survey's edges: demo F-score 0.864 at 3, "
+        "0.884 at 2, 0.889 at 1)",
+    )
+    memory_budget_mb: PosInt = Field(
+        1500,
+        description="RAM for merging and TSDF fusion (the process, "
+        "frames and grid); the fusion tiles the ground to stay within it",
+    )
     frame_max_side: Optional[PosInt] = Field(
-        640, description="TSDF depth frames are rendered so that one pixel covers one voxel at the median "
-                         "depth (coarser pixels fragment the fused surface), at most this many pixels on "
-                         "their long side (meshing time grows with it); null = no cap")
+        640,
+        description="TSDF depth frames are rendered so that one pixel covers one voxel at the median "
+        "depth (coarser pixels fragment the fused surface), at most this many pixels on "
+        "their long side (meshing time grows with it); null = no cap",
+    )
     min_component_fraction: float = Field(0.01, ge=0, le=1, description="cleaned mesh drops smaller components")
-    sh_degree: int = Field(3, ge=0, le=3, description="SH degree of merged/gaussians.ply: view-dependent colour "
-                           "fitted per Gaussian over the training cameras' directions (0 = one colour)")
+    sh_degree: int = Field(
+        3,
+        ge=0,
+        le=3,
+        description="SH degree of merged/gaussians.ply: view-dependent colour "
+        "fitted per Gaussian over the training cameras' directions (0 = one colour)",
+    )
     lod: Literal["auto", "finest"] = Field(
-        "auto", description="levels of detail in merged/gaussians.ply: auto = per place, the levels the "
-                            "training cameras render there; finest = every level (as the closest camera)")
+        "auto",
+        description="levels of detail in merged/gaussians.ply: auto = per place, the levels the "
+        "training cameras render there; finest = every level (as the closest camera)",
+    )
 
 
 class ClusterCfg(Strict):
     address: str = Field("", description="'' = start a local Ray cluster; 'auto' or host:port = join one")
     workers: Optional[PosInt] = Field(None, description="cap on the number of block actors")
-    cpus_per_worker: PosInt = Field(1, description="CPUs each block actor reserves (on a single node with "
-                                    "fewer blocks than slots, actors share all its CPUs)")
+    cpus_per_worker: PosInt = Field(
+        1,
+        description="CPUs each block actor reserves (on a single node with "
+        "fewer blocks than slots, actors share all its CPUs)",
+    )
     gpus_per_worker: Annotated[float, Field(gt=0, le=8)] = Field(
-        1.0, description="GPUs each block actor reserves on a GPU cluster; 0.5 = two small blocks per GPU")
-    expect_gpus: NonNegInt = Field(0, description="GPUs the cluster should have (a KubeRay cluster whose GPU "
-                                   "workers are still joining); 0 = use what is there at start")
+        1.0, description="GPUs each block actor reserves on a GPU cluster; 0.5 = two small blocks per GPU"
+    )
+    expect_gpus: NonNegInt = Field(
+        0,
+        description="GPUs the cluster should have (a KubeRay cluster whose GPU "
+        "workers are still joining); 0 = use what is there at start",
+    )
     wait_for_gpus_s: Annotated[float, Field(ge=0)] = Field(
-        600.0, description="how long to wait for `expect_gpus` (or, with train.device: cuda, for any GPU) "
-                           "on a joined cluster before sizing the run")
+        600.0,
+        description="how long to wait for `expect_gpus` (or, with train.device: cuda, for any GPU) "
+        "on a joined cluster before sizing the run",
+    )
     max_retries: NonNegInt = 3
 
 
@@ -220,10 +313,12 @@ class Config(Strict):
 
     def resolved(self, base: Path) -> "Config":
         """Return a copy with every relative path made absolute against `base` (the YAML's folder)."""
+
         def fix(p: Optional[Path]) -> Optional[Path]:
             if p is None:
                 return None
             return p if p.is_absolute() else (base / p).resolve()
+
         c = self.model_copy(deep=True)
         c.scene.colmap = fix(c.scene.colmap)
         c.scene.images = fix(c.scene.images)
@@ -252,21 +347,47 @@ class Config(Strict):
 # apart: raising it continues.
 STAGE_KEYS = {
     # the plan holds the camera's response, fitted on the training photos' tracks
-    "plan": ("scene.downscale", "scene.distorted", "partition.", "seed", "scene.exposure", "scene.test_every",
-             "scene.test_images"),
-    "train": ("train.", "scene.test_every", "scene.test_images", "scene.downscale", "scene.distorted", "scene.masks",
-              "scene.exposure", "seed"),
+    "plan": (
+        "scene.downscale",
+        "scene.distorted",
+        "partition.",
+        "seed",
+        "scene.exposure",
+        "scene.test_every",
+        "scene.test_images",
+    ),
+    "train": (
+        "train.",
+        "scene.test_every",
+        "scene.test_images",
+        "scene.downscale",
+        "scene.distorted",
+        "scene.masks",
+        "scene.exposure",
+        "seed",
+    ),
     "merge": ("merge.", "scene.masks", "scene.background", "scene.exposure"),
 }
-NO_RESULT_KEYS = frozenset({"train.device", "train.threads", "train.log_every", "train.checkpoint_every",
-                            "train.iterations", "merge.memory_budget_mb"})
+NO_RESULT_KEYS = frozenset(
+    {
+        "train.device",
+        "train.threads",
+        "train.log_every",
+        "train.checkpoint_every",
+        "train.iterations",
+        "merge.memory_budget_mb",
+    }
+)
 
 
 def stage_settings(cfg: Config, stage: str) -> dict:
     """The settings that stage `stage` ('plan', 'train', 'merge') depends on."""
     pre = STAGE_KEYS[stage]
-    return {k: v for k, v in cfg.flat().items()
-            if k not in NO_RESULT_KEYS and any(k == p or (p.endswith(".") and k.startswith(p)) for p in pre)}
+    return {
+        k: v
+        for k, v in cfg.flat().items()
+        if k not in NO_RESULT_KEYS and any(k == p or (p.endswith(".") and k.startswith(p)) for p in pre)
+    }
 
 
 def stage_of(key: str) -> Optional[str]:
@@ -274,8 +395,9 @@ def stage_of(key: str) -> Optional[str]:
     if key == "train.iterations":
         return "iterations"
     for st in ("plan", "train", "merge"):
-        if key not in NO_RESULT_KEYS and any(key == p or (p.endswith(".") and key.startswith(p))
-                                             for p in STAGE_KEYS[st]):
+        if key not in NO_RESULT_KEYS and any(
+            key == p or (p.endswith(".") and key.startswith(p)) for p in STAGE_KEYS[st]
+        ):
             return st
     return None
 
@@ -350,7 +472,7 @@ def _apply(data: dict, overrides) -> None:
         for i, k in enumerate(keys[:-1]):
             nxt = d.setdefault(k, {})
             if not isinstance(nxt, dict):
-                raise ConfigError(f"--set {'.'.join(keys)}: {'.'.join(keys[:i + 1])} is not a section")
+                raise ConfigError(f"--set {'.'.join(keys)}: {'.'.join(keys[: i + 1])} is not a section")
             d = nxt
         d[keys[-1]] = val
 
@@ -364,6 +486,7 @@ RETIRED_KEYS = {
 
 def _drop_retired(data: dict, path: Path) -> None:
     import warnings
+
     for (section, key), why in RETIRED_KEYS.items():
         sec = data.get(section)
         if isinstance(sec, dict) and key in sec:
@@ -406,8 +529,11 @@ def save_config(cfg: Config, path: str | Path) -> Path:
     """The resolved config (absolute paths) as YAML, written atomically: RUN_DIR/config.yaml is
     what a run ran with, and what its actors, `train-block`, `eval` and `status` read."""
     from .atomic import atomic_path
+
     data = json.loads(cfg.model_dump_json())
     with atomic_path(Path(path)) as tmp:
-        Path(tmp).write_text("# resolved config this run ran with (written by giga-orchestrate)\n"
-                             + yaml.safe_dump(data, sort_keys=False))
+        Path(tmp).write_text(
+            "# resolved config this run ran with (written by giga-orchestrate)\n"
+            + yaml.safe_dump(data, sort_keys=False)
+        )
     return Path(path)

@@ -4,6 +4,7 @@ A textured ground with buildings of different heights and shapes is ray-cast (Op
 aerial survey (a nadir grid plus an oblique ring). Images, a COLMAP model written with pycolmap
 (exact poses, surface points with exact tracks), and the ground-truth mesh are written. Per-image
 exposure differs and the whole world is tilted, so the up axis is not a coordinate axis."""
+
 from __future__ import annotations
 
 import json
@@ -16,9 +17,9 @@ import numpy as np
 @dataclass
 class DemoSpec:
     seed: int = 0
-    extent: float = 40.0          # ground square side (m)
+    extent: float = 40.0  # ground square side (m)
     n_buildings: int = 9
-    grid: int = 5                 # nadir grid is grid x grid
+    grid: int = 5  # nadir grid is grid x grid
     altitude: float = 28.0
     n_oblique: int = 12
     oblique_radius: float = 26.0
@@ -27,13 +28,14 @@ class DemoSpec:
     height: int = 144
     focal: float = 150.0
     n_points: int = 30000
-    exposure: float = 0.15        # +- relative gain per image
+    exposure: float = 0.15  # +- relative gain per image
     tilt_deg: float = 17.0
     supersample: int = 2
 
 
 def _box(lo, hi):
     import open3d as o3d
+
     m = o3d.geometry.TriangleMesh.create_box(*(np.asarray(hi) - np.asarray(lo)))
     m.translate(lo)
     return m
@@ -42,13 +44,14 @@ def _box(lo, hi):
 def build_mesh(spec: DemoSpec):
     """Ground + buildings as one triangle mesh, plus a per-vertex object id (for texture)."""
     import open3d as o3d
+
     rng = np.random.default_rng(spec.seed)
     e = spec.extent / 2
     ground = o3d.geometry.TriangleMesh()
-    n = 56                                      # ground reaches past every camera's view
+    n = 56  # ground reaches past every camera's view
     xs = np.linspace(-2.8 * e, 2.8 * e, n + 1)
     X, Y = np.meshgrid(xs, xs)
-    Z = 0.4 * np.sin(X / 6.0) * np.cos(Y / 7.0)   # gentle terrain
+    Z = 0.4 * np.sin(X / 6.0) * np.cos(Y / 7.0)  # gentle terrain
     ground.vertices = o3d.utility.Vector3dVector(np.stack([X, Y, Z], -1).reshape(-1, 3))
     tris = []
     for i in range(n):
@@ -68,13 +71,13 @@ def build_mesh(spec: DemoSpec):
             continue
         h = rng.uniform(3, 12)
         shape = len(placed) % 3
-        if shape == 0:      # box
+        if shape == 0:  # box
             m = _box([c[0] - sx / 2, c[1] - sy / 2, -0.5], [c[0] + sx / 2, c[1] + sy / 2, h])
-        elif shape == 1:    # cylinder tower
+        elif shape == 1:  # cylinder tower
             r = min(sx, sy) / 2
             m = o3d.geometry.TriangleMesh.create_cylinder(r, h + 0.5, resolution=24, split=1)
             m.translate([c[0], c[1], (h + 0.5) / 2 - 0.5])
-        else:               # L-shaped block with two heights
+        else:  # L-shaped block with two heights
             m = _box([c[0] - sx / 2, c[1] - sy / 2, -0.5], [c[0] + sx / 2, c[1] - sy / 2 + 2.0, h])
             m += _box([c[0] - sx / 2, c[1] - sy / 2, -0.5], [c[0] - sx / 2 + 2.0, c[1] + sy / 2, h * 0.6])
         placed.append((c, np.array([sx, sy])))
@@ -101,7 +104,8 @@ def texture(P: np.ndarray, N: np.ndarray, obj: np.ndarray, seed: int) -> np.ndar
     # road grid on the ground
     road = (obj == 0) & ((np.abs(((P[:, 0] + 2) % 14) - 7) < 1.2) | (np.abs(((P[:, 1] + 5) % 14) - 7) < 1.2))
     col = np.where(road[:, None], np.array([0.35, 0.35, 0.38]), col)
-    sun = np.array([0.4, 0.3, 0.87]); sun /= np.linalg.norm(sun)
+    sun = np.array([0.4, 0.3, 0.87])
+    sun /= np.linalg.norm(sun)
     shade = 0.6 + 0.4 * np.clip(N @ sun, 0, 1)
     out = col * (0.75 + 0.25 * detail[:, None]) * shade[:, None]
     return np.clip(out, 0, 1)
@@ -111,8 +115,10 @@ def shade_rays(rs, rays: np.ndarray, tri_n: np.ndarray, tri_obj: np.ndarray, see
     """Colour [R,3] of rays [R,6] (origin, direction) cast into the scene: the surface texture
     where they hit, a flat grey sky where they do not."""
     import open3d as o3d
+
     hit = rs.cast_rays(o3d.core.Tensor(rays))
-    th = hit["t_hit"].numpy(); pid = hit["primitive_ids"].numpy().astype(np.int64)
+    th = hit["t_hit"].numpy()
+    pid = hit["primitive_ids"].numpy().astype(np.int64)
     ok = np.isfinite(th)
     P = rays[:, :3] + rays[:, 3:] * th[:, None]
     col = np.full((len(rays), 3), 0.6)
@@ -122,15 +128,18 @@ def shade_rays(rs, rays: np.ndarray, tri_n: np.ndarray, tri_obj: np.ndarray, see
 
 def survey_cameras(spec: DemoSpec):
     """Nadir grid + oblique ring, as (R world->cam, t) in the untilted frame."""
+
     def look_at(c, target, up=np.array([0, 1.0, 0])):
-        f = target - c; f /= np.linalg.norm(f)
+        f = target - c
+        f /= np.linalg.norm(f)
         r = np.cross(f, up)
         if np.linalg.norm(r) < 1e-6:
             r = np.cross(f, np.array([1.0, 0, 0]))
         r /= np.linalg.norm(r)
         d = np.cross(f, r)
-        R = np.stack([r, d, f])     # rows: x right, y down, z forward
+        R = np.stack([r, d, f])  # rows: x right, y down, z forward
         return R, -R @ c
+
     rng = np.random.default_rng(spec.seed + 2)
     cams = []
     e = spec.extent / 2 * 0.8
@@ -148,7 +157,9 @@ def survey_cameras(spec: DemoSpec):
 def tilt_transform(spec: DemoSpec) -> np.ndarray:
     """4x4 untilted -> world (the frame the COLMAP model is written in)."""
     rng = np.random.default_rng(spec.seed + 3)
-    axis = rng.normal(size=3); axis[2] = 0; axis /= np.linalg.norm(axis)
+    axis = rng.normal(size=3)
+    axis[2] = 0
+    axis /= np.linalg.norm(axis)
     th = np.deg2rad(spec.tilt_deg)
     Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     R = np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
@@ -165,7 +176,7 @@ def _pixel_rays(K, R, t, w, h, ss):
     v = (np.arange(h * ss) + 0.5) / ss
     U, V = np.meshgrid(u, v)
     pix = np.stack([U, V, np.ones_like(U)], -1).reshape(-1, 3)
-    d = pix @ np.linalg.inv(K).T @ R          # world direction = R^T K^-1 p
+    d = pix @ np.linalg.inv(K).T @ R  # world direction = R^T K^-1 p
     c = -R.T @ t
     return np.concatenate([np.broadcast_to(c, d.shape), d], 1).astype(np.float32), np.linalg.norm(d, axis=1)
 
@@ -175,10 +186,13 @@ def write_demo_scene(out: str | Path, spec: DemoSpec = DemoSpec(), progress=None
     import cv2
     import open3d as o3d
     import pycolmap
+
     from .atomic import atomic_dir
+
     out = Path(out)
     mesh, vid, nb = build_mesh(spec)
-    V = np.asarray(mesh.vertices); F = np.asarray(mesh.triangles)
+    V = np.asarray(mesh.vertices)
+    F = np.asarray(mesh.triangles)
     tri_obj = vid[F[:, 0]]
     tri_n = np.asarray(mesh.triangle_normals)
     rs = o3d.t.geometry.RaycastingScene()
@@ -197,8 +211,7 @@ def write_demo_scene(out: str | Path, spec: DemoSpec = DemoSpec(), progress=None
             rays, _ = _pixel_rays(K, R, t, spec.width, spec.height, ss)
             col = shade_rays(rs, rays, tri_n, tri_obj, spec.seed)
             img = col.reshape(spec.height, ss, spec.width, ss, 3).mean((1, 3)) * gains[i]
-            cv2.imwrite(str(tmp / "images" / names[i]),
-                        (np.clip(img, 0, 1)[:, :, ::-1] * 255 + 0.5).astype(np.uint8))
+            cv2.imwrite(str(tmp / "images" / names[i]), (np.clip(img, 0, 1)[:, :, ::-1] * 255 + 0.5).astype(np.uint8))
             if progress:
                 progress(i + 1, len(cams))
         # sparse points: area-weighted surface samples, tracks by exact visibility
@@ -213,7 +226,13 @@ def write_demo_scene(out: str | Path, spec: DemoSpec = DemoSpec(), progress=None
         for ci, (R, t) in enumerate(cams):
             Xc = X @ R.T + t
             uv = (Xc @ K.T)[:, :2] / Xc[:, 2:3]
-            inside = (Xc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < spec.width) & (uv[:, 1] >= 0) & (uv[:, 1] < spec.height)
+            inside = (
+                (Xc[:, 2] > 0.1)
+                & (uv[:, 0] >= 0)
+                & (uv[:, 0] < spec.width)
+                & (uv[:, 1] >= 0)
+                & (uv[:, 1] < spec.height)
+            )
             c = -R.T @ t
             d = X - c
             dist = np.linalg.norm(d, axis=1)
@@ -226,13 +245,13 @@ def write_demo_scene(out: str | Path, spec: DemoSpec = DemoSpec(), progress=None
         cam = pycolmap.Camera.create_from_model_name(1, "PINHOLE", spec.focal, spec.width, spec.height)
         cam.params = np.array([spec.focal, spec.focal, spec.width / 2, spec.height / 2])
         rec.add_camera_with_trivial_rig(cam)
-        pt_index = np.cumsum(keep) - 1
         for ci, (R, t) in enumerate(cams):
             sel = np.where(vis[ci] & keep)[0]
             pts2d = pycolmap.Point2DList([pycolmap.Point2D(uvs[ci, j]) for j in sel])
             img = pycolmap.Image(name=names[ci], points2D=pts2d, camera_id=1, image_id=ci + 1)
             # world = T * untilted: cam_from_world = [R|t] * T^-1
-            Rw = R @ Tinv[:3, :3]; tw = R @ Tinv[:3, 3] + t
+            Rw = R @ Tinv[:3, :3]
+            tw = R @ Tinv[:3, 3] + t
             rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(pycolmap.Rotation3d(Rw), tw))
             obs.append({int(j): k for k, j in enumerate(sel)})
         Xw = X @ T[:3, :3].T + T[:3, 3]
@@ -247,8 +266,14 @@ def write_demo_scene(out: str | Path, spec: DemoSpec = DemoSpec(), progress=None
         gt.transform(T)
         gt.compute_vertex_normals()
         o3d.io.write_triangle_mesh(str(tmp / "gt_mesh.ply"), gt)
-        info = {"spec": asdict(spec), "world_from_untilted": T.tolist(), "n_buildings": nb,
-                "n_images": len(cams), "n_points": int(keep.sum()), "gains": gains.tolist(),
-                "up": T[:3, 2].tolist()}
+        info = {
+            "spec": asdict(spec),
+            "world_from_untilted": T.tolist(),
+            "n_buildings": nb,
+            "n_images": len(cams),
+            "n_points": int(keep.sum()),
+            "gains": gains.tolist(),
+            "up": T[:3, 2].tolist(),
+        }
         (tmp / "demo.json").write_text(json.dumps(info, indent=2))
     return info

@@ -2,6 +2,7 @@
 a block id, a run folder held by another operator: exit 2) and a run that failed (exit 1).
 Each stage raises its own subclass with a message that names the file, key or block, so the CLI
 prints one line instead of a traceback."""
+
 from __future__ import annotations
 
 

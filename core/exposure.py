@@ -11,6 +11,7 @@ learned. The EXIF says it: renders of a photo's view are moved to its exposure o
 median (`relative_exposures`), so the scene is learned at one exposure and shown at each photo's.
 How far a value moves depends on the value: the camera's tone curve compresses highlights
 (`Response`, fitted once per survey from the SfM tracks, `response_from_tracks`)."""
+
 from __future__ import annotations
 
 import warnings
@@ -28,10 +29,11 @@ def exif_exposure(path: str | Path) -> tuple[Optional[float], Optional[float], O
     """(exposure time s, f-number, ISO) as the photo's EXIF records them; None for each one it
     lacks (no EXIF, an unreadable file, a format without it)."""
     from PIL import Image
+
     try:
         with Image.open(path) as im:
             ex = im.getexif().get_ifd(EXIF_IFD)
-    except Exception:           # not an image PIL reads: no exposure, the photo itself is checked elsewhere
+    except Exception:  # not an image PIL reads: no exposure, the photo itself is checked elsewhere
         return None, None, None
 
     def num(tag):
@@ -43,6 +45,7 @@ def exif_exposure(path: str | Path) -> tuple[Optional[float], Optional[float], O
         except (TypeError, ValueError, ZeroDivisionError):
             return None
         return v if v is not None and np.isfinite(v) and v > 0 else None
+
     return num(EXPOSURE_TIME), num(F_NUMBER), num(ISO)
 
 
@@ -55,14 +58,17 @@ def relative_exposures(paths: Sequence[str | Path]) -> np.ndarray:
     n = len(paths)
     if n == 0:
         return np.ones(0)
-    rec = np.array([exif_exposure(p) for p in paths], dtype=float)        # [n,3], nan where missing
+    rec = np.array([exif_exposure(p) for p in paths], dtype=float)  # [n,3], nan where missing
     have = np.isfinite(rec)
     if not have[:, 0].any():
         return np.ones(n)
     if not have[:, 0].all():
         first = Path(paths[int(np.argmin(have[:, 0]))]).name
-        warnings.warn(f"{first}: no EXIF exposure time while {int(have[:, 0].sum())} of {n} photos have one; "
-                      "photo exposures are not used (scene.exposure)", stacklevel=2)
+        warnings.warn(
+            f"{first}: no EXIF exposure time while {int(have[:, 0].sum())} of {n} photos have one; "
+            "photo exposures are not used (scene.exposure)",
+            stacklevel=2,
+        )
         return np.ones(n)
     e = rec[:, 0].copy()
     if have[:, 2].all():
@@ -94,8 +100,9 @@ class Response:
     makes the grass of an under-exposed strip too bright. `slope[c, k]` is d log(value) /
     d log(exposure) at brightness LEVELS[k] of channel c; `log_exposure` integrates its inverse,
     so a value maps to an exposure and back exactly (`at_exposure`, `to_median`)."""
-    slope: np.ndarray          # [3, K]
-    pairs: int = 0             # the SfM observation pairs it was fitted on
+
+    slope: np.ndarray  # [3, K]
+    pairs: int = 0  # the SfM observation pairs it was fitted on
 
     @property
     def log_levels(self) -> np.ndarray:
@@ -128,12 +135,21 @@ class Response:
     def describe(self) -> str:
         s = self.slope.mean(0)
         at = lambda v: float(np.interp(np.log(v), self.log_levels, s))
-        return (f"camera response from {self.pairs:,} SfM observation pairs: a value of 0.1 / 0.4 / 0.8 changes "
-                f"by the exposure ratio to the power {at(0.1):.2f} / {at(0.4):.2f} / {at(0.8):.2f}")
+        return (
+            f"camera response from {self.pairs:,} SfM observation pairs: a value of 0.1 / 0.4 / 0.8 changes "
+            f"by the exposure ratio to the power {at(0.1):.2f} / {at(0.4):.2f} / {at(0.8):.2f}"
+        )
 
 
-def fit_response(a: np.ndarray, b: np.ndarray, log_ratio: np.ndarray, sigma: float = 0.1,
-                 prior: float = 0.5, smooth: float = 0.2, min_pairs: int = 200) -> Optional[Response]:
+def fit_response(
+    a: np.ndarray,
+    b: np.ndarray,
+    log_ratio: np.ndarray,
+    sigma: float = 0.1,
+    prior: float = 0.5,
+    smooth: float = 0.2,
+    min_pairs: int = 200,
+) -> Optional[Response]:
     """The response (`Response`) from pairs of one surface point's values in two photos: a, b
     [N,3] in 0-1 and the log of their exposures' ratio [N]. Per channel and knot, least squares
     on log(a / b) = slope(at their geometric mean) x log_ratio (the values' noise is on the left,
@@ -160,10 +176,10 @@ def fit_response(a: np.ndarray, b: np.ndarray, log_ratio: np.ndarray, sigma: flo
         A[np.arange(len(y)), k - 1] = (1 - t) * d[ok]
         A[np.arange(len(y)), k] = t * d[ok]
         w = np.ones(len(y))
-        for _ in range(5):                  # Huber IRLS
-            Aw = A * (w / sigma ** 2)[:, None]
-            H = A.T @ Aw + np.eye(K) / prior ** 2 + D2.T @ D2 / smooth ** 2
-            s = np.linalg.solve(H, Aw.T @ y + np.ones(K) / prior ** 2)
+        for _ in range(5):  # Huber IRLS
+            Aw = A * (w / sigma**2)[:, None]
+            H = A.T @ Aw + np.eye(K) / prior**2 + D2.T @ D2 / smooth**2
+            s = np.linalg.solve(H, Aw.T @ y + np.ones(K) / prior**2)
             r = np.abs(y - A @ s)
             w = np.where(r <= 1.5 * sigma, 1.0, 1.5 * sigma / np.maximum(r, 1e-12))
         slope[c] = np.clip(s, 0.3, 2.0)
@@ -176,6 +192,7 @@ def response_from_tracks(scene, exclude=(), max_photos: int = 96, window: int = 
     `max_photos` photos, runs of `window` consecutive ones (in name order: neighbours in a
     flight) spread evenly over the survey, so the cost stays one pass over ~100 photos."""
     import cv2
+
     n = len(scene.cameras)
     held = set(exclude)
     keep = [i for i in range(n) if i not in held]
@@ -187,7 +204,7 @@ def response_from_tracks(scene, exclude=(), max_photos: int = 96, window: int = 
         return None
     pid = np.repeat(np.arange(len(scene.points)), np.diff(scene.track_offsets))
     obs = np.nonzero(np.isin(scene.track_cams, keep))[0]
-    obs = obs[np.argsort(scene.track_cams[obs], kind="stable")]          # grouped by photo, one pass
+    obs = obs[np.argsort(scene.track_cams[obs], kind="stable")]  # grouped by photo, one pass
     cut = np.flatnonzero(np.diff(scene.track_cams[obs])) + 1
     cols, pts, cams = [], [], []
     for sel in np.split(obs, cut) if len(obs) else []:
@@ -206,7 +223,7 @@ def response_from_tracks(scene, exclude=(), max_photos: int = 96, window: int = 
     starts = np.flatnonzero(np.r_[True, pts[1:] != pts[:-1]])
     ends = np.r_[starts[1:], len(pts)]
     ia, ib = [], []
-    for s, e in zip(starts, ends):          # every pair within a track
+    for s, e in zip(starts, ends):  # every pair within a track
         if e - s > 1:
             u, v = np.triu_indices(e - s, 1)
             ia.append(s + u)

@@ -2,6 +2,7 @@
 (pid, host, command) while they work; a second command exits 2 naming the holder. A lock left
 by a process that died (same host, pid gone) is taken over; one from another host is trusted
 until its owner's heartbeat is older than `stale_after_s` (the holder touches it periodically)."""
+
 from __future__ import annotations
 
 import json
@@ -26,7 +27,7 @@ def _alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:      # exists, owned by someone else
+    except PermissionError:  # exists, owned by someone else
         return True
     return True
 
@@ -40,6 +41,7 @@ def read_lock(run_dir: Path) -> Optional[dict]:
 
 class RunLock:
     """Context manager; re-entrant in one process (a `run` calls the plan stage under its lock)."""
+
     _held: dict = {}
 
     def __init__(self, run_dir: Path, command: str, stale_after_s: float = 600.0, heartbeat_s: float = 60.0):
@@ -71,14 +73,16 @@ class RunLock:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
                 info = read_lock(self.run_dir)
-                if info is None:                   # being written, or garbage: give it a moment
+                if info is None:  # being written, or garbage: give it a moment
                     time.sleep(0.2)
                     info = read_lock(self.run_dir) or {}
                 if info and not self._stale(info):
                     since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(info.get("since", 0)))
-                    raise LockHeld(f"{self.run_dir}: in use by `{info.get('command')}` (pid {info.get('pid')} on "
-                                   f"{info.get('host')}, since {since}); wait for it to end or stop it "
-                                   f"(if that process is gone, remove {self.path})") from None
+                    raise LockHeld(
+                        f"{self.run_dir}: in use by `{info.get('command')}` (pid {info.get('pid')} on "
+                        f"{info.get('host')}, since {since}); wait for it to end or stop it "
+                        f"(if that process is gone, remove {self.path})"
+                    ) from None
                 # stale: move it away under a unique name, so only one taker wins the next O_EXCL
                 aside = self.path.with_name(f".{LOCK_FILE}.{os.getpid()}.stale")
                 try:

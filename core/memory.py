@@ -1,5 +1,6 @@
 """Peak memory of this process, as the kernel counts it (VmHWM), for benchmarks and journals.
 `reset_peak` lets one process report a peak per stage (Linux `clear_refs`; elsewhere a no-op)."""
+
 from __future__ import annotations
 
 import resource

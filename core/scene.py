@@ -2,6 +2,7 @@
 path), sparse points with colours and tracks, and a bounded lazy image cache. Cameras with lens
 distortion are undistorted to pinhole here (images and intrinsics), never silently treated as
 pinhole."""
+
 from __future__ import annotations
 
 import threading
@@ -11,6 +12,7 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+
 from core.errors import InputError
 
 
@@ -34,12 +36,14 @@ def _colmap_to_opencv(model: str, p: np.ndarray):
         return p[0], p[1], p[2], p[3], np.array(p[4:12], float)
     raise SceneError(
         f"camera model {model} is not supported (fisheye/FOV models need a different undistortion); "
-        "undistort the images with COLMAP's image_undistorter and point scene.colmap at its output")
+        "undistort the images with COLMAP's image_undistorter and point scene.colmap at its output"
+    )
 
 
 @dataclass
 class Undistortion:
     """OpenCV remap from the distorted input image to the pinhole image."""
+
     K_in: np.ndarray
     dist: np.ndarray
     K_out: np.ndarray
@@ -50,38 +54,41 @@ class Undistortion:
         """Remap tables for a source decoded at 1/`reduce` of its size (JPEG's reduced decoding),
         to the pinhole image at the same reduced size: tables of 1/reduce^2 the full ones."""
         import cv2
+
         if reduce not in self._maps:
             w, h = self.size
             size = (-(-w // reduce), -(-h // reduce))
             sx, sy = size[0] / w, size[1] / h
             S = np.diag([sx, sy, 1.0])
-            self._maps[reduce] = cv2.initUndistortRectifyMap(S @ self.K_in, self.dist, None, S @ self.K_out,
-                                                             size, cv2.CV_32FC1)
+            self._maps[reduce] = cv2.initUndistortRectifyMap(
+                S @ self.K_in, self.dist, None, S @ self.K_out, size, cv2.CV_32FC1
+            )
         return self._maps[reduce]
 
     def points(self, xy: np.ndarray) -> np.ndarray:
         import cv2
+
         if len(xy) == 0:
             return xy.reshape(0, 2)
-        out = cv2.undistortPoints(xy.reshape(-1, 1, 2).astype(np.float64), self.K_in, self.dist,
-                                  P=self.K_out)
+        out = cv2.undistortPoints(xy.reshape(-1, 1, 2).astype(np.float64), self.K_in, self.dist, P=self.K_out)
         return out.reshape(-1, 2)
 
 
 @dataclass
 class Camera:
     """A pinhole camera. `R`, `t` map world to camera (x right, y down, z forward, as COLMAP)."""
+
     name: str
-    K: np.ndarray          # 3x3
-    R: np.ndarray          # 3x3
-    t: np.ndarray          # 3
+    K: np.ndarray  # 3x3
+    R: np.ndarray  # 3x3
+    t: np.ndarray  # 3
     width: int
     height: int
     image_path: Path
     undistort: Optional[Undistortion] = None
     downscale: int = 1
-    source_size: Optional[tuple[int, int]] = None   # (w, h) of the stored photo, as COLMAP says
-    mask_path: Optional[Path] = None                  # pixels to leave out (0 = masked), if any
+    source_size: Optional[tuple[int, int]] = None  # (w, h) of the stored photo, as COLMAP says
+    mask_path: Optional[Path] = None  # pixels to leave out (0 = masked), if any
 
     @property
     def center(self) -> np.ndarray:
@@ -107,15 +114,15 @@ class Camera:
 
 @dataclass
 class Scene:
-    cameras: list[Camera]          # sorted by image name
-    points: np.ndarray             # [P,3] float64, world frame
-    colors: np.ndarray             # [P,3] uint8
-    track_offsets: np.ndarray      # [P+1] CSR offsets into track_cams / track_xy
-    track_cams: np.ndarray         # camera indices (into `cameras`)
-    track_xy: np.ndarray           # [T,2] observations in the pinhole (undistorted, downscaled) images
+    cameras: list[Camera]  # sorted by image name
+    points: np.ndarray  # [P,3] float64, world frame
+    colors: np.ndarray  # [P,3] uint8
+    track_offsets: np.ndarray  # [P+1] CSR offsets into track_cams / track_xy
+    track_cams: np.ndarray  # camera indices (into `cameras`)
+    track_xy: np.ndarray  # [T,2] observations in the pinhole (undistorted, downscaled) images
     camera_models: list[str]
     cache: "ImageCache" = field(repr=False, default=None)
-    use_exposure: bool = True      # scene.exposure: photos' EXIF exposures (`gain`)
+    use_exposure: bool = True  # scene.exposure: photos' EXIF exposures (`gain`)
 
     def camera_index(self, name: str) -> int:
         return self._name_to_idx()[name]
@@ -146,8 +153,12 @@ class Scene:
         `scene.exposure: ignore`. Read once, on first use, for every camera (0.3 ms a photo)."""
         if not hasattr(self, "_gains"):
             from .exposure import relative_exposures
-            self._gains = relative_exposures([c.image_path for c in self.cameras]) if self.use_exposure \
+
+            self._gains = (
+                relative_exposures([c.image_path for c in self.cameras])
+                if self.use_exposure
                 else np.ones(len(self.cameras))
+            )
         return float(self._gains[i])
 
     def held_out(self, sc) -> list[int]:
@@ -160,8 +171,10 @@ class Scene:
         missing = [n for n in sc.test_images if n not in idx]
         if missing:
             near = sorted(idx)[:3]
-            raise SceneError(f"scene.test_images: {', '.join(map(repr, missing))} not in the COLMAP model "
-                             f"({len(idx)} registered images, names such as {', '.join(near)})")
+            raise SceneError(
+                f"scene.test_images: {', '.join(map(repr, missing))} not in the COLMAP model "
+                f"({len(idx)} registered images, names such as {', '.join(near)})"
+            )
         if len(sc.test_images) >= len(self.cameras):
             raise SceneError("scene.test_images holds out every image and leaves nothing to train on")
         return sorted(idx[n] for n in sc.test_images)
@@ -174,8 +187,11 @@ class Scene:
         return [i for i in range(len(self.cameras)) if i % every == 0]
 
     def bbox(self):
-        allp = np.concatenate([self.points, np.stack([c.center for c in self.cameras])]) \
-            if len(self.points) else np.stack([c.center for c in self.cameras])
+        allp = (
+            np.concatenate([self.points, np.stack([c.center for c in self.cameras])])
+            if len(self.points)
+            else np.stack([c.center for c in self.cameras])
+        )
         return allp.min(0), allp.max(0)
 
     def summary(self) -> dict:
@@ -209,6 +225,7 @@ def background_colour(setting, scene: "Scene", indices, max_photos: int = 32, re
     (through the camera's `response`, `core.exposure.at_median`): renders move it to their
     photo's, with the model."""
     from .exposure import at_median
+
     if setting == "black":
         return None
     if setting not in ("photos", "ground"):
@@ -216,14 +233,21 @@ def background_colour(setting, scene: "Scene", indices, max_photos: int = 32, re
     indices = list(indices)
     if not indices:
         return None
-    pick = [indices[k] for k in np.unique(np.linspace(0, len(indices) - 1, min(max_photos, len(indices))).round().astype(int))]
+    pick = [
+        indices[k]
+        for k in np.unique(np.linspace(0, len(indices) - 1, min(max_photos, len(indices))).round().astype(int))
+    ]
     sums, count = np.zeros(3), 0
     for i in pick:
         img, m = scene.image_u8(i), scene.mask_u8(i)
         px = img.reshape(-1, 3) if m is None else img[m > 0]
         g = scene.gain(i)
-        sums += (px.sum(0, dtype=np.float64) / g if response is None else     # at the survey's exposure
-                 255.0 * at_median(px / 255.0, g, response).sum(0))
+        sums += (
+            px.sum(0, dtype=np.float64) / g
+            if response is None
+            # at the survey's exposure
+            else 255.0 * at_median(px / 255.0, g, response).sum(0)
+        )
         count += len(px)
     return (sums / max(count, 1) / 255.0).astype(np.float32) if count else None
 
@@ -256,7 +280,7 @@ class ImageCache:
                 return self._d[key]
             self.misses += 1
         img = load_mask(cam) if mask else load_image(cam)
-        if img.nbytes > self.budget:          # larger than the whole budget: used, not kept
+        if img.nbytes > self.budget:  # larger than the whole budget: used, not kept
             return img
         with self._lock:
             if key not in self._d:
@@ -274,6 +298,7 @@ def check_image(cam: Camera) -> None:
     the same way, in a fraction of the time); other formats as `load_image` reads them. Its mask,
     if it has one, must be readable and the photo's size."""
     import cv2
+
     if cam.mask_path is not None:
         load_mask(cam)
     w0, h0 = cam.source_size or (cam.width * cam.downscale, cam.height * cam.downscale)
@@ -288,28 +313,37 @@ def load_image(cam: Camera) -> np.ndarray:
     """RGB uint8 [H,W,3]: undistorted, downscaled. Pixels are read as stored, EXIF orientation
     ignored, as COLMAP and every SfM tool read them."""
     import cv2
+
     w0, h0 = cam.source_size or (cam.width * cam.downscale, cam.height * cam.downscale)
     # JPEG decodes at 1/2, 1/4 or 1/8 of its size for a fraction of the time and memory: used
     # when the output is at least that much smaller
     # (with undistortion, at twice the output size: the remap then interpolates finer than it shows)
     margin = 2 if cam.undistort is not None else 1
-    reduce = next((r for r in (8, 4, 2) if w0 / cam.width >= r * margin and h0 / cam.height >= r * margin), 1) \
-        if cam.image_path.suffix.lower() in (".jpg", ".jpeg") else 1
+    reduce = (
+        next((r for r in (8, 4, 2) if w0 / cam.width >= r * margin and h0 / cam.height >= r * margin), 1)
+        if cam.image_path.suffix.lower() in (".jpg", ".jpeg")
+        else 1
+    )
     raw = None
     if reduce > 1:
         flag = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[reduce]
         raw = cv2.imread(str(cam.image_path), flag | cv2.IMREAD_IGNORE_ORIENTATION)
         if raw is not None and (raw.shape[1], raw.shape[0]) != (-(-w0 // reduce), -(-h0 // reduce)):
-            raw, reduce = None, 1             # not the size the model says: decode fully for the message
+            raw, reduce = None, 1  # not the size the model says: decode fully for the message
     if raw is None:
         reduce = 1
         raw = cv2.imread(str(cam.image_path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if raw is None:
         raise SceneError(f"{cam.image_path}: image missing or unreadable")
     if reduce == 1 and (raw.shape[1] != w0 or raw.shape[0] != h0):
-        hint = " (rotated: is an EXIF orientation applied by another tool?)" if (raw.shape[1], raw.shape[0]) == (h0, w0) else ""
-        raise SceneError(f"{cam.image_path}: image is {raw.shape[1]}x{raw.shape[0]}, the COLMAP "
-                         f"camera says {w0}x{h0}{hint}")
+        hint = (
+            " (rotated: is an EXIF orientation applied by another tool?)"
+            if (raw.shape[1], raw.shape[0]) == (h0, w0)
+            else ""
+        )
+        raise SceneError(
+            f"{cam.image_path}: image is {raw.shape[1]}x{raw.shape[0]}, the COLMAP camera says {w0}x{h0}{hint}"
+        )
     if cam.undistort is not None:
         m1, m2 = cam.undistort.maps(reduce)
         raw = cv2.remap(raw, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
@@ -333,13 +367,13 @@ def load_mask(cam: Camera) -> np.ndarray:
     downscale as the photo (nearest for the lens, then a training pixel counts when most of it
     does)."""
     import cv2
+
     w0, h0 = cam.source_size or (cam.width * cam.downscale, cam.height * cam.downscale)
     raw = cv2.imread(str(cam.mask_path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
     if raw is None:
         raise SceneError(f"{cam.mask_path}: mask unreadable")
     if (raw.shape[1], raw.shape[0]) != (w0, h0):
-        raise SceneError(f"{cam.mask_path}: mask is {raw.shape[1]}x{raw.shape[0]}, its photo "
-                         f"{cam.name} is {w0}x{h0}")
+        raise SceneError(f"{cam.mask_path}: mask is {raw.shape[1]}x{raw.shape[0]}, its photo {cam.name} is {w0}x{h0}")
     m = np.where(raw > 0, 255, 0).astype(np.uint8)
     if cam.undistort is not None:
         m1, m2 = cam.undistort.maps(1)
@@ -353,6 +387,7 @@ def _read_model(folder: Path):
     """(cameras, images, points) of a COLMAP model as flat arrays (`core.colmap_bin`). A text
     model is converted by pycolmap into a temporary binary one first."""
     from .colmap_bin import read_cameras, read_images, read_points3D
+
     if not folder.is_dir():
         raise SceneError(f"{folder}: COLMAP model folder not found")
     has_bin = all((folder / f"{n}.bin").is_file() for n in ("cameras", "images", "points3D"))
@@ -362,10 +397,15 @@ def _read_model(folder: Path):
     kind = "bin" if has_bin else "txt"
     try:
         if has_bin:
-            return (read_cameras(folder / "cameras.bin"), read_images(folder / "images.bin"),
-                    read_points3D(folder / "points3D.bin"))
+            return (
+                read_cameras(folder / "cameras.bin"),
+                read_images(folder / "images.bin"),
+                read_points3D(folder / "points3D.bin"),
+            )
         import tempfile
+
         import pycolmap
+
         rec = pycolmap.Reconstruction(str(folder))
         with tempfile.TemporaryDirectory() as tmp:
             rec.write_binary(tmp)
@@ -375,18 +415,28 @@ def _read_model(folder: Path):
         raise
     except Exception as e:  # struct / index errors on a truncated file, pycolmap's RuntimeError on text
         msg = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
-        raise SceneError(f"{folder}: cannot read the COLMAP model ({kind} files corrupt or truncated?): {msg}") from None
+        raise SceneError(
+            f"{folder}: cannot read the COLMAP model ({kind} files corrupt or truncated?): {msg}"
+        ) from None
 
 
-def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
-               distorted: str = "undistort", cache_mb: int = 512, check_images: bool = True,
-               tracks: bool = True, masks: str | Path | None = None) -> Scene:
+def load_scene(
+    colmap: str | Path,
+    images: str | Path,
+    downscale: int = 1,
+    distorted: str = "undistort",
+    cache_mb: int = 512,
+    check_images: bool = True,
+    tracks: bool = True,
+    masks: str | Path | None = None,
+) -> Scene:
     """Read a COLMAP model (binary or text) into the scene model. Vectorised: the cost is a
     pass over the files, not a Python call per observation (5M observations load in seconds).
     `tracks=False` (block actors: they train from the plan's anchors) keeps the points but not
     the observations, whose memory grows with the survey. `masks`: a folder of per-image masks
     (`find_mask`); an image without one counts every pixel, as in COLMAP."""
     from .colmap_bin import qvec_to_rotmat
+
     colmap, images = Path(colmap), Path(images)
     bcams, bims, bpts = _read_model(colmap)
     if not images.is_dir():
@@ -398,11 +448,13 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
         raise SceneError(f"{colmap}: the model has no registered images")
     reg.sort(key=lambda im: im.name)
     root = images.resolve()
-    for im in reg:      # a model's image name must stay inside the image folder (no ../, no /abs)
+    for im in reg:  # a model's image name must stay inside the image folder (no ../, no /abs)
         p = Path(im.name)
         if p.is_absolute() or ".." in p.parts or not (root / p).resolve().is_relative_to(root):
-            raise SceneError(f"{colmap}: image {im.image_id} is named {im.name!r}, which points outside "
-                             f"scene.images ({images}); names must be paths inside that folder")
+            raise SceneError(
+                f"{colmap}: image {im.image_id} is named {im.name!r}, which points outside "
+                f"scene.images ({images}); names must be paths inside that folder"
+            )
     undist: dict[int, tuple] = {}
     cams: list[Camera] = []
     models = []
@@ -412,16 +464,18 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
             raise SceneError(f"{colmap}: image {im.name} uses camera {im.camera_id}, which the model lacks")
         c = bcams[im.camera_id]
         model = c.model
-        if c.camera_id not in undist:     # one undistortion (and its maps) per camera
+        if c.camera_id not in undist:  # one undistortion (and its maps) per camera
             fx, fy, cx, cy, dist = _colmap_to_opencv(model, np.asarray(c.params, float))
             K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
             if dist is not None and np.any(dist != 0):
                 if distorted == "reject":
-                    raise SceneError(f"{colmap}: camera {c.camera_id} is {model} with distortion "
-                                     f"{dist.tolist()}; scene.distorted is 'reject'")
+                    raise SceneError(
+                        f"{colmap}: camera {c.camera_id} is {model} with distortion "
+                        f"{dist.tolist()}; scene.distorted is 'reject'"
+                    )
                 import cv2
-                Kn, _ = cv2.getOptimalNewCameraMatrix(K, dist, (c.width, c.height), 0.0,
-                                                      (c.width, c.height))
+
+                Kn, _ = cv2.getOptimalNewCameraMatrix(K, dist, (c.width, c.height), 0.0, (c.width, c.height))
                 undist[c.camera_id] = (Undistortion(K, dist, Kn, (c.width, c.height)), Kn)
             else:
                 undist[c.camera_id] = (None, K)
@@ -435,17 +489,39 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
         path = images / im.name
         if check_images and not path.is_file():
             missing.append(str(path))
-        cams.append(Camera(im.name, Ks, qvec_to_rotmat(im.qvec), np.asarray(im.tvec, float), w, h, path, ud,
-                           downscale, (c.width, c.height), find_mask(Path(masks), im.name) if masks else None))
+        cams.append(
+            Camera(
+                im.name,
+                Ks,
+                qvec_to_rotmat(im.qvec),
+                np.asarray(im.tvec, float),
+                w,
+                h,
+                path,
+                ud,
+                downscale,
+                (c.width, c.height),
+                find_mask(Path(masks), im.name) if masks else None,
+            )
+        )
         models.append(model)
     if missing:
         more = f" (and {len(missing) - 5} more)" if len(missing) > 5 else ""
-        raise SceneError(f"{images}: {len(missing)} image(s) named in {colmap} are missing: "
-                         f"{', '.join(missing[:5])}{more}")
+        raise SceneError(
+            f"{images}: {len(missing)} image(s) named in {colmap} are missing: {', '.join(missing[:5])}{more}"
+        )
     if not tracks:
         n_el = np.diff(bpts.track_offsets)
-        scene = Scene(cams, bpts.xyz[n_el > 0].astype(float), bpts.rgb[n_el > 0].astype(np.uint8),
-                      np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), models, ImageCache(cache_mb))
+        scene = Scene(
+            cams,
+            bpts.xyz[n_el > 0].astype(float),
+            bpts.rgb[n_el > 0].astype(np.uint8),
+            np.zeros(1, np.int64),
+            np.zeros(0, np.int64),
+            np.zeros((0, 2)),
+            models,
+            ImageCache(cache_mb),
+        )
         scene._num_images = len(bims)
         return scene
     # observations: (image id, keypoint index) -> camera index and keypoint position, by lookup
@@ -464,10 +540,10 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
     owner = np.repeat(np.arange(len(n_el)), n_el)
     tc, kp, owner = tc[ok], kp[ok], owner[ok]
     cnt = np.bincount(owner, minlength=len(n_el))
-    keep = cnt > 0                                        # points seen by at least one registered image
+    keep = cnt > 0  # points seen by at least one registered image
     offs = np.zeros(int(keep.sum()) + 1, np.int64)
     np.cumsum(cnt[keep], out=offs[1:])
-    order = np.argsort(owner, kind="stable")              # elements grouped by point (already are)
+    order = np.argsort(owner, kind="stable")  # elements grouped by point (already are)
     tc, kp = tc[order], kp[order]
     txy = all_xy[kp_off[tc] + kp].astype(float)
     # observations into the pinhole, downscaled images: one undistortion call per camera model
@@ -480,8 +556,9 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
             txy[sel] = ud.points(txy[sel])
         c0 = cams[int(np.nonzero(cam_ids == cid)[0][0])]
         txy[sel] *= np.array([c0.width, c0.height]) / np.array(c0.source_size)
-    scene = Scene(cams, bpts.xyz[keep].astype(float), bpts.rgb[keep].astype(np.uint8), offs, tc, txy, models,
-                  ImageCache(cache_mb))
+    scene = Scene(
+        cams, bpts.xyz[keep].astype(float), bpts.rgb[keep].astype(np.uint8), offs, tc, txy, models, ImageCache(cache_mb)
+    )
     scene._num_images = len(bims)
     if len(scene.points) == 0:
         raise SceneError(f"{colmap}: the model has no 3D points")
@@ -490,8 +567,7 @@ def load_scene(colmap: str | Path, images: str | Path, downscale: int = 1,
 
 def scene_from_config(cfg, check_images: bool = True, tracks: bool = True) -> Scene:
     s = cfg.scene
-    scene = load_scene(s.colmap, s.images, s.downscale, s.distorted, s.image_cache_mb, check_images, tracks,
-                       s.masks)
+    scene = load_scene(s.colmap, s.images, s.downscale, s.distorted, s.image_cache_mb, check_images, tracks, s.masks)
     scene.use_exposure = s.exposure != "ignore"
-    scene.held_out(s)           # a scene.test_images name the model lacks fails here, before any work
+    scene.held_out(s)  # a scene.test_images name the model lacks fails here, before any work
     return scene

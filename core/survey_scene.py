@@ -5,6 +5,7 @@ What it measures is memory and I/O, so photos are ray-cast at a small size throu
 model (OPENCV distortion) and upsampled to full size (default 4000x3000) as JPEG. The COLMAP
 model (about 1M points and 5M observations at N = 2,000) is written with `core.colmap_bin`, the
 ground-truth mesh beside it. Deterministic for a seed; images are encoded in parallel."""
+
 from __future__ import annotations
 
 import json
@@ -20,14 +21,14 @@ import numpy as np
 class SurveySpec:
     cameras: int = 250
     seed: int = 0
-    width: int = 4000               # stored photo size
+    width: int = 4000  # stored photo size
     height: int = 3000
-    render_width: int = 320         # ray-cast size (upsampled to width x height)
+    render_width: int = 320  # ray-cast size (upsampled to width x height)
     hfov_deg: float = 62.0
-    dist: tuple = (-0.08, 0.03, 0.0005, -0.0003)   # OPENCV k1, k2, p1, p2
+    dist: tuple = (-0.08, 0.03, 0.0005, -0.0003)  # OPENCV k1, k2, p1, p2
     altitude: float = 30.0
-    oblique_every: int = 5          # every k-th camera looks 35 degrees off nadir
-    points: int = 0                 # surface samples (0: 700 per camera: about 1M points at N = 2,000)
+    oblique_every: int = 5  # every k-th camera looks 35 degrees off nadir
+    points: int = 0  # surface samples (0: 700 per camera: about 1M points at N = 2,000)
     buildings_per_km2: float = 4500.0
     jpeg_quality: int = 88
 
@@ -51,26 +52,54 @@ def district(spec: SurveySpec, extent: tuple[float, float]):
     F = [np.concatenate([np.stack([a, a + 1, a + nx + 2], 1), np.stack([a, a + nx + 2, a + nx + 1], 1)])]
     obj = [np.zeros(len(F[0]), int)]
     nv = len(V[0])
-    box_f = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-                      [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
+    box_f = np.array(
+        [
+            [0, 2, 1],
+            [0, 3, 2],
+            [4, 5, 6],
+            [4, 6, 7],
+            [0, 1, 5],
+            [0, 5, 4],
+            [1, 2, 6],
+            [1, 6, 5],
+            [2, 3, 7],
+            [2, 7, 6],
+            [3, 0, 4],
+            [3, 4, 7],
+        ]
+    )
 
     def box(lo, hi):
         (x0, y0, z0), (x1, y1, z1) = lo, hi
-        return np.array([[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0],
-                         [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]], float), box_f
+        return np.array(
+            [
+                [x0, y0, z0],
+                [x1, y0, z0],
+                [x1, y1, z0],
+                [x0, y1, z0],
+                [x0, y0, z1],
+                [x1, y0, z1],
+                [x1, y1, z1],
+                [x0, y1, z1],
+            ],
+            float,
+        ), box_f
 
     def tower(c, r, h, k=16):
         t = np.linspace(0, 2 * np.pi, k, endpoint=False)
         ring = np.stack([c[0] + r * np.cos(t), c[1] + r * np.sin(t)], 1)
         v = np.concatenate([np.c_[ring, np.full(k, -0.5)], np.c_[ring, np.full(k, h)], [[c[0], c[1], h]]])
-        i = np.arange(k); j = (i + 1) % k
-        f = np.concatenate([np.stack([i, j, j + k], 1), np.stack([i, j + k, i + k], 1),
-                            np.stack([i + k, j + k, np.full(k, 2 * k)], 1)])
+        i = np.arange(k)
+        j = (i + 1) % k
+        f = np.concatenate(
+            [np.stack([i, j, j + k], 1), np.stack([i, j + k, i + k], 1), np.stack([i + k, j + k, np.full(k, 2 * k)], 1)]
+        )
         return v, f
+
     n_b = int(spec.buildings_per_km2 * ex * ey / 1e6)
     cell = np.sqrt(ex * ey / max(n_b, 1))
     gx, gy = max(1, int(ex / cell)), max(1, int(ey / cell))
-    for k in range(gx * gy):          # one building per cell of a jittered grid: no overlaps
+    for k in range(gx * gy):  # one building per cell of a jittered grid: no overlaps
         i, j = k % gx, k // gx
         c = np.array([(i + 0.5) / gx - 0.5, (j + 0.5) / gy - 0.5]) * [ex, ey] + rng.uniform(-0.15, 0.15, 2) * cell
         sx, sy = rng.uniform(0.3, 0.6, 2) * cell
@@ -81,15 +110,21 @@ def district(spec: SurveySpec, extent: tuple[float, float]):
         elif shape == 1:
             parts = [tower(c, min(sx, sy) / 2, h)]
         else:
-            parts = [box([c[0] - sx / 2, c[1] - sy / 2, -0.5], [c[0] + sx / 2, c[1] - sy / 2 + 0.35 * sy, h]),
-                     box([c[0] - sx / 2, c[1] - sy / 2, -0.5], [c[0] - sx / 2 + 0.35 * sx, c[1] + sy / 2, h * 0.6])]
+            parts = [
+                box([c[0] - sx / 2, c[1] - sy / 2, -0.5], [c[0] + sx / 2, c[1] - sy / 2 + 0.35 * sy, h]),
+                box([c[0] - sx / 2, c[1] - sy / 2, -0.5], [c[0] - sx / 2 + 0.35 * sx, c[1] + sy / 2, h * 0.6]),
+            ]
         for v, f in parts:
-            V.append(v); F.append(f + nv); obj.append(np.full(len(f), k % 63 + 1)); nv += len(v)
+            V.append(v)
+            F.append(f + nv)
+            obj.append(np.full(len(f), k % 63 + 1))
+            nv += len(v)
     return np.concatenate(V), np.concatenate(F), np.concatenate(obj)
 
 
 def _look(c, target, up):
-    f = target - c; f /= np.linalg.norm(f)
+    f = target - c
+    f /= np.linalg.norm(f)
     r = np.cross(f, up)
     if np.linalg.norm(r) < 1e-6:
         r = np.cross(f, [1.0, 0, 0])
@@ -111,11 +146,14 @@ def poses(spec: SurveySpec):
         c = np.array([(i - (gx - 1) / 2) * step, (j - (gy - 1) / 2) * step, spec.altitude]) + rng.normal(0, 0.3, 3)
         if spec.oblique_every and k % spec.oblique_every == spec.oblique_every - 1:
             a = rng.uniform(0, 2 * np.pi)
-            tgt = c + np.array([np.cos(a), np.sin(a), 0]) * spec.altitude * np.tan(np.deg2rad(35)) - [0, 0, spec.altitude]
+            tgt = (
+                c + np.array([np.cos(a), np.sin(a), 0]) * spec.altitude * np.tan(np.deg2rad(35)) - [0, 0, spec.altitude]
+            )
             R = _look(c, tgt, np.array([0, 0, 1.0]))
         else:
             R = _look(c, c - [0, 0, spec.altitude] + rng.normal(0, 0.4, 3), np.array([0, -1.0, 0]))
-        Rs.append(R); Cs.append(c)
+        Rs.append(R)
+        Cs.append(c)
     extent = (gx * step + w_fp, gy * step + h_fp)
     return np.stack(Rs), np.stack(Cs), extent
 
@@ -128,6 +166,7 @@ def intrinsics(spec: SurveySpec) -> np.ndarray:
 def _encode(args):
     """(low-res BGR uint8, path, size, quality): upsample and write one JPEG (a pool worker)."""
     import cv2
+
     small, path, size, q = args
     big = cv2.resize(small, size, interpolation=cv2.INTER_LINEAR)
     if not cv2.imwrite(path, big, [cv2.IMWRITE_JPEG_QUALITY, q]):
@@ -135,13 +174,17 @@ def _encode(args):
     return os.path.getsize(path)
 
 
-def write_survey_scene(out: str | Path, spec: SurveySpec = SurveySpec(), progress=None, workers: int | None = None) -> dict:
+def write_survey_scene(
+    out: str | Path, spec: SurveySpec = SurveySpec(), progress=None, workers: int | None = None
+) -> dict:
     """Write images/*.jpg, sparse/0 (COLMAP binary), gt_mesh.ply and survey.json under `out`."""
     import cv2
     import open3d as o3d
+
     from .atomic import atomic_dir
     from .colmap_bin import BinCamera, BinImage, BinPoints, rotmat_to_qvec, write_cameras, write_images, write_points3D
     from .demo_scene import shade_rays, texture
+
     out = Path(out)
     Rs, Cs, extent = poses(spec)
     V, F, obj = district(spec, extent)
@@ -162,20 +205,23 @@ def write_survey_scene(out: str | Path, spec: SurveySpec = SurveySpec(), progres
     dirs_c = np.c_[nrm, np.ones(len(nrm))]
     rng = np.random.default_rng(spec.seed + 4)
     gains = 1.0 + rng.uniform(-0.15, 0.15, spec.cameras)
-    names = [f"{k // 500:02d}/img_{k:05d}.jpg" for k in range(spec.cameras)]   # 500 photos a folder
+    names = [f"{k // 500:02d}/img_{k:05d}.jpg" for k in range(spec.cameras)]  # 500 photos a folder
     with atomic_dir(out) as tmp, ProcessPoolExecutor(workers or min(2, os.cpu_count() or 1)) as pool:
         for n in {Path(x).parent for x in names}:
             (tmp / "images" / n).mkdir(parents=True, exist_ok=True)
         futs = []
         for k in range(spec.cameras):
             R, c = Rs[k], Cs[k]
-            d = dirs_c @ R                          # world directions (R^T d_c)
+            d = dirs_c @ R  # world directions (R^T d_c)
             rays = np.concatenate([np.broadcast_to(c, d.shape), d], 1).astype(np.float32)
             col = shade_rays(rs, rays, tri_n, obj, spec.seed)
             small = (np.clip(col.reshape(rh, rw, 3) * gains[k], 0, 1)[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
-            futs.append(pool.submit(_encode, (small, str(tmp / "images" / names[k]), (spec.width, spec.height),
-                                              spec.jpeg_quality)))
-            if len(futs) > 8:                       # keep the queue short (memory)
+            futs.append(
+                pool.submit(
+                    _encode, (small, str(tmp / "images" / names[k]), (spec.width, spec.height), spec.jpeg_quality)
+                )
+            )
+            if len(futs) > 8:  # keep the queue short (memory)
                 futs.pop(0).result()
             if progress:
                 progress(k + 1, spec.cameras)
@@ -201,8 +247,10 @@ def write_survey_scene(out: str | Path, spec: SurveySpec = SurveySpec(), progres
         foot = spec.altitude * np.tan(np.deg2rad(spec.hfov_deg) / 2 + np.deg2rad(40)) + 5
         for k in range(spec.cameras):
             R, c = Rs[k], Cs[k]
-            lo = np.floor((c[:2] - foot) / cell).astype(np.int64); hi = np.floor((c[:2] + foot) / cell).astype(np.int64)
-            i0 = np.searchsorted(ks[:, 0], lo[0], "left"); i1 = np.searchsorted(ks[:, 0], hi[0], "right")
+            lo = np.floor((c[:2] - foot) / cell).astype(np.int64)
+            hi = np.floor((c[:2] + foot) / cell).astype(np.int64)
+            i0 = np.searchsorted(ks[:, 0], lo[0], "left")
+            i1 = np.searchsorted(ks[:, 0], hi[0], "right")
             cand = order[i0:i1]
             cand = cand[(key[cand, 1] >= lo[1]) & (key[cand, 1] <= hi[1])]
             Xc = (X[cand] - c) @ R.T
@@ -211,21 +259,28 @@ def write_survey_scene(out: str | Path, spec: SurveySpec = SurveySpec(), progres
             uv, _ = cv2.projectPoints(Xc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)
             uv = uv.reshape(-1, 2)
             pin = Xc[:, :2] / Xc[:, 2:3]
-            inside = (uv[:, 0] >= 0) & (uv[:, 0] < spec.width) & (uv[:, 1] >= 0) & (uv[:, 1] < spec.height) \
+            inside = (
+                (uv[:, 0] >= 0)
+                & (uv[:, 0] < spec.width)
+                & (uv[:, 1] >= 0)
+                & (uv[:, 1] < spec.height)
                 & (np.abs(pin).max(1) < 1.5)
+            )
             cand, uv = cand[inside], uv[inside]
             dvec = X[cand] - c
             dd = np.linalg.norm(dvec, axis=1)
             rays = np.concatenate([np.broadcast_to(c, dvec.shape), dvec / dd[:, None]], 1).astype(np.float32)
             th = rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
             vis = np.abs(th - dd) < 2e-3 * dd + 2e-3
-            obs_cam.append(np.full(int(vis.sum()), k)); obs_pt.append(cand[vis]); obs_xy.append(uv[vis])
+            obs_cam.append(np.full(int(vis.sum()), k))
+            obs_pt.append(cand[vis])
+            obs_xy.append(uv[vis])
         oc, op, oxy = np.concatenate(obs_cam), np.concatenate(obs_pt), np.concatenate(obs_xy)
         cnt = np.bincount(op, minlength=len(X))
         keep = cnt >= 2
         m = keep[op]
         oc, op, oxy = oc[m], op[m], oxy[m]
-        new_id = np.cumsum(keep) - 1                 # point3D ids 1..P
+        new_id = np.cumsum(keep) - 1  # point3D ids 1..P
         # keypoint index of each observation within its image (observations sorted by camera)
         by_cam = np.argsort(oc, kind="stable")
         oc, op, oxy = oc[by_cam], op[by_cam], oxy[by_cam]
@@ -234,25 +289,41 @@ def write_survey_scene(out: str | Path, spec: SurveySpec = SurveySpec(), progres
         images = []
         for k in range(spec.cameras):
             s, e = starts[k], (starts[k + 1] if k + 1 < spec.cameras else len(oc))
-            images.append(BinImage(k + 1, names[k], 1, rotmat_to_qvec(Rs[k]), -Rs[k] @ Cs[k], oxy[s:e],
-                                   new_id[op[s:e]] + 1))
+            images.append(
+                BinImage(k + 1, names[k], 1, rotmat_to_qvec(Rs[k]), -Rs[k] @ Cs[k], oxy[s:e], new_id[op[s:e]] + 1)
+            )
         by_pt = np.lexsort((oc, new_id[op]))
         P = int(keep.sum())
         offs = np.zeros(P + 1, np.int64)
         np.cumsum(np.bincount(new_id[op], minlength=P), out=offs[1:])
-        pts = BinPoints(np.arange(1, P + 1, dtype=np.uint64), X[keep], Xcol[keep], np.full(P, 0.5), offs,
-                        (oc[by_pt] + 1).astype(np.uint32), kp[by_pt].astype(np.uint32))
+        pts = BinPoints(
+            np.arange(1, P + 1, dtype=np.uint64),
+            X[keep],
+            Xcol[keep],
+            np.full(P, 0.5),
+            offs,
+            (oc[by_pt] + 1).astype(np.uint32),
+            kp[by_pt].astype(np.uint32),
+        )
         sp = tmp / "sparse" / "0"
         sp.mkdir(parents=True)
-        write_cameras(sp / "cameras.bin", [BinCamera(1, "OPENCV", spec.width, spec.height,
-                                                     np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], dist])])
+        write_cameras(
+            sp / "cameras.bin",
+            [BinCamera(1, "OPENCV", spec.width, spec.height, np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], dist])],
+        )
         write_images(sp / "images.bin", images)
         write_points3D(sp / "points3D.bin", pts)
         gt = o3d.geometry.TriangleMesh(mesh)
         gt.compute_vertex_normals()
         o3d.io.write_triangle_mesh(str(tmp / "gt_mesh.ply"), gt)
-        info = {"spec": asdict(spec), "n_images": spec.cameras, "n_points": P, "n_observations": int(len(oc)),
-                "extent_m": list(extent), "triangles": int(len(F)),
-                "image_bytes": int(sum(p.stat().st_size for p in (tmp / "images").rglob("*.jpg")))}
+        info = {
+            "spec": asdict(spec),
+            "n_images": spec.cameras,
+            "n_points": P,
+            "n_observations": int(len(oc)),
+            "extent_m": list(extent),
+            "triangles": int(len(F)),
+            "image_bytes": int(sum(p.stat().st_size for p in (tmp / "images").rglob("*.jpg"))),
+        }
         (tmp / "survey.json").write_text(json.dumps(info, indent=2))
     return info

@@ -1,6 +1,7 @@
 """Evaluation: test-view renders (appearance off) with PSNR / SSIM, mesh precision / recall /
 F-score / Chamfer against a ground-truth mesh (CityGaussian V2 protocol), overall and for walls
 and for roofs + ground apart, and a seam metric."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,7 +12,8 @@ from worker.losses import psnr, ssim
 
 def sample_mesh(mesh, n: int, seed: int = 0, faces: bool = False):
     """n points uniform over the surface (area-weighted); with `faces`, also each one's triangle."""
-    V = np.asarray(mesh.vertices); F = np.asarray(mesh.triangles)
+    V = np.asarray(mesh.vertices)
+    F = np.asarray(mesh.triangles)
     if len(F) == 0:
         return (np.zeros((0, 3)), np.zeros(0, np.int64)) if faces else np.zeros((0, 3))
     a = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
@@ -29,7 +31,8 @@ WALL_MAX_NZ, FLAT_MIN_NZ = float(np.sin(np.radians(20))), float(np.cos(np.radian
 
 def face_classes(mesh) -> np.ndarray:
     """Per triangle: 0 wall, 1 roof / ground, 2 slope (neither)."""
-    V = np.asarray(mesh.vertices); F = np.asarray(mesh.triangles)
+    V = np.asarray(mesh.vertices)
+    F = np.asarray(mesh.triangles)
     n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
     nz = np.abs(n[:, 2]) / np.maximum(np.linalg.norm(n, axis=1), 1e-300)
     return np.where(nz <= WALL_MAX_NZ, 0, np.where(nz >= FLAT_MIN_NZ, 1, 2))
@@ -37,6 +40,7 @@ def face_classes(mesh) -> np.ndarray:
 
 def _closest_face(mesh, pts: np.ndarray) -> np.ndarray:
     import open3d as o3d
+
     if len(pts) == 0:
         return np.zeros(0, np.int64)
     rs = o3d.t.geometry.RaycastingScene()
@@ -46,6 +50,7 @@ def _closest_face(mesh, pts: np.ndarray) -> np.ndarray:
 
 def _dist_to_mesh(mesh, pts: np.ndarray) -> np.ndarray:
     import open3d as o3d
+
     if len(pts) == 0 or len(mesh.triangles) == 0:
         return np.full(len(pts), np.inf)
     rs = o3d.t.geometry.RaycastingScene()
@@ -55,6 +60,7 @@ def _dist_to_mesh(mesh, pts: np.ndarray) -> np.ndarray:
 
 def mean_nn_spacing(pts: np.ndarray) -> float:
     import open3d as o3d
+
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     return float(np.mean(np.asarray(pc.compute_nearest_neighbor_distance())))
 
@@ -63,6 +69,7 @@ def visible_from(mesh, pts: np.ndarray, cams) -> np.ndarray:
     """Which points some camera sees (in front, inside the image, first hit along its ray):
     ground truth that no camera observed cannot be reconstructed and is not scored."""
     import open3d as o3d
+
     rs = o3d.t.geometry.RaycastingScene()
     rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
     vis = np.zeros(len(pts), bool)
@@ -83,8 +90,9 @@ def visible_from(mesh, pts: np.ndarray, cams) -> np.ndarray:
     return vis
 
 
-def mesh_metrics(mesh, gt, region_lo: np.ndarray, region_hi: np.ndarray, n: int = 100000, seed: int = 0,
-                 cams=None) -> dict:
+def mesh_metrics(
+    mesh, gt, region_lo: np.ndarray, region_hi: np.ndarray, n: int = 100000, seed: int = 0, cams=None
+) -> dict:
     """Both meshes in the same frame; GT samples are cropped to the observed region (box) and,
     given `cams` [(K, viewmat, w, h)], to what the cameras see."""
     g, gf = sample_mesh(gt, n * 4, seed, faces=True)
@@ -96,12 +104,16 @@ def mesh_metrics(mesh, gt, region_lo: np.ndarray, region_hi: np.ndarray, n: int 
     g, gf = g[:n], gf[:n]
     p = sample_mesh(mesh, n, seed + 1)
     p = p[np.all((p >= region_lo) & (p <= region_hi), 1)]
-    d_pg = _dist_to_mesh(gt, p)          # precision: predicted -> GT
-    d_gp = _dist_to_mesh(mesh, g)        # recall: GT -> predicted
+    d_pg = _dist_to_mesh(gt, p)  # precision: predicted -> GT
+    d_gp = _dist_to_mesh(mesh, g)  # recall: GT -> predicted
     extent = float(np.linalg.norm(g.max(0) - g.min(0))) if len(g) else 0.0
     tau = 1.5 * mean_nn_spacing(g) if len(g) > 1 else 0.0
-    out = {"tau": tau, "chamfer": float((d_pg.mean() + d_gp.mean()) / 2) if len(p) and len(g) and len(mesh.triangles) else None,
-           "n_gt": int(len(g)), "n_pred": int(len(p))}
+    out = {
+        "tau": tau,
+        "chamfer": float((d_pg.mean() + d_gp.mean()) / 2) if len(p) and len(g) and len(mesh.triangles) else None,
+        "n_gt": int(len(g)),
+        "n_pred": int(len(p)),
+    }
     for name, t in (("tau", tau), ("0.5pct", 0.005 * extent), ("1pct", 0.01 * extent)):
         P = float((d_pg < t).mean()) if len(p) else 0.0
         R = float((d_gp < t).mean()) if len(g) else 0.0
@@ -117,8 +129,11 @@ def mesh_metrics(mesh, gt, region_lo: np.ndarray, region_hi: np.ndarray, n: int 
         R = float((d_gp[gm] < tau).mean()) if gm.any() else None
         P = float((d_pg[pm] < tau).mean()) if pm.any() else None
         out[f"recall@tau_{name}"], out[f"precision@tau_{name}"] = R, P
-        out[f"fscore@tau_{name}"] = 2 * P * R / (P + R) if P is not None and R is not None and P + R > 0 else (
-            0.0 if P is not None and R is not None else None)
+        out[f"fscore@tau_{name}"] = (
+            2 * P * R / (P + R)
+            if P is not None and R is not None and P + R > 0
+            else (0.0 if P is not None and R is not None else None)
+        )
         out[f"n_gt_{name}"] = int(gm.sum())
     return out
 
@@ -149,5 +164,8 @@ def geometry_errors(out, gt_depth: np.ndarray, gt_normal: np.ndarray) -> dict:
     if not m.any():
         return {"depth_abs": None, "normal_deg": None, "coverage": 0.0}
     ang = np.degrees(np.arccos(np.clip((n[m] * gt_normal[m]).sum(-1), -1, 1)))
-    return {"depth_abs": float(np.median(np.abs(d[m] - gt_depth[m]))), "normal_deg": float(np.median(ang)),
-            "coverage": float(m.mean())}
+    return {
+        "depth_abs": float(np.median(np.abs(d[m] - gt_depth[m]))),
+        "normal_deg": float(np.median(ang)),
+        "coverage": float(m.mean()),
+    }

@@ -12,6 +12,7 @@ view-dependent colour as spherical harmonics, so per anchor:
   colour decoded as the model decodes it for that camera (ridge on the higher bands, so an
   anchor seen from few directions keeps a plain colour).
 Directions are fitted in the world frame of the PLY, where a viewer evaluates them."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ Lod = Literal["auto", "finest"]
 @dataclass
 class Camera:
     """One training camera in the model's (aligned) frame."""
+
     center: Tensor
     viewmat: Tensor
     K: Tensor
@@ -53,9 +55,17 @@ def _median_level(hist: Tensor) -> Tensor:
 
 
 @torch.no_grad()
-def export_block(model, cams: list[Camera], level_of, levels_K: int, R_world: Tensor, sh_degree: int = 3,
-                 lod: Lod = "auto", crop: Optional[tuple[float, float, float, float]] = None,
-                 ridge: float = 1.0) -> dict:
+def export_block(
+    model,
+    cams: list[Camera],
+    level_of,
+    levels_K: int,
+    R_world: Tensor,
+    sh_degree: int = 3,
+    lod: Lod = "auto",
+    crop: Optional[tuple[float, float, float, float]] = None,
+    ridge: float = 1.0,
+) -> dict:
     """Splats of one block's anchor model: means, quats, scales, opacities in the model's frame,
     `sh` [N, (d+1)^2, 3] on world-frame directions (`R_world` turns model-frame directions into
     the world's). `crop`: (xmin, ymin, xmax, ymax) on the model's ground plane."""
@@ -71,24 +81,30 @@ def export_block(model, cams: list[Camera], level_of, levels_K: int, R_world: Te
         dir_sum.index_add_(0, s, d / dist[:, None])
     seen = hist.sum(1) > 0
     if lod == "auto":
-        keep = model.level <= _median_level(hist).clamp_min(0)    # unseen anchors: the coarsest level
+        keep = model.level <= _median_level(hist).clamp_min(0)  # unseen anchors: the coarsest level
     else:
         keep = torch.ones(A, dtype=torch.bool, device=dev)
     if crop is not None:
         x0, y0, x1, y1 = crop
         keep &= (xyz[:, 0] >= x0) & (xyz[:, 0] <= x1) & (xyz[:, 1] >= y0) & (xyz[:, 1] <= y1)
     idx = torch.nonzero(keep)[:, 0]
-    down = xyz.new_tensor([0.0, 0.0, -1.0]).expand(len(idx), 3)          # unseen: as from straight above
+    down = xyz.new_tensor([0.0, 0.0, -1.0]).expand(len(idx), 3)  # unseen: as from straight above
     mean_dir = torch.where(seen[idx, None], dir_sum[idx], down)
     mean_dir = mean_dir / mean_dir.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-    dec = model.decode(idx, xyz[idx] - mean_dir)                      # geometry and opacity
+    dec = model.decode(idx, xyz[idx] - mean_dir)  # geometry and opacity
     sh = fit_sh(model, idx, cams, mean_dir, R_world, sh_degree, ridge)  # [a, n, B, 3]
-    return {"means": dec.means, "quats": dec.quats, "scales": dec.scales, "opacities": dec.opacities,
-            "sh": sh[dec.offset_mask]}
+    return {
+        "means": dec.means,
+        "quats": dec.quats,
+        "scales": dec.scales,
+        "opacities": dec.opacities,
+        "sh": sh[dec.offset_mask],
+    }
 
 
-def fit_sh(model, idx: Tensor, cams: list[Camera], mean_dir: Tensor, R_world: Tensor, degree: int,
-           ridge: float) -> Tensor:
+def fit_sh(
+    model, idx: Tensor, cams: list[Camera], mean_dir: Tensor, R_world: Tensor, degree: int, ridge: float
+) -> Tensor:
     """Least-squares SH per offset of the anchors `idx` over the cameras that see each anchor.
     The mean-direction colour enters as one weak observation, so an anchor no camera sees gets
     its plain colour; `ridge` x (views + 1) shrinks the bands above 0."""
@@ -99,7 +115,7 @@ def fit_sh(model, idx: Tensor, cams: list[Camera], mean_dir: Tensor, R_world: Te
     views = torch.zeros(a, device=xyz.device)
 
     def add(rows: Tensor, dirs: Tensor, cols: Tensor, w: float = 1.0):
-        Y = sh_basis(dirs @ R_world.T, degree)                       # [r, B] on world directions
+        Y = sh_basis(dirs @ R_world.T, degree)  # [r, B] on world directions
         AtA.index_add_(0, rows, w * Y[:, :, None] * Y[:, None, :])
         Atb.index_add_(0, rows, w * Y[:, None, :, None] * (cols - 0.5)[:, :, None, :])
 
@@ -113,17 +129,21 @@ def fit_sh(model, idx: Tensor, cams: list[Camera], mean_dir: Tensor, R_world: Te
     reg = torch.ones(B, device=xyz.device)
     reg[0] = 1e-6
     AtA = AtA + torch.diag_embed(ridge * (views[:, None] + 1) * reg)
-    rhs = Atb.permute(0, 2, 1, 3).reshape(a, B, n * 3)                # one factorisation per anchor
-    return torch.linalg.solve(AtA, rhs).reshape(a, B, n, 3).permute(0, 2, 1, 3)   # [a, n, B, 3]
+    rhs = Atb.permute(0, 2, 1, 3).reshape(a, B, n * 3)  # one factorisation per anchor
+    return torch.linalg.solve(AtA, rhs).reshape(a, B, n, 3).permute(0, 2, 1, 3)  # [a, n, B, 3]
 
 
-def export_merged(merged, cams: list[Camera], T: np.ndarray, sh_degree: int = 3, lod: Lod = "auto",
-                  crop=None, ridge: float = 1.0) -> dict:
+def export_merged(
+    merged, cams: list[Camera], T: np.ndarray, sh_degree: int = 3, lod: Lod = "auto", crop=None, ridge: float = 1.0
+) -> dict:
     """All blocks' splats, in the model's frame (merger.ply.to_world puts them in the world's)."""
     from worker.train import level_fn
+
     R_world = torch.as_tensor(np.linalg.inv(T)[:3, :3], dtype=torch.float32, device=merged.device)
-    parts = [export_block(m, cams, level_fn(merged.levels), merged.levels.K, R_world, sh_degree, lod, crop, ridge)
-             for _, m in merged.blocks]
+    parts = [
+        export_block(m, cams, level_fn(merged.levels), merged.levels.K, R_world, sh_degree, lod, crop, ridge)
+        for _, m in merged.blocks
+    ]
     return {k: torch.cat([p[k] for p in parts]) for k in ("means", "quats", "scales", "opacities", "sh")}
 
 
@@ -131,16 +151,27 @@ def cameras_of(views) -> list[Camera]:
     return [Camera(v.center, v.viewmat, v.K, v.width, v.height) for v in views]
 
 
-def render_splats(g: dict, viewmat: np.ndarray, K: np.ndarray, width: int, height: int, device="cpu",
-                  background=None):
+def render_splats(g: dict, viewmat: np.ndarray, K: np.ndarray, width: int, height: int, device="cpu", background=None):
     """A plain 3DGS render of PLY splats (`merger.ply.read_ply`): SH colour for the direction from
     the camera centre, sigmoid opacities and exp scales as the file stores them, no decoder; over
     `background` (RGB) where given, black otherwise."""
     from worker.render import rasterize
+
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)
     vm = t(viewmat)
     center = -vm[:3, :3].T @ vm[:3, 3]
     means = t(g["means"])
     colors = eval_sh(t(g["sh"]), means - center)
-    return rasterize(means, t(g["quats"]), t(g["scales"]), t(g["opacities"]), colors, vm, t(K), width, height,
-                     planar=False, background=None if background is None else t(background))
+    return rasterize(
+        means,
+        t(g["quats"]),
+        t(g["scales"]),
+        t(g["opacities"]),
+        colors,
+        vm,
+        t(K),
+        width,
+        height,
+        planar=False,
+        background=None if background is None else t(background),
+    )

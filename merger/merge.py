@@ -1,6 +1,7 @@
 """Prune every block to the anchors inside its cell and stitch the blocks into one model.
 Each block keeps its own decoders; rendering the merged model decodes every block's visible
 anchors with that block's MLPs and rasterizes them together."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -10,13 +11,13 @@ from typing import Optional
 import numpy as np
 import torch
 
+from core.errors import InputError, StageError
 from planner.cells import in_cell
 from worker.checkpoint import CheckpointError
 from worker.checkpoint import load as load_ckpt
 from worker.model import AnchorModel
 from worker.render import rasterize
 from worker.train import at_exposure, level_fn
-from core.errors import InputError, StageError
 
 from .backdrop import Backdrop
 
@@ -30,8 +31,8 @@ class Merged:
     blocks: list[tuple[int, AnchorModel]]
     alignment: np.ndarray
     levels: object
-    background: Optional[np.ndarray] = None    # RGB shown where nothing covers a pixel (None: black)
-    backdrop: Optional[Backdrop] = None        # scene.background: ground; shown instead of `background`
+    background: Optional[np.ndarray] = None  # RGB shown where nothing covers a pixel (None: black)
+    backdrop: Optional[Backdrop] = None  # scene.background: ground; shown instead of `background`
 
     @property
     def num_anchors(self) -> int:
@@ -55,8 +56,11 @@ class Merged:
         return {k: cat(k) for k in ("means", "quats", "scales", "opacities", "colors")}
 
     def background_tensor(self) -> Optional[torch.Tensor]:
-        return None if self.background is None else torch.as_tensor(self.background, dtype=torch.float32,
-                                                                    device=self.device)
+        return (
+            None
+            if self.background is None
+            else torch.as_tensor(self.background, dtype=torch.float32, device=self.device)
+        )
 
     def background_for(self, view) -> Optional[torch.Tensor]:
         """What `view` shows where nothing covers a pixel: the ground backdrop's image [H,W,3] when
@@ -69,8 +73,21 @@ class Merged:
         g = self.decode(view.center, view.viewmat, view.K, view.width, view.height, level_fn(self.levels))
         if "background" not in kw:
             kw["background"] = self.background_for(view)
-        return at_exposure(rasterize(g["means"], g["quats"], g["scales"], g["opacities"], g["colors"], view.viewmat,
-                                     view.K, view.width, view.height, **kw), view)
+        return at_exposure(
+            rasterize(
+                g["means"],
+                g["quats"],
+                g["scales"],
+                g["opacities"],
+                g["colors"],
+                view.viewmat,
+                view.K,
+                view.width,
+                view.height,
+                **kw,
+            ),
+            view,
+        )
 
 
 def prune_to_cell(model: AnchorModel, bounds) -> AnchorModel:
@@ -104,15 +121,24 @@ def merge_blocks(run_dir: Path, cfg, plan) -> Merged:
 
 def save_merged(path: Path, merged: Merged, plan) -> None:
     import io
+
     from core.atomic import write_bytes
     from worker.device import to_cpu
+
     buf = io.BytesIO()
-    torch.save({"format": "giga-merged/1", "alignment": merged.alignment.tolist(),
-                "levels": plan.levels.model_dump(), "plan_hash": plan.config_hash,
-                "background": None if merged.background is None else [float(x) for x in merged.background],
-                "backdrop": None if merged.backdrop is None else merged.backdrop.state(),
-                "blocks": [{"id": i, "model": to_cpu(m.state_dict())} for i, m in merged.blocks]}, buf)
-    write_bytes(path, buf.getbuffer(), durable=False)      # fsynced with its folder (atomic_dir)
+    torch.save(
+        {
+            "format": "giga-merged/1",
+            "alignment": merged.alignment.tolist(),
+            "levels": plan.levels.model_dump(),
+            "plan_hash": plan.config_hash,
+            "background": None if merged.background is None else [float(x) for x in merged.background],
+            "backdrop": None if merged.backdrop is None else merged.backdrop.state(),
+            "blocks": [{"id": i, "model": to_cpu(m.state_dict())} for i, m in merged.blocks],
+        },
+        buf,
+    )
+    write_bytes(path, buf.getbuffer(), durable=False)  # fsynced with its folder (atomic_dir)
 
 
 class MergedModelError(InputError):
@@ -122,10 +148,12 @@ class MergedModelError(InputError):
 def load_merged_state(path: Path) -> dict:
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:      # torch raises RuntimeError / UnpicklingError / EOFError on a bad file
-        raise MergedModelError(f"{path}: unreadable merged model ({type(e).__name__}: "
-                               f"{str(e).strip().splitlines()[0] if str(e).strip() else 'truncated'}); "
-                               "rerun `giga-orchestrate run` to merge again") from None
+    except Exception as e:  # torch raises RuntimeError / UnpicklingError / EOFError on a bad file
+        raise MergedModelError(
+            f"{path}: unreadable merged model ({type(e).__name__}: "
+            f"{str(e).strip().splitlines()[0] if str(e).strip() else 'truncated'}); "
+            "rerun `giga-orchestrate run` to merge again"
+        ) from None
     if not isinstance(ck, dict) or ck.get("format") != "giga-merged/1":
         raise MergedModelError(f"{path}: not a merged giga-orchestrate model")
     return ck
@@ -133,10 +161,17 @@ def load_merged_state(path: Path) -> dict:
 
 def load_merged(path: Path, cfg) -> Merged:
     from planner.anchors import Levels
+
     ck = load_merged_state(path)
-    blocks = [(b["id"], AnchorModel.from_state(b["model"], cfg.train.feat_dim, cfg.train.n_offsets)) for b in ck["blocks"]]
-    bg = ck.get("background")          # absent in files merged before backgrounds: black
+    blocks = [
+        (b["id"], AnchorModel.from_state(b["model"], cfg.train.feat_dim, cfg.train.n_offsets)) for b in ck["blocks"]
+    ]
+    bg = ck.get("background")  # absent in files merged before backgrounds: black
     bd = ck.get("backdrop")
-    return Merged(blocks, np.asarray(ck["alignment"]), Levels(**ck["levels"]),
-                  None if bg is None else np.asarray(bg, dtype=np.float32),
-                  None if bd is None else Backdrop.from_state(bd))
+    return Merged(
+        blocks,
+        np.asarray(ck["alignment"]),
+        Levels(**ck["levels"]),
+        None if bg is None else np.asarray(bg, dtype=np.float32),
+        None if bd is None else Backdrop.from_state(bd),
+    )

@@ -2,12 +2,12 @@
 rot_0..3), as the common splat viewers read it: opacity as a logit, scales as logs, rotation as
 a (w, x, y, z) quaternion, colour as SH coefficients of degree 0..3 (the number of f_rest
 properties, 3 * ((d+1)^2 - 1), tells a viewer the degree), in the input's world frame."""
+
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .sh import C0 as SH_C0
 
@@ -15,8 +15,11 @@ from .sh import C0 as SH_C0
 def fields(n_rest: int) -> list[str]:
     """Property names in the order of 3DGS's own PLY: f_rest holds the higher SH coefficients
     channel by channel (all of red, then green, then blue), as its loader reshapes them."""
-    return (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"] + [f"f_rest_{i}" for i in range(n_rest)]
-            + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"])
+    return (
+        ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+        + [f"f_rest_{i}" for i in range(n_rest)]
+        + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    )
 
 
 def _rotmat_to_quat(R: np.ndarray) -> np.ndarray:
@@ -25,28 +28,35 @@ def _rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, float).reshape(-1, 3, 3)
     m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
     tr = m00 + m11 + m22
-    cand = np.stack([
-        [1 + tr, R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]],
-        [R[:, 2, 1] - R[:, 1, 2], 1 + m00 - m11 - m22, R[:, 0, 1] + R[:, 1, 0], R[:, 0, 2] + R[:, 2, 0]],
-        [R[:, 0, 2] - R[:, 2, 0], R[:, 0, 1] + R[:, 1, 0], 1 + m11 - m00 - m22, R[:, 1, 2] + R[:, 2, 1]],
-        [R[:, 1, 0] - R[:, 0, 1], R[:, 0, 2] + R[:, 2, 0], R[:, 1, 2] + R[:, 2, 1], 1 + m22 - m00 - m11],
-    ])                                                   # [4 branches, 4 components, N]
+    cand = np.stack(
+        [
+            [1 + tr, R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]],
+            [R[:, 2, 1] - R[:, 1, 2], 1 + m00 - m11 - m22, R[:, 0, 1] + R[:, 1, 0], R[:, 0, 2] + R[:, 2, 0]],
+            [R[:, 0, 2] - R[:, 2, 0], R[:, 0, 1] + R[:, 1, 0], 1 + m11 - m00 - m22, R[:, 1, 2] + R[:, 2, 1]],
+            [R[:, 1, 0] - R[:, 0, 1], R[:, 0, 2] + R[:, 2, 0], R[:, 1, 2] + R[:, 2, 1], 1 + m22 - m00 - m11],
+        ]
+    )  # [4 branches, 4 components, N]
     pick = np.argmax(np.stack([tr, m00, m11, m22]), 0)
-    q = cand[pick, :, np.arange(len(R))]                 # [N,4], proportional to the quaternion
+    q = cand[pick, :, np.arange(len(R))]  # [N,4], proportional to the quaternion
     q = q / np.linalg.norm(q, axis=1, keepdims=True).clip(1e-300)
-    return q * np.where(q[:, :1] < 0, -1.0, 1.0)        # w >= 0 (q and -q are the same rotation)
+    return q * np.where(q[:, :1] < 0, -1.0, 1.0)  # w >= 0 (q and -q are the same rotation)
 
 
 def to_world(g: dict, T: np.ndarray) -> dict:
     """Gaussians from the aligned frame into the world frame (T: world -> aligned)."""
     from worker.render import quat_to_rotmat
+
     Ti = np.linalg.inv(T)
     host = lambda x: x.detach().cpu().double()
     means = host(g["means"]).numpy() @ Ti[:3, :3].T + Ti[:3, 3]
     R = Ti[:3, :3] @ quat_to_rotmat(host(g["quats"])).numpy()
-    out = {"means": means, "quats": _rotmat_to_quat(R), "scales": host(g["scales"]).numpy(),
-           "opacities": host(g["opacities"]).numpy()}
-    if "sh" in g:                      # fitted on world-frame directions already (merger/export.py)
+    out = {
+        "means": means,
+        "quats": _rotmat_to_quat(R),
+        "scales": host(g["scales"]).numpy(),
+        "opacities": host(g["opacities"]).numpy(),
+    }
+    if "sh" in g:  # fitted on world-frame directions already (merger/export.py)
         out["sh"] = host(g["sh"]).numpy()
     else:
         out["colors"] = host(g["colors"]).numpy()
@@ -64,18 +74,20 @@ def write_ply(path: Path, g: dict, durable: bool = False) -> int:
     arr = np.zeros((n, len(names)), np.float32)
     arr[:, 0:3] = g["means"]
     arr[:, 6:9] = sh[:, 0]
-    arr[:, 9:9 + n_rest] = np.transpose(sh[:, 1:], (0, 2, 1)).reshape(n, n_rest)   # channel-major
+    arr[:, 9 : 9 + n_rest] = np.transpose(sh[:, 1:], (0, 2, 1)).reshape(n, n_rest)  # channel-major
     op = np.clip(g["opacities"], 1e-6, 1 - 1e-6)
     arr[:, 9 + n_rest] = np.log(op / (1 - op))
-    arr[:, 10 + n_rest:13 + n_rest] = np.log(np.maximum(g["scales"], 1e-12))
-    arr[:, 13 + n_rest:17 + n_rest] = g["quats"]
+    arr[:, 10 + n_rest : 13 + n_rest] = np.log(np.maximum(g["scales"], 1e-12))
+    arr[:, 13 + n_rest : 17 + n_rest] = g["quats"]
     header = "ply\nformat binary_little_endian 1.0\n"
     if g.get("background") is not None:
         header += "comment background %s (RGB 0-1 behind the model, giga-orchestrate)\n" % " ".join(
-            f"{float(x):.4f}" for x in g["background"])
+            f"{float(x):.4f}" for x in g["background"]
+        )
     header += "element vertex %d\n" % n
     header += "".join(f"property float {f}\n" for f in names) + "end_header\n"
     from core.atomic import write_bytes
+
     # atomic either way; not fsynced by default, as it is written inside an atomic_dir that is
     write_bytes(path, [header.encode(), np.ascontiguousarray(arr, "<f4")], durable=durable)
     return n
@@ -103,10 +115,17 @@ def read_ply(path: Path, max_points: int | None = None) -> dict:
     st = lambda *k: np.stack([col[x] for x in k], -1).astype(np.float64)
     n_rest = sum(p.startswith("f_rest_") for p in props)
     dc = st("f_dc_0", "f_dc_1", "f_dc_2")
-    rest = st(*[f"f_rest_{i}" for i in range(n_rest)]).reshape(len(dc), 3, n_rest // 3) if n_rest \
+    rest = (
+        st(*[f"f_rest_{i}" for i in range(n_rest)]).reshape(len(dc), 3, n_rest // 3)
+        if n_rest
         else np.zeros((len(dc), 3, 0))
-    return {"means": st("x", "y", "z"), "colors": dc * SH_C0 + 0.5,
-            "sh": np.concatenate([dc[:, None, :], np.transpose(rest, (0, 2, 1))], 1),
-            "opacities": 1 / (1 + np.exp(-col["opacity"].astype(np.float64))),
-            "scales": np.exp(st("scale_0", "scale_1", "scale_2")), "quats": st("rot_0", "rot_1", "rot_2", "rot_3"),
-            "background": None if bg is None else np.array([float(x) for x in bg])}
+    )
+    return {
+        "means": st("x", "y", "z"),
+        "colors": dc * SH_C0 + 0.5,
+        "sh": np.concatenate([dc[:, None, :], np.transpose(rest, (0, 2, 1))], 1),
+        "opacities": 1 / (1 + np.exp(-col["opacity"].astype(np.float64))),
+        "scales": np.exp(st("scale_0", "scale_1", "scale_2")),
+        "quats": st("rot_0", "rot_1", "rot_2", "rot_3"),
+        "background": None if bg is None else np.array([float(x) for x in bg]),
+    }

@@ -7,6 +7,7 @@ its margin, receives exactly the updates (surface and free space) it gets in one
 keeps the triangles whose centroid lies in its own tile, and shared border vertices are welded:
 the joined mesh has no gaps and no duplicated faces. Tiles are split until their estimated voxel
 block count fits the budget."""
+
 from __future__ import annotations
 
 import logging
@@ -17,16 +18,16 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 BLOCK_RES = 8
-BYTES_PER_VOXEL = 4 * (1 + 1 + 3)       # tsdf, weight, colour (float32)
-HASH_OVERHEAD = 2.0                     # hash map + Open3D bookkeeping per block, measured roughly
+BYTES_PER_VOXEL = 4 * (1 + 1 + 3)  # tsdf, weight, colour (float32)
+HASH_OVERHEAD = 2.0  # hash map + Open3D bookkeeping per block, measured roughly
 
 
 @dataclass
 class Frame:
-    depth: np.ndarray      # [H,W] float32 metric z-depth (0 = none)
-    color: np.ndarray      # [H,W,3] float32 in [0,1]
-    K: np.ndarray          # 3x3
-    viewmat: np.ndarray    # 4x4 aligned-world -> camera
+    depth: np.ndarray  # [H,W] float32 metric z-depth (0 = none)
+    color: np.ndarray  # [H,W,3] float32 in [0,1]
+    K: np.ndarray  # 3x3
+    viewmat: np.ndarray  # 4x4 aligned-world -> camera
 
 
 def _points(f: Frame, step: int = 2) -> np.ndarray:
@@ -67,7 +68,7 @@ def frame_scale(footprint: float, voxel: float) -> float:
 
 
 def block_bytes(voxel: float) -> float:
-    return BLOCK_RES ** 3 * BYTES_PER_VOXEL * HASH_OVERHEAD
+    return BLOCK_RES**3 * BYTES_PER_VOXEL * HASH_OVERHEAD
 
 
 def estimate_blocks(pts: np.ndarray, voxel: float, trunc: float) -> int:
@@ -80,10 +81,10 @@ def estimate_blocks(pts: np.ndarray, voxel: float, trunc: float) -> int:
 
 def plan_tiles(all_pts: np.ndarray, voxel: float, trunc: float, budget_mb: float):
     """Split the xy extent recursively until each tile's block estimate fits the budget."""
-    max_blocks = int(budget_mb * 2 ** 20 / block_bytes(voxel))
+    max_blocks = int(budget_mb * 2**20 / block_bytes(voxel))
     lo, hi = all_pts[:, :2].min(0) - voxel, all_pts[:, :2].max(0) + voxel
     bs = voxel * BLOCK_RES
-    lo = np.floor(lo / bs) * bs                       # tile borders on the block lattice
+    lo = np.floor(lo / bs) * bs  # tile borders on the block lattice
     tiles, todo = [], [(lo, np.ceil(hi / bs) * bs)]
     while todo:
         a, b = todo.pop()
@@ -94,8 +95,10 @@ def plan_tiles(all_pts: np.ndarray, voxel: float, trunc: float, budget_mb: float
                 tiles.append((a, b, need))
             continue
         ax = int(np.argmax(b - a))
-        mid = a.copy(); mid[ax] = np.floor((a[ax] + b[ax]) / 2 / bs) * bs
-        b1 = b.copy(); b1[ax] = mid[ax]
+        mid = a.copy()
+        mid[ax] = np.floor((a[ax] + b[ax]) / 2 / bs) * bs
+        b1 = b.copy()
+        b1[ax] = mid[ax]
         todo += [(a, b1), (mid, b)]
     return tiles, max_blocks
 
@@ -103,11 +106,17 @@ def plan_tiles(all_pts: np.ndarray, voxel: float, trunc: float, budget_mb: float
 def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max, min_weight: float = 3.0):
     import open3d as o3d
     import open3d.core as o3c
+
     dev = o3c.Device("CPU:0")
-    vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight", "color"),
-                                        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-                                        attr_channels=((1), (1), (3)), voxel_size=voxel,
-                                        block_resolution=BLOCK_RES, block_count=int(block_count), device=dev)
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"),
+        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_channels=((1), (1), (3)),
+        voxel_size=voxel,
+        block_resolution=BLOCK_RES,
+        block_count=int(block_count),
+        device=dev,
+    )
     margin = trunc + 2 * voxel * BLOCK_RES
     lo, hi = a - margin, b + margin
     used = integrated = 0
@@ -127,22 +136,25 @@ def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max, min_weight: fl
         dt = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d.astype(np.float32))))
         ct = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.color.astype(np.float32))))
         # Open3D samples pixel centres at integer coordinates; ours are at +0.5
-        K = f.K.copy(); K[0, 2] -= 0.5; K[1, 2] -= 0.5
+        K = f.K.copy()
+        K[0, 2] -= 0.5
+        K[1, 2] -= 0.5
         intr = o3c.Tensor(K, o3c.float64)
         extr = o3c.Tensor(f.viewmat, o3c.float64)
-        mult = float(trunc / voxel)   # Open3D takes the truncation in voxels
+        mult = float(trunc / voxel)  # Open3D takes the truncation in voxels
         try:
             coords = vbg.compute_unique_block_coordinates(alloc, intr, extr, 1.0, float(depth_max), mult)
-        except RuntimeError:          # no block of this frame falls in range
+        except RuntimeError:  # no block of this frame falls in range
             continue
-        if coords.shape[0] == 0:      # (Open3D refuses an empty key set)
+        if coords.shape[0] == 0:  # (Open3D refuses an empty key set)
             continue
         vbg.integrate(coords, dt, ct, intr, intr, extr, 1.0, float(depth_max), mult)
         integrated += 1
     if used == 0 or integrated == 0:
         return None, used
     mesh = vbg.extract_triangle_mesh(weight_threshold=float(min_weight)).to_legacy()
-    V = np.asarray(mesh.vertices); F = np.asarray(mesh.triangles)
+    V = np.asarray(mesh.vertices)
+    F = np.asarray(mesh.triangles)
     C = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.zeros_like(V)
     if len(F) == 0:
         return None, used
@@ -154,38 +166,60 @@ def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max, min_weight: fl
 def weld(parts, voxel):
     """Join tile meshes; vertices closer than 1e-3 voxel are one vertex."""
     import open3d as o3d
+
     if not parts:
         return o3d.geometry.TriangleMesh()
     Vs, Fs, Cs, off = [], [], [], 0
     for V, F, C in parts:
-        Vs.append(V); Cs.append(C); Fs.append(F + off); off += len(V)
-    V = np.concatenate(Vs); F = np.concatenate(Fs); C = np.concatenate(Cs)
+        Vs.append(V)
+        Cs.append(C)
+        Fs.append(F + off)
+        off += len(V)
+    V = np.concatenate(Vs)
+    F = np.concatenate(Fs)
+    C = np.concatenate(Cs)
     key = np.round(V / (voxel * 1e-3)).astype(np.int64)
     _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
     inv = inv.reshape(-1)
     F = inv[F]
     F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])]
     used = np.unique(F)
-    remap = np.full(len(first), -1); remap[used] = np.arange(len(used))
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V[first][used]),
-                                     o3d.utility.Vector3iVector(remap[F]))
+    remap = np.full(len(first), -1)
+    remap[used] = np.arange(len(used))
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V[first][used]), o3d.utility.Vector3iVector(remap[F]))
     mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(C[first][used], 0, 1))
     return mesh
 
 
 def _rss_mb() -> float:
     import psutil
-    return psutil.Process().memory_info().rss / 2 ** 20
+
+    return psutil.Process().memory_info().rss / 2**20
 
 
-def fuse(frames: list[Frame], voxel: float, trunc: float, budget_mb: float, depth_max: float, progress=None,
-         min_weight: float = 3.0):
+def fuse(
+    frames: list[Frame],
+    voxel: float,
+    trunc: float,
+    budget_mb: float,
+    depth_max: float,
+    progress=None,
+    min_weight: float = 3.0,
+):
     """`fuse_stream` over frames already in memory (tests, small scenes)."""
     return fuse_stream(lambda i: frames[i], len(frames), voxel, trunc, budget_mb, depth_max, progress, min_weight)
 
 
-def fuse_stream(frame: Callable[[int], Frame], n: int, voxel: float, trunc: float, budget_mb: float,
-                depth_max: float, progress=None, min_weight: float = 3.0):
+def fuse_stream(
+    frame: Callable[[int], Frame],
+    n: int,
+    voxel: float,
+    trunc: float,
+    budget_mb: float,
+    depth_max: float,
+    progress=None,
+    min_weight: float = 3.0,
+):
     """-> (Open3D mesh in the aligned frame, stats). Frames are made on demand (`frame(i)`, a
     render) and never all held: a first pass keeps only each frame's ground box and the set of
     voxel blocks the surface touches (which grows with the surface, not with the number of
@@ -197,7 +231,7 @@ def fuse_stream(frame: Callable[[int], Frame], n: int, voxel: float, trunc: floa
     # frames are kept from the first pass if all of them fit a quarter of the budget (a small
     # scene is rendered once); otherwise none is, and each tile renders the frames it needs
     kept: dict[int, Frame] = {}
-    room = [budget_mb * 2 ** 20 / 4]
+    room = [budget_mb * 2**20 / 4]
     make = frame
 
     def frame(i: int) -> Frame:
@@ -212,6 +246,7 @@ def fuse_stream(frame: Callable[[int], Frame], n: int, voxel: float, trunc: floa
             kept.clear()
             room[0] = None
         return f
+
     pending = []
     for i in range(n):
         p = _points(frame(i), step=2)
@@ -230,11 +265,23 @@ def fuse_stream(frame: Callable[[int], Frame], n: int, voxel: float, trunc: floa
     margin = trunc + 2 * bs
     parts, renders = [], 0
     for k, (a, b, need) in enumerate(tiles):
-        near = np.nonzero((boxes[:, 0] <= b[0] + margin) & (boxes[:, 2] >= a[0] - margin) &
-                          (boxes[:, 1] <= b[1] + margin) & (boxes[:, 3] >= a[1] - margin))[0]
+        near = np.nonzero(
+            (boxes[:, 0] <= b[0] + margin)
+            & (boxes[:, 2] >= a[0] - margin)
+            & (boxes[:, 1] <= b[1] + margin)
+            & (boxes[:, 3] >= a[1] - margin)
+        )[0]
         renders += len([i for i in near if int(i) not in kept])
-        part, used = fuse_tile((frame(int(i)) for i in near), a, b, voxel, trunc,
-                               max(1024, min(max_blocks, int(need * 1.5) + 1024)), depth_max, min_weight)
+        part, used = fuse_tile(
+            (frame(int(i)) for i in near),
+            a,
+            b,
+            voxel,
+            trunc,
+            max(1024, min(max_blocks, int(need * 1.5) + 1024)),
+            depth_max,
+            min_weight,
+        )
         if part is not None and len(part[1]):
             parts.append(part)
         if progress:
@@ -242,18 +289,26 @@ def fuse_stream(frame: Callable[[int], Frame], n: int, voxel: float, trunc: floa
     mesh = weld(parts, voxel)
     if len(mesh.triangles) == 0:
         log.warning("TSDF fusion produced no surface (too little opaque depth: train longer?)")
-    return mesh, {"tiles": len(tiles), "max_blocks_per_tile": max_blocks, "voxel": voxel, "trunc": trunc,
-                  "grid_budget_mb": grid_mb, "frames": n, "frame_renders": n + renders}
+    return mesh, {
+        "tiles": len(tiles),
+        "max_blocks_per_tile": max_blocks,
+        "voxel": voxel,
+        "trunc": trunc,
+        "grid_budget_mb": grid_mb,
+        "frames": n,
+        "frame_renders": n + renders,
+    }
 
 
 def raycast_depth(rs, K: np.ndarray, viewmat: np.ndarray, width: int, height: int):
     """z-depth [H,W] (0 = no hit) and camera-space normals facing the camera [H,W,3] of the
     meshes in an Open3D RaycastingScene, pixel centres at +0.5."""
     import open3d as o3d
+
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     c = -R.T @ t
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    d = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(K).T     # z = 1 rays
+    d = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(K).T  # z = 1 rays
     dw = d @ R
     n = np.linalg.norm(dw, axis=1)
     rays = np.concatenate([np.broadcast_to(c, dw.shape), dw / n[:, None]], 1).astype(np.float32)
@@ -269,6 +324,7 @@ def frames_from_mesh(mesh, cameras, images=None) -> list[Frame]:
     """Exact depth frames of a mesh by ray casting (cameras in the mesh's frame): fusing them is
     the reference for what the TSDF should reproduce."""
     import open3d as o3d
+
     rs = o3d.t.geometry.RaycastingScene()
     rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
     frames = []
@@ -282,6 +338,7 @@ def frames_from_mesh(mesh, cameras, images=None) -> list[Frame]:
 def clean(mesh, min_fraction: float):
     """Drop connected components with fewer than `min_fraction` of the triangles (floaters)."""
     import copy
+
     m = copy.deepcopy(mesh)
     if len(m.triangles) == 0:
         return m

@@ -7,6 +7,7 @@ were made with (RUN_DIR/config.yaml). Changes that only affect how a run runs pa
 would throw trained blocks away is refused with the list of settings and outputs, unless the
 user says `--replan` (redo them here; the old outputs are moved to RUN_DIR/superseded/) or
 `--fresh` (a new folder)."""
+
 from __future__ import annotations
 
 import json
@@ -28,19 +29,21 @@ class ChangeRefused(InputError):
 
 @dataclass
 class Assessment:
-    settings: list[tuple[str, object, object, Optional[str]]]   # (key, old, new, stage it affects)
+    settings: list[tuple[str, object, object, Optional[str]]]  # (key, old, new, stage it affects)
     plan_stale: bool = False
     inputs_changed: bool = False
-    redo_blocks: dict[int, str] = field(default_factory=dict)   # block -> why it would retrain from zero
-    continue_blocks: dict[int, int] = field(default_factory=dict)   # block -> iteration it continues from
+    redo_blocks: dict[int, str] = field(default_factory=dict)  # block -> why it would retrain from zero
+    continue_blocks: dict[int, int] = field(default_factory=dict)  # block -> iteration it continues from
 
     @property
     def refused(self) -> bool:
         return self.plan_stale or bool(self.redo_blocks)
 
     def message(self, run_dir: Path) -> str:
-        lines = [f"{run_dir}: the config differs from the one its finished work was made with; running it "
-                 "would redo that work:"]
+        lines = [
+            f"{run_dir}: the config differs from the one its finished work was made with; running it "
+            "would redo that work:"
+        ]
         for k, a, b, st in self.settings:
             if st in ("plan", "train") or (st == "iterations" and b < a):
                 lines.append(f"  {k}: {json.dumps(a)} -> {json.dumps(b)}  ({_effect(st)})")
@@ -49,15 +52,22 @@ class Assessment:
         if self.plan_stale:
             lines.append("  redo: the plan, then every block from zero, the merge")
         elif self.redo_blocks:
-            lines.append("  redo from zero: " + "; ".join(f"block {b} ({why})" for b, why in sorted(self.redo_blocks.items())))
-        lines.append("rerun with --replan to redo them in this folder (the old outputs move to "
-                     f"{Path(run_dir) / 'superseded'}), or --fresh for a new folder")
+            lines.append(
+                "  redo from zero: " + "; ".join(f"block {b} ({why})" for b, why in sorted(self.redo_blocks.items()))
+            )
+        lines.append(
+            "rerun with --replan to redo them in this folder (the old outputs move to "
+            f"{Path(run_dir) / 'superseded'}), or --fresh for a new folder"
+        )
         return "\n".join(lines)
 
 
 def _effect(stage: Optional[str]) -> str:
-    return {"plan": "replans: the plan and every block", "train": "retrains every block from zero",
-            "iterations": "fewer iterations than trained"}.get(stage, "")
+    return {
+        "plan": "replans: the plan and every block",
+        "train": "retrains every block from zero",
+        "iterations": "fewer iterations than trained",
+    }.get(stage, "")
 
 
 def diff_settings(old: Config, new: Config) -> list[tuple[str, object, object, Optional[str]]]:
@@ -76,8 +86,12 @@ def _block_state(folder: Path) -> Optional[dict]:
         try:
             d = json.loads((folder / name).read_text())
             it = d.get("iterations", d.get("iteration"))
-            return {"plan_hash": d.get("plan_hash"), "config_hash": d.get("config_hash"), "iteration": it,
-                    "finished": name == "result.json"}
+            return {
+                "plan_hash": d.get("plan_hash"),
+                "config_hash": d.get("config_hash"),
+                "iteration": it,
+                "finished": name == "result.json",
+            }
         except (OSError, ValueError):
             continue
     return None
@@ -88,10 +102,11 @@ def assess(cfg: Config, new_plan_hash: str, run_dir: Path) -> Assessment:
     old_cfg = None
     if (run_dir / "config.yaml").is_file():
         from core.config import ConfigError, load_config
+
         try:
             old_cfg = load_config(run_dir / "config.yaml")
         except ConfigError:
-            old_cfg = None           # from another version: the outputs' hashes still decide
+            old_cfg = None  # from another version: the outputs' hashes still decide
     settings = diff_settings(old_cfg, cfg) if old_cfg is not None else []
     a = Assessment(settings)
     try:

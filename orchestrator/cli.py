@@ -1,4 +1,5 @@
 """`giga-orchestrate`: the command line. Each command is a thin shell over a stage function."""
+
 from __future__ import annotations
 
 import json
@@ -10,16 +11,21 @@ from typing import Optional
 
 import typer
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
-                  help="GigaGS for large aerial scenes: plan blocks, train them in parallel on Ray, "
-                       "merge one Gaussian model and fuse a mesh. Start with `giga-orchestrate demo`. "
-                       "Exit codes: 0 done, 1 a failed run, 2 bad input (the message names the file, key "
-                       "or block), 130 / 143 interrupted (Ctrl-C / SIGTERM; the same command resumes).")
+app = typer.Typer(
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    help="GigaGS for large aerial scenes: plan blocks, train them in parallel on Ray, "
+    "merge one Gaussian model and fuse a mesh. Start with `giga-orchestrate demo`. "
+    "Exit codes: 0 done, 1 a failed run, 2 bad input (the message names the file, key "
+    "or block), 130 / 143 interrupted (Ctrl-C / SIGTERM; the same command resumes).",
+)
 
 
 @app.callback()
 def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="tracebacks for unexpected errors")):
     VERBOSE["on"] = VERBOSE["on"] or verbose
+
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -41,8 +47,10 @@ def failure(e: BaseException) -> tuple[str, int]:
     run or stage, 128 + signal for an interrupt. Unexpected errors are one line too (-v or
     GIGA_DEBUG=1 for the traceback)."""
     import errno
+
     from core.errors import InputError, StageError
     from orchestrator.signals import Interrupted
+
     if isinstance(e, Interrupted):
         return f"interrupted by {e}", e.exit_code
     if isinstance(e, KeyboardInterrupt):
@@ -72,26 +80,31 @@ def _guard(fn):
         except BaseException as e:
             if VERBOSE["on"]:
                 import traceback
+
                 traceback.print_exc()
             msg, code = failure(e)
             hint = RESUME.get("line")
             if code >= 128 and hint:
                 msg += f"; resume with: {hint}"
             typer.echo(msg, err=True)
-            raise typer.Exit(code)
+            raise typer.Exit(code) from None
+
     return wrapper
 
 
 RESUME: dict = {}
 
 
-SET_HELP = ("override one config key, validated like the YAML: --set train.iterations=500 "
-            "--set partition.cells=[4,2] (repeatable)")
+SET_HELP = (
+    "override one config key, validated like the YAML: --set train.iterations=500 "
+    "--set partition.cells=[4,2] (repeatable)"
+)
 
 
 def _load(config: Path, check_images: bool = True, overrides=()):
     from core.config import ConfigError, load_config
     from core.scene import SceneError, scene_from_config
+
     try:
         cfg = load_config(config, overrides)
         scene = scene_from_config(cfg, check_images=check_images)
@@ -104,7 +117,9 @@ def _decode_all(cameras, threads: int | None = None) -> list[str]:
     """Decode every image and check its size (`core.scene.check_image`), on all cores (OpenCV
     releases the GIL), with a progress bar; nothing is kept. Returns the errors."""
     from concurrent.futures import ThreadPoolExecutor
+
     from rich.progress import Progress
+
     from core.scene import SceneError, check_image
 
     def one(cam):
@@ -113,6 +128,7 @@ def _decode_all(cameras, threads: int | None = None) -> list[str]:
             return None
         except SceneError as e:
             return str(e)
+
     n = threads or len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     errors = []
     with ThreadPoolExecutor(n) as pool, Progress(transient=True, disable=not sys.stderr.isatty()) as prog:
@@ -125,9 +141,11 @@ def _decode_all(cameras, threads: int | None = None) -> list[str]:
 
 
 @app.command()
-def validate(config: Path = typer.Argument(..., help="scene YAML"),
-             decode: bool = typer.Option(True, help="also decode every image and check its size"),
-             set_: list[str] = typer.Option([], "--set", help=SET_HELP)):
+def validate(
+    config: Path = typer.Argument(..., help="scene YAML"),
+    decode: bool = typer.Option(True, help="also decode every image and check its size"),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+):
     """Check a scene YAML and the scene it points at; every error names its key/file. Exit 2 on error."""
     cfg, scene = _load(config, overrides=set_)
     errors = []
@@ -141,23 +159,31 @@ def validate(config: Path = typer.Argument(..., help="scene YAML"),
     if errors:
         _fail("\n".join(errors))
     masks = sum(c.mask_path is not None for c in scene.cameras)
-    typer.echo(f"{config}: OK ({len(scene.cameras)} cameras, {len(scene.points)} points"
-               + (f", masks for {masks} of them" if cfg.scene.masks is not None else "") + ")")
+    typer.echo(
+        f"{config}: OK ({len(scene.cameras)} cameras, {len(scene.points)} points"
+        + (f", masks for {masks} of them" if cfg.scene.masks is not None else "")
+        + ")"
+    )
     typer.echo(f"{config}: photo exposure: {scene.exposure_summary()}")
-    held = scene.held_out(cfg.scene)                   # its names were checked when the scene loaded
+    held = scene.held_out(cfg.scene)  # its names were checked when the scene loaded
     names = [scene.cameras[i].name for i in held]
-    typer.echo(f"{config}: held out for evaluation: {len(held)} image{'' if len(held) == 1 else 's'}"
-               + (f" ({', '.join(names[:6])}{', ...' if len(names) > 6 else ''})" if names else ""))
+    typer.echo(
+        f"{config}: held out for evaluation: {len(held)} image{'' if len(held) == 1 else 's'}"
+        + (f" ({', '.join(names[:6])}{', ...' if len(names) > 6 else ''})" if names else "")
+    )
     if cfg.scene.exposure == "exif" and decode:
-        from core.exposure import response_from_tracks       # what the plan will hold
+        from core.exposure import response_from_tracks  # what the plan will hold
+
         r = response_from_tracks(scene, held)
         if r is not None:
             typer.echo(f"{config}: {r.describe()}")
 
 
 @app.command()
-def inspect(config: Path = typer.Argument(..., help="scene YAML"),
-            as_json: bool = typer.Option(False, "--json", help="print one JSON object")):
+def inspect(
+    config: Path = typer.Argument(..., help="scene YAML"),
+    as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
+):
     """Summarise the scene: images, registered images, points, bounding box, camera models."""
     cfg, scene = _load(config, check_images=False)
     info = scene.summary()
@@ -169,56 +195,78 @@ def inspect(config: Path = typer.Argument(..., help="scene YAML"),
 
 
 @app.command("demo-scene")
-def demo_scene(out_dir: Path = typer.Argument(..., help="folder to write (replaced atomically)"),
-               seed: int = typer.Option(0, help="random seed; same seed, same scene"),
-               cameras: int = typer.Option(0, "--cameras", min=0,
-                                           help="0: the small demo (37 photos); N: a survey of N full-size "
-                                                "distorted JPEG photos over a district, for the scale benchmark"),
-               size: str = typer.Option("4000x3000", help="with --cameras: stored photo size WxH")):
+def demo_scene(
+    out_dir: Path = typer.Argument(..., help="folder to write (replaced atomically)"),
+    seed: int = typer.Option(0, help="random seed; same seed, same scene"),
+    cameras: int = typer.Option(
+        0,
+        "--cameras",
+        min=0,
+        help="0: the small demo (37 photos); N: a survey of N full-size "
+        "distorted JPEG photos over a district, for the scale benchmark",
+    ),
+    size: str = typer.Option("4000x3000", help="with --cameras: stored photo size WxH"),
+):
     """Write the synthetic demo district: images, COLMAP model, ground-truth mesh."""
     from rich.progress import Progress
+
     from core.demo_scene import DemoSpec, write_demo_scene
+
     if cameras:
         from core.survey_scene import SurveySpec, write_survey_scene
+
         try:
             w, h = (int(x) for x in size.lower().split("x"))
         except ValueError:
             _fail(f"--size {size}: expected WxH, e.g. 4000x3000")
         with Progress(transient=True) as p:
             task = p.add_task(f"rendering {cameras} survey photos", total=cameras)
-            info = write_survey_scene(out_dir, SurveySpec(cameras=cameras, seed=seed, width=w, height=h),
-                                      progress=lambda i, n: p.update(task, completed=i))
-        typer.echo(f"wrote {out_dir}: {info['n_images']} photos {w}x{h} (OPENCV lens), {info['n_points']} points, "
-                   f"{info['n_observations']} observations, {info['image_bytes'] / 2**30:.2f} GiB of JPEG")
+            info = write_survey_scene(
+                out_dir,
+                SurveySpec(cameras=cameras, seed=seed, width=w, height=h),
+                progress=lambda i, n: p.update(task, completed=i),
+            )
+        typer.echo(
+            f"wrote {out_dir}: {info['n_images']} photos {w}x{h} (OPENCV lens), {info['n_points']} points, "
+            f"{info['n_observations']} observations, {info['image_bytes'] / 2**30:.2f} GiB of JPEG"
+        )
         return
     with Progress(transient=True) as p:
         task = p.add_task("rendering demo images", total=None)
-        info = write_demo_scene(out_dir, DemoSpec(seed=seed),
-                                progress=lambda i, n: p.update(task, completed=i, total=n))
-    typer.echo(f"wrote {out_dir}: {info['n_images']} images, {info['n_points']} points, "
-               f"{info['n_buildings']} buildings")
+        info = write_demo_scene(
+            out_dir, DemoSpec(seed=seed), progress=lambda i, n: p.update(task, completed=i, total=n)
+        )
+    typer.echo(
+        f"wrote {out_dir}: {info['n_images']} images, {info['n_points']} points, {info['n_buildings']} buildings"
+    )
 
 
 @app.command()
-def plan(config: Path = typer.Argument(..., help="scene YAML"),
-         out: Optional[Path] = typer.Option(None, "--out", help="run folder (default: the config's output)"),
-         set_: list[str] = typer.Option([], "--set", help=SET_HELP)):
+def plan(
+    config: Path = typer.Argument(..., help="scene YAML"),
+    out: Optional[Path] = typer.Option(None, "--out", help="run folder (default: the config's output)"),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+):
     """Plan the partition: align, build LOD anchors, split cells, assign cameras, write RUN_DIR/plan."""
-    from orchestrator.stages import stage_plan
     from core.lock import RunLock
+    from orchestrator.stages import stage_plan
+
     cfg, scene = _load(config, overrides=set_)
     run_dir = out or cfg.output
     with RunLock(run_dir, "plan"):
         p = stage_plan(cfg, scene, run_dir, force=True)
     for b in p.blocks:
-        typer.echo(f"block {b.id}: {len(b.core_cameras)} core cameras, {len(b.cameras)} cameras, "
-                   f"{b.core_anchors} core / {b.train_anchors} train anchors")
+        typer.echo(
+            f"block {b.id}: {len(b.core_cameras)} core cameras, {len(b.cameras)} cameras, "
+            f"{b.core_anchors} core / {b.train_anchors} train anchors"
+        )
     typer.echo(f"wrote {run_dir / 'plan' / 'plan.json'} and {run_dir / 'plan' / 'partition.png'}")
 
 
 def run_config(run_dir: Path) -> Path:
     """The config a run ran with: its RUN_DIR/config.yaml, else the one its journal names."""
     from orchestrator.journal import read_events
+
     if (run_dir / "config.yaml").is_file():
         return run_dir / "config.yaml"
     started = [e for e in read_events(run_dir) if e.get("event") == "run_started"]
@@ -229,9 +277,11 @@ def run_config(run_dir: Path) -> Path:
 
 def _setup_logging(verbose: bool):
     import logging
+
     VERBOSE["on"] = VERBOSE["on"] or verbose
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
 
 
 def _summary(out: dict):
@@ -243,37 +293,54 @@ def _summary(out: dict):
     typer.echo(f"mesh            {rd / 'merged' / 'mesh_clean.ply'}")
     typer.echo(f"dashboard       {rd / 'run.rrd'}  (giga-orchestrate view {rd})")
     if m.get("psnr") is not None:
-        typer.echo(f"test views      PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f} "
-                   f"({len(m['views'])} views, renders in {rd / 'eval' / 'renders'})")
+        typer.echo(
+            f"test views      PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f} "
+            f"({len(m['views'])} views, renders in {rd / 'eval' / 'renders'})"
+        )
         if m.get("ply_psnr") is not None:
-            typer.echo(f"exported PLY    PSNR {m['ply_psnr']:.2f} dB, SSIM {m['ply_ssim']:.3f} (the same views "
-                       f"through a plain 3DGS render of gaussians.ply, as a splat viewer shows it)")
+            typer.echo(
+                f"exported PLY    PSNR {m['ply_psnr']:.2f} dB, SSIM {m['ply_ssim']:.3f} (the same views "
+                f"through a plain 3DGS render of gaussians.ply, as a splat viewer shows it)"
+            )
     if "mesh" in m:
         mm = m["mesh"]
         ch = f"{mm['chamfer']:.3f}" if mm.get("chamfer") is not None else "n/a"
-        typer.echo(f"mesh vs GT      F-score {mm['fscore@tau']:.3f} at tau={mm['tau']:.3f} "
-                   f"(P {mm['precision@tau']:.3f}, R {mm['recall@tau']:.3f}), Chamfer {ch}")
+        typer.echo(
+            f"mesh vs GT      F-score {mm['fscore@tau']:.3f} at tau={mm['tau']:.3f} "
+            f"(P {mm['precision@tau']:.3f}, R {mm['recall@tau']:.3f}), Chamfer {ch}"
+        )
         f3 = lambda x: "n/a" if x is None else f"{x:.3f}"
-        typer.echo(f"  walls         F {f3(mm.get('fscore@tau_walls'))} (P {f3(mm.get('precision@tau_walls'))}, "
-                   f"R {f3(mm.get('recall@tau_walls'))});  roofs + ground F {f3(mm.get('fscore@tau_flat'))} "
-                   f"(P {f3(mm.get('precision@tau_flat'))}, R {f3(mm.get('recall@tau_flat'))})")
+        typer.echo(
+            f"  walls         F {f3(mm.get('fscore@tau_walls'))} (P {f3(mm.get('precision@tau_walls'))}, "
+            f"R {f3(mm.get('recall@tau_walls'))});  roofs + ground F {f3(mm.get('fscore@tau_flat'))} "
+            f"(P {f3(mm.get('precision@tau_flat'))}, R {f3(mm.get('recall@tau_flat'))})"
+        )
     typer.echo(f"metrics         {rd / 'metrics.json'}")
 
 
 @app.command()
-def run(config: Path = typer.Argument(..., help="scene YAML"),
-        out: Optional[Path] = typer.Option(None, "--out", help="run folder (default: the config's `output`)"),
-        set_: list[str] = typer.Option([], "--set", help=SET_HELP),
-        log_every_s: float = typer.Option(30.0, "--log-every-s", min=1,
-                                          help="without a terminal (a Ray job, CI, nohup): one progress line per "
-                                               "block every this many seconds"),
-        fresh: bool = typer.Option(False, "--fresh", help="start over in a new run folder (the old one is kept)"),
-        replan: bool = typer.Option(False, "--replan", help="accept a config change that redoes finished work in "
-                                    "this folder (the plan, blocks trained with other settings); the old outputs "
-                                    "move to RUN_DIR/superseded/"),
-        rerun_serve: bool = typer.Option(False, "--rerun-serve", help="also serve a live rerun web viewer on 127.0.0.1"),
-        quiet: bool = typer.Option(False, "--quiet", "-q", help="no live table or progress bars"),
-        verbose: bool = typer.Option(False, "--verbose", "-v")):
+def run(
+    config: Path = typer.Argument(..., help="scene YAML"),
+    out: Optional[Path] = typer.Option(None, "--out", help="run folder (default: the config's `output`)"),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    log_every_s: float = typer.Option(
+        30.0,
+        "--log-every-s",
+        min=1,
+        help="without a terminal (a Ray job, CI, nohup): one progress line per block every this many seconds",
+    ),
+    fresh: bool = typer.Option(False, "--fresh", help="start over in a new run folder (the old one is kept)"),
+    replan: bool = typer.Option(
+        False,
+        "--replan",
+        help="accept a config change that redoes finished work in "
+        "this folder (the plan, blocks trained with other settings); the old outputs "
+        "move to RUN_DIR/superseded/",
+    ),
+    rerun_serve: bool = typer.Option(False, "--rerun-serve", help="also serve a live rerun web viewer on 127.0.0.1"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no live table or progress bars"),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+):
     """Run everything: plan, train all blocks in parallel on Ray, merge, mesh, evaluate. Rerunning resumes.
 
     The resolved config (after --set) is saved as RUN_DIR/config.yaml; blocks train with it.
@@ -281,24 +348,37 @@ def run(config: Path = typer.Argument(..., help="scene YAML"),
     finished work; raising train.iterations continues every block from its checkpoint; a change that
     would redo trained blocks is refused with the list of what it would redo (--replan / --fresh).
     Ctrl-C or SIGTERM checkpoints the running blocks and exits 130 / 143; rerun to resume."""
-    from orchestrator.run import run as run_all
     from core.config import load_config
+    from orchestrator.run import run as run_all
+
     _setup_logging(verbose)
-    cfg = load_config(config, set_)             # the scene is loaded once, by the run itself
-    RESUME["line"] = " ".join(["giga-orchestrate", "run", shlex.quote(str(config))]
-                              + [f"--set {shlex.quote(x)}" for x in set_]
-                              + ["--out", shlex.quote(str(out or cfg.output))])
+    cfg = load_config(config, set_)  # the scene is loaded once, by the run itself
+    RESUME["line"] = " ".join(
+        ["giga-orchestrate", "run", shlex.quote(str(config))]
+        + [f"--set {shlex.quote(x)}" for x in set_]
+        + ["--out", shlex.quote(str(out or cfg.output))]
+    )
     server = None
     url = None
     if rerun_serve:
         from orchestrator.viewer import serve
+
         server, url = serve(None)
     try:
-        res = run_all(config, fresh=fresh, rerun_url=url, quiet=quiet, overrides=set_, out=out,
-                      log_every_s=log_every_s, replan=replan)
+        res = run_all(
+            config,
+            fresh=fresh,
+            rerun_url=url,
+            quiet=quiet,
+            overrides=set_,
+            out=out,
+            log_every_s=log_every_s,
+            replan=replan,
+        )
     except BaseException:
-        if server is not None:                       # the viewer never outlives a failed run
+        if server is not None:  # the viewer never outlives a failed run
             from orchestrator.viewer import stop
+
             stop(server)
         raise
     if server is not None:
@@ -306,29 +386,44 @@ def run(config: Path = typer.Argument(..., help="scene YAML"),
     _summary(res)
     if server is not None:
         from orchestrator.viewer import wait_then_stop
+
         wait_then_stop(server)
 
 
 @app.command()
-def demo(fresh: bool = typer.Option(False, "--fresh", help="start the demo run over in a new folder"),
-         quiet: bool = typer.Option(False, "--quiet", "-q")):
+def demo(
+    fresh: bool = typer.Option(False, "--fresh", help="start the demo run over in a new folder"),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+):
     """Create the built-in demo scene on first use, then run the whole pipeline on configs/demo.yaml.
     The demo's run folder holds only the demo: after an upgrade that changes its settings, its
     old outputs move to runs/demo/superseded/ and it runs again (no --replan needed)."""
     cfgp = REPO / "configs" / "demo.yaml"
     scene_dir = REPO / ".demo" / "scene"
     if not (scene_dir / "demo.json").exists():
-        demo_scene(scene_dir, seed=0, cameras=0, size="4000x3000")   # called as a function: every option given
-    run(cfgp, out=None, set_=[], log_every_s=30.0, fresh=fresh, replan=True, rerun_serve=False, quiet=quiet,
-        verbose=False)
+        demo_scene(scene_dir, seed=0, cameras=0, size="4000x3000")  # called as a function: every option given
+    run(
+        cfgp,
+        out=None,
+        set_=[],
+        log_every_s=30.0,
+        fresh=fresh,
+        replan=True,
+        rerun_serve=False,
+        quiet=quiet,
+        verbose=False,
+    )
 
 
 @app.command("train-block")
-def train_block_cmd(run_dir: Path = typer.Argument(..., help="run folder with a plan"),
-                    block_id: int = typer.Argument(..., help="block id from the plan"),
-                    config: Optional[Path] = typer.Option(None, help="scene YAML (default: the one the run used)")):
+def train_block_cmd(
+    run_dir: Path = typer.Argument(..., help="run folder with a plan"),
+    block_id: int = typer.Argument(..., help="block id from the plan"),
+    config: Optional[Path] = typer.Option(None, help="scene YAML (default: the one the run used)"),
+):
     """Train (or resume) one block by hand, with a progress bar (config: RUN_DIR/config.yaml)."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
     from core.atomic import sweep_temp
     from core.config import load_config
     from core.lock import RunLock
@@ -337,6 +432,7 @@ def train_block_cmd(run_dir: Path = typer.Argument(..., help="run folder with a 
     from planner.plan import load_plan
     from worker.device import describe, resolve_device
     from worker.train import train_block
+
     if config is None:
         config = run_config(run_dir)
     cfg = load_config(config)
@@ -346,35 +442,58 @@ def train_block_cmd(run_dir: Path = typer.Argument(..., help="run folder with a 
         _fail(f"{run_dir / 'plan' / 'plan.json'}: no plan; run `giga-orchestrate plan {config} --out {run_dir}`")
     n_blocks = len(load_plan(run_dir).blocks)
     if not 0 <= block_id < n_blocks:
-        _fail(f"block {block_id}: no such block in {run_dir / 'plan' / 'plan.json'} (it has blocks 0 to {n_blocks - 1})")
+        _fail(
+            f"block {block_id}: no such block in {run_dir / 'plan' / 'plan.json'} (it has blocks 0 to {n_blocks - 1})"
+        )
     device = resolve_device(cfg.train.device)
     RESUME["line"] = f"giga-orchestrate train-block {shlex.quote(str(run_dir))} {block_id}"
     typer.echo(f"block {block_id}: training on {describe(device)}", err=True)
-    with Progress(TextColumn("block {task.fields[b]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TextColumn("{task.fields[info]}"), TimeRemainingColumn()) as prog:
+    with Progress(
+        TextColumn("block {task.fields[b]}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TextColumn("{task.fields[info]}"),
+        TimeRemainingColumn(),
+    ) as prog:
         task = prog.add_task("train", total=cfg.train.iterations, b=block_id, info="")
 
         def cb(ev):
             if ev["event"] == "progress":
-                prog.update(task, completed=ev["iteration"],
-                            info=f"loss {ev['loss']:.4f} PSNR {ev['psnr']:.2f} {ev['gaussians']} G {ev['it_per_s']:.1f} it/s")
+                prog.update(
+                    task,
+                    completed=ev["iteration"],
+                    info=f"loss {ev['loss']:.4f} PSNR {ev['psnr']:.2f} {ev['gaussians']} G {ev['it_per_s']:.1f} it/s",
+                )
+
         # a signal sets a flag; the block checkpoints at the next iteration, then this exits 130 / 143
         with RunLock(run_dir, f"train-block {block_id}"), signal_flag() as stop:
             sweep_temp(run_dir / "blocks" / str(block_id))
-            r = train_block(run_dir / "plan", block_id, scene, cfg, run_dir / "blocks" / str(block_id),
-                            progress=cb, device=device, should_stop=lambda: stop["sig"] is not None)
+            r = train_block(
+                run_dir / "plan",
+                block_id,
+                scene,
+                cfg,
+                run_dir / "blocks" / str(block_id),
+                progress=cb,
+                device=device,
+                should_stop=lambda: stop["sig"] is not None,
+            )
     if r.get("interrupted"):
         from orchestrator.signals import Interrupted
+
         typer.echo(f"block {block_id}: checkpointed at iteration {r.get('stopped_at')}", err=True)
         raise Interrupted(stop["sig"])
     typer.echo(json.dumps(r, indent=2))
 
 
 @app.command()
-def status(run_dir: Path = typer.Argument(..., help="run folder"),
-           as_json: bool = typer.Option(False, "--json", help="print JSON")):
+def status(
+    run_dir: Path = typer.Argument(..., help="run folder"),
+    as_json: bool = typer.Option(False, "--json", help="print JSON"),
+):
     """Blocks and stages of a run, from all its journal files (truncated ones too)."""
     from orchestrator.status import render_table, summarize
+
     if not run_dir.is_dir():
         _fail(f"{run_dir}: no such run folder")
     s = summarize(run_dir)
@@ -385,19 +504,22 @@ def status(run_dir: Path = typer.Argument(..., help="run folder"),
 
 
 @app.command("eval")
-def eval_cmd(run_dir: Path = typer.Argument(..., help="run folder with a merged model"),
-             config: Optional[Path] = typer.Option(None, help="scene YAML (default: the one the run used)"),
-             as_json: bool = typer.Option(False, "--json", help="print metrics.json")):
+def eval_cmd(
+    run_dir: Path = typer.Argument(..., help="run folder with a merged model"),
+    config: Optional[Path] = typer.Option(None, help="scene YAML (default: the one the run used)"),
+    as_json: bool = typer.Option(False, "--json", help="print metrics.json"),
+):
     """Render the test views of the merged model and score them (and the mesh, given scene.gt_mesh)."""
-    from core.config import load_config
     from orchestrator.stages import stage_eval
     from planner.plan import load_plan
+
     if config is None:
         config = run_config(run_dir)
     cfg, scene = _load(config)
     if not (run_dir / "merged" / "model.pt").is_file():
         _fail(f"{run_dir / 'merged' / 'model.pt'}: no merged model; run `giga-orchestrate run` first")
     from core.lock import RunLock
+
     with RunLock(run_dir, "eval"):
         m = stage_eval(cfg, scene, load_plan(run_dir), run_dir)
     if as_json:
@@ -407,23 +529,34 @@ def eval_cmd(run_dir: Path = typer.Argument(..., help="run folder with a merged 
 
 
 @app.command()
-def export(run_dir: Path = typer.Argument(..., help="run folder with a merged model"),
-           sh_degree: int = typer.Option(3, "--sh-degree", min=0, max=3,
-                                         help="SH degree of the view-dependent colour (0 = one colour per splat)"),
-           lod: str = typer.Option("auto", "--lod", help="auto: per place the levels of detail the training "
-                                   "cameras render there; finest: every level (bigger, as seen up close)"),
-           crop: Optional[tuple[float, float, float, float]] = typer.Option(
-               None, "--crop", help="XMIN YMIN XMAX YMAX on the plan's ground plane (the frame of "
-               "plan/partition.png and the cell bounds in plan.json); default: everything"),
-           out: Optional[Path] = typer.Option(None, "--out", help="PLY to write (default RUN_DIR/export/gaussians.ply)"),
-           config: Optional[Path] = typer.Option(None, help="scene YAML (default: the one the run used)")):
+def export(
+    run_dir: Path = typer.Argument(..., help="run folder with a merged model"),
+    sh_degree: int = typer.Option(
+        3, "--sh-degree", min=0, max=3, help="SH degree of the view-dependent colour (0 = one colour per splat)"
+    ),
+    lod: str = typer.Option(
+        "auto",
+        "--lod",
+        help="auto: per place the levels of detail the training "
+        "cameras render there; finest: every level (bigger, as seen up close)",
+    ),
+    crop: Optional[tuple[float, float, float, float]] = typer.Option(
+        None,
+        "--crop",
+        help="XMIN YMIN XMAX YMAX on the plan's ground plane (the frame of "
+        "plan/partition.png and the cell bounds in plan.json); default: everything",
+    ),
+    out: Optional[Path] = typer.Option(None, "--out", help="PLY to write (default RUN_DIR/export/gaussians.ply)"),
+    config: Optional[Path] = typer.Option(None, help="scene YAML (default: the one the run used)"),
+):
     """Write the merged model as a standard 3D Gaussian Splatting PLY for splat viewers
     (SuperSplat, gsplat, the 3DGS viewer), in the COLMAP model's world frame. Colour is fitted
     as spherical harmonics over the directions the training cameras see each splat from; `run`
     writes merged/gaussians.ply the same way (merge.sh_degree, merge.lod)."""
+    from merger.merge import MergedModelError, load_merged
     from orchestrator.stages import driver_device, write_splats
     from planner.plan import load_plan
-    from merger.merge import MergedModelError, load_merged
+
     if lod not in ("auto", "finest"):
         _fail(f"--lod: expected auto or finest, got {lod!r}")
     if crop is not None and not (crop[0] < crop[2] and crop[1] < crop[3]):
@@ -447,10 +580,13 @@ def export(run_dir: Path = typer.Argument(..., help="run folder with a merged mo
 
 
 @app.command()
-def view(run_dir: Path = typer.Argument(..., help="run folder"),
-         web: bool = typer.Option(True, help="web viewer on 127.0.0.1 (else the native viewer)")):
+def view(
+    run_dir: Path = typer.Argument(..., help="run folder"),
+    web: bool = typer.Option(True, help="web viewer on 127.0.0.1 (else the native viewer)"),
+):
     """Open the run's rerun recording (RUN_DIR/run.rrd), served on 127.0.0.1 only."""
     from orchestrator.viewer import view_recording
+
     rrd = run_dir / "run.rrd"
     if not rrd.is_file():
         _fail(f"{rrd}: no recording yet (it is written when a run stops)")
@@ -458,20 +594,23 @@ def view(run_dir: Path = typer.Argument(..., help="run folder"),
 
 
 @app.command()
-def submit(config: Path = typer.Argument(..., help="scene YAML (its paths must be visible to every node)"),
-           address: str = typer.Option(..., "--address", help="Ray dashboard address, e.g. http://HEAD:8265"),
-           wait: bool = typer.Option(True, "--wait/--no-wait", help="follow the job's logs until it ends"),
-           python: Optional[str] = typer.Option(None, help="interpreter on the cluster (default: this one)"),
-           set_: list[str] = typer.Option([], "--set", help=SET_HELP),
-           log_every_s: float = typer.Option(30.0, "--log-every-s", min=1, help="progress line interval in the job log")):
+def submit(
+    config: Path = typer.Argument(..., help="scene YAML (its paths must be visible to every node)"),
+    address: str = typer.Option(..., "--address", help="Ray dashboard address, e.g. http://HEAD:8265"),
+    wait: bool = typer.Option(True, "--wait/--no-wait", help="follow the job's logs until it ends"),
+    python: Optional[str] = typer.Option(None, help="interpreter on the cluster (default: this one)"),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    log_every_s: float = typer.Option(30.0, "--log-every-s", min=1, help="progress line interval in the job log"),
+):
     """Submit `run` as a Ray job to an existing cluster; prints the job id, then follows its log."""
     from orchestrator.submit import submit_job
+
     _load(config, check_images=False, overrides=set_)
     code = submit_job(config, address, wait=wait, python=python, log_every_s=log_every_s, overrides=set_)
     raise typer.Exit(code)
 
 
-for _c in app.registered_commands:          # one-line failures and exit codes for every command
+for _c in app.registered_commands:  # one-line failures and exit codes for every command
     _c.callback = _guard(_c.callback)
 
 

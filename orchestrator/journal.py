@@ -2,6 +2,7 @@
 every event, so a killed process loses at most the event it was writing. Each process writes a
 file of its own and never appends to an old one (a crashed file may be truncated); readers take
 every journal file of a run and stream what is complete."""
+
 from __future__ import annotations
 
 import json
@@ -17,8 +18,12 @@ from mcap.writer import Writer
 SCHEMA = {
     "type": "object",
     "properties": {
-        "event": {"type": "string"}, "stage": {"type": "string"}, "block": {"type": ["integer", "null"]},
-        "time": {"type": "number"}, "node": {"type": "string"}, "pid": {"type": "integer"},
+        "event": {"type": "string"},
+        "stage": {"type": "string"},
+        "block": {"type": ["integer", "null"]},
+        "time": {"type": "number"},
+        "node": {"type": "string"},
+        "pid": {"type": "integer"},
     },
     "required": ["event", "time"],
     "additionalProperties": True,
@@ -31,7 +36,7 @@ class Journal:
     def __init__(self, path: Path):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "xb")        # never reuse a file: a crash may have truncated it
+        self._f = open(self.path, "xb")  # never reuse a file: a crash may have truncated it
         self._w = Writer(self._f, use_chunking=False, use_summary_offsets=False)
         self._w.start(profile="", library="giga-orchestrate")
         sid = self._w.register_schema("giga.Event", "jsonschema", json.dumps(SCHEMA).encode())
@@ -81,6 +86,7 @@ def read_file(path: Path) -> Iterator[dict]:
     """Every complete event of one journal file, truncated files included."""
     from mcap.exceptions import McapError
     from mcap.reader import NonSeekingReader
+
     with open(path, "rb") as f:
         try:
             for _, _, msg in NonSeekingReader(f).iter_messages(log_time_order=False):
@@ -88,7 +94,7 @@ def read_file(path: Path) -> Iterator[dict]:
                     yield json.loads(msg.data)
                 except ValueError:
                     continue
-        except (McapError, EOFError, Exception) as e:   # a truncated tail ends the stream
+        except (McapError, EOFError, Exception) as e:  # a truncated tail ends the stream
             if isinstance(e, (KeyboardInterrupt, SystemExit)):
                 raise
             return

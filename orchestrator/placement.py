@@ -2,12 +2,14 @@
 one per `cpus_per_worker` CPUs otherwise. Sized from what the Ray cluster has *after* waiting
 for GPUs that are expected but have not joined yet (a fresh KubeRay cluster's head has none),
 and never a silent CPU fallback for `train.device: cuda`."""
+
 from __future__ import annotations
 
 import math
 import time
 from dataclasses import dataclass
 from typing import Callable, Optional
+
 from core.errors import InputError
 
 
@@ -17,18 +19,19 @@ class PlacementError(InputError):
 
 @dataclass
 class Placement:
-    kind: str            # "gpu" or "cpu": which resource each actor reserves
-    actors: int          # how many block actors run at once
-    options: dict        # Ray actor resource options
-    threads: int         # torch threads per actor
+    kind: str  # "gpu" or "cpu": which resource each actor reserves
+    actors: int  # how many block actors run at once
+    options: dict  # Ray actor resource options
+    threads: int  # torch threads per actor
 
     def describe(self) -> str:
         per = ", ".join(f"{k}={v:g}" for k, v in self.options.items())
         return f"{self.actors} {self.kind.upper()} actor(s), each {per}, {self.threads} thread(s)"
 
 
-def wait_for_gpus(cfg, resources: Callable[[], dict], log: Callable[[str], None],
-                  joined: bool, sleep=time.sleep, clock=time.monotonic) -> dict:
+def wait_for_gpus(
+    cfg, resources: Callable[[], dict], log: Callable[[str], None], joined: bool, sleep=time.sleep, clock=time.monotonic
+) -> dict:
     """Poll the cluster's resources until it has the GPUs the config expects: `expect_gpus`, or
     one GPU for `train.device: cuda`. Only a joined cluster waits (nothing joins a local one)."""
     cc, dev = cfg.cluster, cfg.train.device
@@ -42,9 +45,11 @@ def wait_for_gpus(cfg, resources: Callable[[], dict], log: Callable[[str], None]
     last_said = -math.inf
     while res.get("GPU", 0) < want and clock() < deadline:
         if clock() - last_said >= 30:
-            log(f"waiting for GPUs: cluster has {res.get('GPU', 0):g} of {want} "
+            log(
+                f"waiting for GPUs: cluster has {res.get('GPU', 0):g} of {want} "
                 f"(cluster.expect_gpus / train.device; up to {deadline - clock():.0f} s more, "
-                "cluster.wait_for_gpus_s)")
+                "cluster.wait_for_gpus_s)"
+            )
             last_said = clock()
         sleep(min(5.0, max(0.0, deadline - clock())))
         res = resources()
@@ -57,17 +62,17 @@ def plan_placement(cfg, resources: dict, n_blocks: int, node_cpus: Optional[list
     cc, dev = cfg.cluster, cfg.train.device
     gpus = float(resources.get("GPU", 0))
     if dev == "cuda" and gpus <= 0:
-        raise PlacementError("train.device: 'cuda' but the Ray cluster has no GPU "
-                             f"(resources: {resources.get('CPU', 0):g} CPU, 0 GPU); use train.device: auto or cpu, "
-                             "or set cluster.expect_gpus to wait for GPU nodes that are still joining")
+        raise PlacementError(
+            "train.device: 'cuda' but the Ray cluster has no GPU "
+            f"(resources: {resources.get('CPU', 0):g} CPU, 0 GPU); use train.device: auto or cpu, "
+            "or set cluster.expect_gpus to wait for GPU nodes that are still joining"
+        )
     if dev != "cpu" and gpus > 0:
         slots = int(math.floor(gpus / cc.gpus_per_worker + 1e-9))
         if slots == 0:
-            raise PlacementError(f"cluster.gpus_per_worker: {cc.gpus_per_worker:g} but the cluster has "
-                                 f"{gpus:g} GPU(s)")
+            raise PlacementError(f"cluster.gpus_per_worker: {cc.gpus_per_worker:g} but the cluster has {gpus:g} GPU(s)")
         n = max(1, min(slots, cc.workers or slots, n_blocks))
-        return Placement("gpu", n, {"num_gpus": cc.gpus_per_worker, "num_cpus": cc.cpus_per_worker},
-                         cc.cpus_per_worker)
+        return Placement("gpu", n, {"num_gpus": cc.gpus_per_worker, "num_cpus": cc.cpus_per_worker}, cc.cpus_per_worker)
     cpus = float(resources.get("CPU", 1))
     slots = max(1, int(cpus // cc.cpus_per_worker))
     n = max(1, min(slots, cc.workers or slots, n_blocks))

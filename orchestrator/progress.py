@@ -1,6 +1,7 @@
 """Progress of the training blocks for people watching a run: a live table on a terminal, and
 one plain line per block every `log_every_s` seconds when stdout is not one (a Ray job's log,
 CI, nohup), so that a job log says what is happening."""
+
 from __future__ import annotations
 
 import sys
@@ -14,10 +15,14 @@ from rich.table import Table
 def _fmt(p: dict) -> dict:
     it, tot, ips = p.get("iteration"), p.get("total"), p.get("it_per_s")
     eta = f"{(tot - it) / ips:.0f} s" if ips and it is not None and tot and p["state"] == "running" else ""
-    return {"state": p["state"], "iteration": f"{it}/{tot}" if it is not None else "",
-            "PSNR": f"{p['psnr']:.2f}" if p.get("psnr") is not None else "",
-            "Gaussians": str(p["gaussians"]) if p.get("gaussians") is not None else "",
-            "it/s": f"{ips:.1f}" if ips and p["state"] == "running" else "", "ETA": eta}
+    return {
+        "state": p["state"],
+        "iteration": f"{it}/{tot}" if it is not None else "",
+        "PSNR": f"{p['psnr']:.2f}" if p.get("psnr") is not None else "",
+        "Gaussians": str(p["gaussians"]) if p.get("gaussians") is not None else "",
+        "it/s": f"{ips:.1f}" if ips and p["state"] == "running" else "",
+        "ETA": eta,
+    }
 
 
 def plain_line(block_id: int, p: dict) -> str:
@@ -37,8 +42,11 @@ class LiveTable:
         self.stream = stream or sys.stdout
         self.console = Console(stderr=True)
         self.plain = not disabled and not self.stream.isatty()
-        self.live = None if disabled or self.plain else Live(self._table({}), console=self.console,
-                                                             refresh_per_second=2, transient=False)
+        self.live = (
+            None
+            if disabled or self.plain
+            else Live(self._table({}), console=self.console, refresh_per_second=2, transient=False)
+        )
         self.t0 = time.time()
         self._last_plain = -float("inf")
         self._prog: dict = {}
@@ -76,4 +84,4 @@ class LiveTable:
         if self.live:
             self.live.__exit__(*a)
         elif self.plain:
-            self._print_plain(self._prog)       # the final state, whatever the interval
+            self._print_plain(self._prog)  # the final state, whatever the interval

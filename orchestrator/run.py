@@ -2,6 +2,7 @@
 
 It holds no state that is not on disk: a finished block is a result.json that matches the
 plan and train config, a partial one is a checkpoint; killing and rerunning resumes."""
+
 from __future__ import annotations
 
 import json
@@ -12,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from core.errors import StageError
+
 from .journal import Journal
 from .stages import block_done, stage_eval, stage_merge, stage_plan
-from core.errors import StageError
 
 log = logging.getLogger(__name__)
 
@@ -26,30 +28,34 @@ class RunFailed(StageError):
 def connect(cluster_cfg):
     """Start a local cluster sized to this machine ('') or join one ('auto' / address)."""
     import ray
+
     if ray.is_initialized():
         return False
     env = {"env_vars": {"RAY_AUTH_MODE": os.environ.get("RAY_AUTH_MODE", "token")}}
     if cluster_cfg.address:
         ray.init(address=cluster_cfg.address, runtime_env=env, log_to_driver=False, logging_level=logging.WARNING)
         return True
-    if os.environ.get("RAY_ADDRESS"):       # inside a Ray job: its cluster and its runtime env
+    if os.environ.get("RAY_ADDRESS"):  # inside a Ray job: its cluster and its runtime env
         ray.init(address=os.environ["RAY_ADDRESS"], log_to_driver=False, logging_level=logging.WARNING)
         return True
     # Ray's own count honours cgroup limits (an 8-CPU container on a 128-core host is 8 CPUs)
-    ray.init(address="local", include_dashboard=False, log_to_driver=False, runtime_env=env,
-             logging_level=logging.WARNING)
+    ray.init(
+        address="local", include_dashboard=False, log_to_driver=False, runtime_env=env, logging_level=logging.WARNING
+    )
     return True
 
 
 def placement_for(cfg, n_blocks: int, journal: Journal | None = None):
     """Wait for expected GPUs (joined clusters only), then size the block actors."""
     import ray
+
     from .placement import plan_placement, wait_for_gpus
 
     def say(msg):
         log.warning(msg)
         if journal is not None:
             journal.log("waiting", stage="train", message=msg)
+
     joined = bool(cfg.cluster.address or os.environ.get("RAY_ADDRESS"))
     res = wait_for_gpus(cfg, ray.cluster_resources, say, joined)
     node_cpus = [n["Resources"].get("CPU", 0) for n in ray.nodes() if n.get("Alive")]
@@ -72,12 +78,15 @@ def _block_size(b) -> int:
     return b.train_anchors * max(1, len(b.cameras))
 
 
-def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, on_update=None,
-                 stop_grace_s: float = 60.0) -> dict:
+def train_blocks(
+    cfg, config_path: Path, plan, run_dir: Path, journal: Journal, on_update=None, stop_grace_s: float = 60.0
+) -> dict:
     """Train every unfinished block on Ray actors; returns {block: result or error string}."""
     import ray
+
     from .signals import Interrupted, deferred
     from .worker_actor import BlockWorker
+
     todo = [b for b in plan.blocks if not block_done(run_dir, cfg, plan, b.id)]
     for b in plan.blocks:
         if b not in todo:
@@ -91,10 +100,11 @@ def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, 
 
     def new_actor():
         return Actor.options(**opts, max_restarts=cc.max_retries, max_task_retries=cc.max_retries).remote(
-            str(Path(config_path).resolve()), str(run_dir), pl.threads)
+            str(Path(config_path).resolve()), str(run_dir), pl.threads
+        )
 
     queue = sorted(todo, key=_block_size, reverse=True)
-    for b in queue:     # attempts count within this run: a block continued by a new run "started"
+    for b in queue:  # attempts count within this run: a block continued by a new run "started"
         (Path(run_dir) / "blocks" / str(b.id) / "attempts").unlink(missing_ok=True)
     for b in queue:
         journal.log("queued", stage="train", block=b.id, cameras=len(b.cameras), anchors=b.train_anchors)
@@ -103,7 +113,7 @@ def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, 
     log.info("training on %s", pl.describe())
     inflight: dict = {}
     out: dict = {}
-    with deferred():                  # signals are acted on between Ray calls, not inside them
+    with deferred():  # signals are acted on between Ray calls, not inside them
         try:
             _schedule(queue, free, inflight, out, new_actor, journal, cc, on_update)
         except Interrupted as e:
@@ -118,7 +128,9 @@ def train_blocks(cfg, config_path: Path, plan, run_dir: Path, journal: Journal, 
 def _schedule(queue, free, inflight, out, new_actor, journal, cc, on_update):
     import ray
     from ray.exceptions import RayActorError, RayTaskError
+
     from .signals import raise_pending
+
     while queue or inflight:
         raise_pending()
         while queue and free:
@@ -131,7 +143,7 @@ def _schedule(queue, free, inflight, out, new_actor, journal, cc, on_update):
             bid, a = inflight.pop(ref)
             try:
                 out[bid] = ray.get(ref)
-                if out[bid].get("interrupted"):       # a stop request from another process
+                if out[bid].get("interrupted"):  # a stop request from another process
                     out[bid] = f"error: stopped at iteration {out[bid]['stopped_at']} by a stop request"
                 idle = a
             except RayTaskError as e:
@@ -159,7 +171,9 @@ def _stop_blocks(run_dir: Path, inflight: dict, journal: Journal, why: str, grac
     """Ask the running blocks to checkpoint and return (the stop file), and wait up to
     `grace_s` for them; a second signal ends the wait."""
     import ray
+
     from .signals import pending, request_stop
+
     journal.log("interrupted", stage="train", signal=why, running=sorted(b for b, _ in inflight.values()))
     if not inflight:
         return
@@ -176,10 +190,11 @@ def _stop_blocks(run_dir: Path, inflight: dict, journal: Journal, why: str, grac
             ray.kill(actor)
             try:
                 r = ray.get(ref)
-                journal.log("checkpointed", stage="train", block=bid, iteration=r.get("stopped_at", r.get("iterations")))
-            except Exception as e:      # a block that failed while stopping: its last checkpoint stands
+                journal.log(
+                    "checkpointed", stage="train", block=bid, iteration=r.get("stopped_at", r.get("iterations"))
+                )
+            except Exception as e:  # a block that failed while stopping: its last checkpoint stands
                 journal.log("failed", stage="train", block=bid, error=str(e).splitlines()[-1])
-
 
 
 def read_progress(run_dir: Path, plan) -> dict:
@@ -189,8 +204,13 @@ def read_progress(run_dir: Path, plan) -> dict:
         if (folder / "result.json").is_file():
             try:
                 r = json.loads((folder / "result.json").read_text())
-                out[b.id] = {"state": "done", "iteration": r["iterations"], "total": r["iterations"],
-                             "psnr": r.get("test_psnr"), "gaussians": r.get("gaussians")}
+                out[b.id] = {
+                    "state": "done",
+                    "iteration": r["iterations"],
+                    "total": r["iterations"],
+                    "psnr": r.get("test_psnr"),
+                    "gaussians": r.get("gaussians"),
+                }
                 continue
             except ValueError:
                 pass
@@ -209,6 +229,7 @@ def read_progress(run_dir: Path, plan) -> dict:
 def _stage_peak() -> float:
     """This process's peak RSS since the last call (MB), then a new peak starts."""
     from core.memory import peak_rss_mb, reset_peak
+
     p = peak_rss_mb()
     reset_peak()
     return p
@@ -217,12 +238,14 @@ def _stage_peak() -> float:
 def check_gt_mesh(cfg) -> None:
     """A ground-truth mesh that cannot serve (missing, no triangles) fails before training, not after."""
     from core.errors import InputError
+
     p = cfg.scene.gt_mesh
     if p is None:
         return
     if not Path(p).is_file():
         raise InputError(f"scene.gt_mesh: file not found ({p})")
     import open3d as o3d
+
     if len(o3d.io.read_triangle_mesh(str(p)).triangles) == 0:
         raise InputError(f"scene.gt_mesh: {p} has no triangles (not a mesh, or unreadable)")
 
@@ -231,9 +254,11 @@ def prepare_run_dir(cfg, scene, run_dir: Path, replan: bool, journal_fn=None):
     """Under the lock: remove what interrupted writes left, clear a stale stop request, and
     check the config change against the finished work (refuse, or supersede with --replan)."""
     from core.atomic import sweep_temp
+
     from .changes import ChangeRefused, assess, supersede
     from .signals import clear_stop
     from .stages import plan_identity
+
     removed = sweep_temp(run_dir)
     if removed:
         log.warning("removed %d temp file(s) of an interrupted write in %s", len(removed), run_dir)
@@ -247,8 +272,16 @@ def prepare_run_dir(cfg, scene, run_dir: Path, replan: bool, journal_fn=None):
     return a, removed, moved
 
 
-def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, quiet: bool = False,
-        overrides=(), out: Path | None = None, log_every_s: float = 30.0, replan: bool = False) -> dict:
+def run(
+    config_path: Path,
+    fresh: bool = False,
+    rerun_url: str | None = None,
+    quiet: bool = False,
+    overrides=(),
+    out: Path | None = None,
+    log_every_s: float = 30.0,
+    replan: bool = False,
+) -> dict:
     """The whole pipeline. `overrides` are `--set key.path=value` strings; `out` replaces the
     config's output folder. The resolved config is saved as RUN_DIR/config.yaml, and the block
     actors read that file, so what they train with is what the run folder says. Holds the run
@@ -256,7 +289,9 @@ def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, qu
     from core.config import load_config
     from core.lock import RunLock
     from core.scene import scene_from_config
+
     from .signals import stop_signals
+
     cfg = load_config(config_path, overrides)
     if out is not None:
         cfg.output = Path(out).resolve()
@@ -270,21 +305,35 @@ def run(config_path: Path, fresh: bool = False, rerun_url: str | None = None, qu
 
 def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overrides, log_every_s, replan) -> dict:
     from core.config import save_config
+
     from .dashboard import Dashboard, finalize
     from .progress import LiveTable
     from .signals import Interrupted, retake_signals
+
     changes, removed, moved = prepare_run_dir(cfg, scene, run_dir, replan)
     snapshot = save_config(cfg, run_dir / "config.yaml")
     if rerun_url:
         os.environ["GIGA_RERUN_URL"] = rerun_url
     journal = Journal.open_new(run_dir)
-    journal.log("run_started", stage="run", config=str(Path(config_path).resolve()), overrides=list(overrides),
-                snapshot=str(snapshot), run_dir=str(run_dir), pid=os.getpid(),
-                changed=[k for k, *_ in changes.settings], continued=changes.continue_blocks,
-                superseded=str(moved) if moved else None, temp_files_removed=len(removed))
+    journal.log(
+        "run_started",
+        stage="run",
+        config=str(Path(config_path).resolve()),
+        overrides=list(overrides),
+        snapshot=str(snapshot),
+        run_dir=str(run_dir),
+        pid=os.getpid(),
+        changed=[k for k, *_ in changes.settings],
+        continued=changes.continue_blocks,
+        superseded=str(moved) if moved else None,
+        temp_files_removed=len(removed),
+    )
     if changes.continue_blocks:
-        log.warning("train.iterations raised to %d: blocks %s continue from their checkpoints",
-                    cfg.train.iterations, ", ".join(map(str, sorted(changes.continue_blocks))))
+        log.warning(
+            "train.iterations raised to %d: blocks %s continue from their checkpoints",
+            cfg.train.iterations,
+            ", ".join(map(str, sorted(changes.continue_blocks))),
+        )
     dash = Dashboard(run_dir, "driver", rerun_url)
     t: dict = {}
     mem: dict = {"setup": _stage_peak()}
@@ -303,10 +352,12 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
         journal.log("stage_done", stage="plan", seconds=t["plan"], blocks=len(plan.blocks), peak_rss_mb=mem["plan"])
         from planner.align import apply
         from worker.train import plan_views
+
         pts = apply(plan.T, scene.points)
         zr = (np.quantile(pts, 0.01, 0), np.quantile(pts, 0.99, 0))
-        dash.scene(pts, scene.colors, plan_views(scene, plan, range(len(scene.cameras))),
-                   [c.name for c in scene.cameras])
+        dash.scene(
+            pts, scene.colors, plan_views(scene, plan, range(len(scene.cameras))), [c.name for c in scene.cameras]
+        )
         dash.blueprint(plan)
         cam_names = [c.name for c in scene.cameras]
         cam_centers = apply(plan.T, np.stack([c.center for c in scene.cameras]))
@@ -322,7 +373,8 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
             states = {k: v["state"] for k, v in prog.items()}
             if states != last_states:
                 dash.text("; ".join(f"block {k}: {v}" for k, v in sorted(states.items())))
-                last_states.clear(); last_states.update(states)
+                last_states.clear()
+                last_states.update(states)
             dash.cells(plan, states, zr)
             dash.camera_states(plan, cam_centers, cam_names, states)
             dash.status(plan, prog)
@@ -341,8 +393,10 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
         dash.camera_states(plan, cam_centers, cam_names, final)
         if failed:
             journal.log("run_failed", stage="train", failed=failed)
-            raise RunFailed("; ".join(f"block {k}: {v}" for k, v in sorted(failed.items())) +
-                            f"\nrerun the same command to resume ({run_dir})")
+            raise RunFailed(
+                "; ".join(f"block {k}: {v}" for k, v in sorted(failed.items()))
+                + f"\nrerun the same command to resume ({run_dir})"
+            )
         mem["train"] = _stage_peak()
         journal.log("stage_done", stage="train", seconds=t["train"], peak_rss_mb=mem["train"])
         t0 = time.time()
@@ -358,10 +412,14 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
         t["eval"] = time.time() - t0
         mem["eval"] = _stage_peak()
         metrics["stage_seconds"] = t
-        metrics["driver_peak_rss_mb"] = mem        # per stage, read from the process (VmHWM)
-        metrics["actors"] = {str(k): {f: v.get(f) for f in ("pid", "peak_rss_mb", "cache", "train_seconds")}
-                             for k, v in results.items() if isinstance(v, dict)}
+        metrics["driver_peak_rss_mb"] = mem  # per stage, read from the process (VmHWM)
+        metrics["actors"] = {
+            str(k): {f: v.get(f) for f in ("pid", "peak_rss_mb", "cache", "train_seconds")}
+            for k, v in results.items()
+            if isinstance(v, dict)
+        }
         from core.atomic import write_json
+
         write_json(run_dir / "metrics.json", metrics)
         journal.log("stage_done", stage="eval", seconds=t["eval"], psnr=metrics.get("psnr"))
         journal.log("run_done", stage="run", seconds=sum(t.values()))
@@ -374,13 +432,15 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
         journal.close()
         try:
             finalize(run_dir)
-        except Exception as e:   # the per-process recordings stay in RUN_DIR/rerun
+        except Exception as e:  # the per-process recordings stay in RUN_DIR/rerun
             log.warning("could not merge rerun recordings: %s", e)
 
 
 def _log_outputs(dash, run_dir: Path):
     import open3d as o3d
+
     from merger.ply import read_ply
+
     g = read_ply(run_dir / "merged" / "gaussians.ply", max_points=200_000)
     T = np.asarray(json.loads((run_dir / "plan" / "plan.json").read_text())["alignment"])
     dash.gaussians(g["means"] @ T[:3, :3].T + T[:3, 3], g["colors"])

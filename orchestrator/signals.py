@@ -3,6 +3,7 @@
 the journal says "interrupted". Block actors cannot be interrupted mid-call, so the driver asks
 them through a file in the run folder (`stop.request`), which the trainer polls between
 iterations: each block checkpoints where it is and returns."""
+
 from __future__ import annotations
 
 import json
@@ -102,6 +103,7 @@ def stop_poller(run_dir: Path, every_s: float = 0.5) -> Callable[[], bool]:
         if now - last[0] >= every_s:
             last[0], last[1] = now, p.exists()
         return last[1]
+
     return should_stop
 
 
@@ -118,6 +120,7 @@ def signal_flag() -> Iterator[dict]:
         if flag["sig"] is not None:
             raise Interrupted(signum)
         flag["sig"] = signum
+
     old = {s: signal.signal(s, handler) for s in NAMES}
     try:
         yield flag

@@ -1,5 +1,6 @@
 """Stages as functions from files to files under the run folder. A stage whose outputs exist and
 were made from the same config (hash of the sections it depends on) is skipped."""
+
 from __future__ import annotations
 
 import errno
@@ -25,6 +26,7 @@ def plan_identity(cfg, scene) -> str:
 
 def stage_plan(cfg, scene, run_dir: Path, force: bool = False, quiet: bool = False):
     from planner.plan import load_plan, make_plan, write_plan
+
     run_dir = Path(run_dir)
     h = plan_identity(cfg, scene)
     if not force:
@@ -37,10 +39,14 @@ def stage_plan(cfg, scene, run_dir: Path, force: bool = False, quiet: bool = Fal
             pass
     with Progress(transient=True, disable=quiet) as prog:
         task = prog.add_task("planning: camera visibility", total=len(scene.cameras))
-        p, arrays, extras = make_plan(scene, cfg.partition, h, seed=cfg.seed,
-                                      progress=lambda i, n: prog.update(task, completed=i),
-                                      held_out=(scene.held_out(cfg.scene)
-                                                if cfg.scene.exposure == "exif" else None))
+        p, arrays, extras = make_plan(
+            scene,
+            cfg.partition,
+            h,
+            seed=cfg.seed,
+            progress=lambda i, n: prog.update(task, completed=i),
+            held_out=(scene.held_out(cfg.scene) if cfg.scene.exposure == "exif" else None),
+        )
     if p.response is not None:
         log.info("plan: %s", p.tone().describe())
     write_plan(run_dir, p, arrays, extras)
@@ -55,13 +61,17 @@ def block_done(run_dir: Path, cfg, plan, block_id: int) -> bool:
         res = json.loads(r.read_text())
     except ValueError:
         return False
-    return (res.get("plan_hash") == plan.config_hash and res.get("config_hash") == train_hash(cfg)
-            and res.get("iterations") == cfg.train.iterations)
+    return (
+        res.get("plan_hash") == plan.config_hash
+        and res.get("config_hash") == train_hash(cfg)
+        and res.get("iterations") == cfg.train.iterations
+    )
 
 
 def result_digest(run_dir: Path, block_id: int) -> str | None:
     """Identity of a block's finished result (a retrained block has another one)."""
     import hashlib
+
     r = Path(run_dir) / "blocks" / str(block_id) / "result.json"
     return hashlib.sha256(r.read_bytes()).hexdigest()[:16] if r.is_file() else None
 
@@ -85,12 +95,16 @@ def check_merged(run_dir: Path, plan) -> dict:
     src = info.get("sources") or {}
     now = merge_sources(run_dir, plan)
     if src.get("plan_hash") != now["plan_hash"]:
-        raise StaleMerge(f"{run_dir / 'merged'}: made from another plan ({src.get('plan_hash')}, the run's plan is "
-                         f"{now['plan_hash']}); run `giga-orchestrate run` to merge again")
+        raise StaleMerge(
+            f"{run_dir / 'merged'}: made from another plan ({src.get('plan_hash')}, the run's plan is "
+            f"{now['plan_hash']}); run `giga-orchestrate run` to merge again"
+        )
     changed = sorted(k for k, v in now["blocks"].items() if (src.get("blocks") or {}).get(k) != v)
     if changed:
-        raise StaleMerge(f"{run_dir / 'merged'}: block(s) {', '.join(changed)} were retrained after the merge; "
-                         "run `giga-orchestrate run` to merge again")
+        raise StaleMerge(
+            f"{run_dir / 'merged'}: block(s) {', '.join(changed)} were retrained after the merge; "
+            "run `giga-orchestrate run` to merge again"
+        )
     return info
 
 
@@ -103,6 +117,7 @@ def driver_device(cfg):
     one, unless `train.device: cpu`. A driver without a GPU (a KubeRay head) renders on the CPU
     even with `train.device: cuda`, which is about the block actors."""
     from worker.device import resolve_device
+
     return resolve_device("cpu" if cfg.train.device == "cpu" else "auto")
 
 
@@ -110,8 +125,10 @@ def render_frames(merged, scene, plan, indices, max_side: int | None = None, sca
     """Depth + colour frames of the merged model for TSDF fusion, resized by `scale` (at most
     `max_side` pixels wide), without the pixels the photos' masks leave out."""
     from dataclasses import replace
+
     from merger.tsdf import Frame
     from worker.train import plan_views
+
     frames = []
     for v in plan_views(scene, plan, indices, merged.device):
         s = min(scale, max_side / max(v.width, v.height)) if max_side else scale
@@ -121,22 +138,31 @@ def render_frames(merged, scene, plan, indices, max_side: int | None = None, sca
             K[0] *= w / v.width
             K[1] *= h / v.height
             v = replace(v, K=K, width=w, height=h)
-        out = merged.render(replace(v, gain=1.0))      # the mesh's colours: the survey's exposure
+        out = merged.render(replace(v, gain=1.0))  # the mesh's colours: the survey's exposure
         depth = out.depth[..., 0].cpu().numpy().astype(np.float32)
         depth[out.alpha[..., 0].cpu().numpy() < 0.5] = 0
         mask = scene.mask_u8(v.index)
-        if mask is not None:         # masked pixels (people, cars, sky) are not fused into the mesh
+        if mask is not None:  # masked pixels (people, cars, sky) are not fused into the mesh
             import cv2
+
             depth[cv2.resize(mask, (v.width, v.height), interpolation=cv2.INTER_NEAREST) == 0] = 0
-        frames.append(Frame(depth, out.image.clamp(0, 1).cpu().numpy(), v.K.cpu().numpy().astype(np.float64),
-                            v.viewmat.cpu().numpy().astype(np.float64)))
+        frames.append(
+            Frame(
+                depth,
+                out.image.clamp(0, 1).cpu().numpy(),
+                v.K.cpu().numpy().astype(np.float64),
+                v.viewmat.cpu().numpy().astype(np.float64),
+            )
+        )
     return frames
 
 
 def camera_tuples(views) -> list[tuple]:
     """[(K, viewmat, width, height)] in float64 numpy: the camera form of the mesh code."""
-    return [(v.K.cpu().numpy().astype(np.float64), v.viewmat.cpu().numpy().astype(np.float64), v.width, v.height)
-            for v in views]
+    return [
+        (v.K.cpu().numpy().astype(np.float64), v.viewmat.cpu().numpy().astype(np.float64), v.width, v.height)
+        for v in views
+    ]
 
 
 def training_indices(scene, cfg) -> list[int]:
@@ -144,13 +170,15 @@ def training_indices(scene, cfg) -> list[int]:
     return [i for i in range(len(scene.cameras)) if i not in test]
 
 
-def write_splats(path: Path, merged, scene, cfg, plan, sh_degree: int, lod: str, crop=None,
-                 durable: bool = False) -> int:
+def write_splats(
+    path: Path, merged, scene, cfg, plan, sh_degree: int, lod: str, crop=None, durable: bool = False
+) -> int:
     """The merged model as a standard 3DGS PLY (merger/export.py): SH fitted over the training
     cameras, the levels of detail they render; `crop` on the plan's ground plane."""
     from merger.export import cameras_of, export_merged
     from merger.ply import to_world, write_ply
     from worker.train import plan_views
+
     cams = cameras_of(plan_views(scene, plan, training_indices(scene, cfg), merged.device))
     splats = export_merged(merged, cams, plan.T, sh_degree, lod, crop)
     return write_ply(path, {**to_world(splats, plan.T), "background": merged.background}, durable=durable)
@@ -158,11 +186,11 @@ def write_splats(path: Path, merged, scene, cfg, plan, sh_degree: int, lod: str,
 
 def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: bool = False, journal=None) -> Path:
     """Prune + stitch -> merged/model.pt, gaussians.ply; TSDF -> mesh.ply, mesh_clean.ply. All or nothing."""
-    import open3d as o3d
     from merger.merge import merge_blocks, save_merged
     from merger.tsdf import clean, frame_scale, fuse_stream, pixel_footprint
     from planner.align import apply
     from worker.train import plan_views
+
     run_dir = Path(run_dir)
     out = run_dir / "merged"
     h = merge_hash(cfg)
@@ -173,15 +201,24 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
     t0 = time.perf_counter()
     merged = merge_blocks(run_dir, cfg, plan)
     from core.scene import background_colour
-    merged.background = background_colour(cfg.scene.background, scene, training_indices(scene, cfg),
-                                          response=plan.tone())
+
+    merged.background = background_colour(
+        cfg.scene.background, scene, training_indices(scene, cfg), response=plan.tone()
+    )
     if cfg.scene.background == "ground":
         import torch
+
         from merger.backdrop import build_backdrop
-        merged.backdrop = build_backdrop(scene, plan.T, training_indices(scene, cfg), merged.background,
-                                         cell=cfg.train.coverage_cell,
-                                         anchors=torch.cat([m.xyz.detach().cpu() for _, m in merged.blocks]),
-                                         response=plan.tone())
+
+        merged.backdrop = build_backdrop(
+            scene,
+            plan.T,
+            training_indices(scene, cfg),
+            merged.background,
+            cell=cfg.train.coverage_cell,
+            anchors=torch.cat([m.xyz.detach().cpu() for _, m in merged.blocks]),
+            response=plan.tone(),
+        )
     # depth for the mesh is rendered from the model, so every camera pose may be used (no image is)
     train_idx = list(range(len(scene.cameras)))
     with atomic_dir(out) as tmp:
@@ -197,38 +234,56 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
             cams = camera_tuples(plan_views(scene, plan, train_idx))
             scale = frame_scale(pixel_footprint(apply(plan.T, scene.points), cams), voxel)
             # frames are rendered when fusion asks for them, one at a time (bounded memory)
-            mesh, st = fuse_stream(lambda i: render_frames(merged, scene, plan, [train_idx[i]],
-                                                           cfg.merge.frame_max_side, scale)[0], len(train_idx),
-                                   voxel, trunc, cfg.merge.memory_budget_mb, depth_max, min_weight=cfg.merge.min_weight,
-                                   progress=lambda i, n, what: prog.update(task, description=what, completed=i,
-                                                                           total=n))
+            mesh, st = fuse_stream(
+                lambda i: render_frames(merged, scene, plan, [train_idx[i]], cfg.merge.frame_max_side, scale)[0],
+                len(train_idx),
+                voxel,
+                trunc,
+                cfg.merge.memory_budget_mb,
+                depth_max,
+                min_weight=cfg.merge.min_weight,
+                progress=lambda i, n, what: prog.update(task, description=what, completed=i, total=n),
+            )
         Ti = np.linalg.inv(plan.T)
         mesh.transform(Ti)
         mesh.compute_vertex_normals()
         _write_mesh(tmp / "mesh.ply", mesh)
         cm = clean(mesh, cfg.merge.min_component_fraction)
         _write_mesh(tmp / "mesh_clean.ply", cm)
-        info = {"hash": h, "sources": sources, "anchors": merged.num_anchors, "gaussians": n_ply,
-                "anchors_per_block": {str(i): m.num_anchors for i, m in merged.blocks},
-                "mesh_triangles": len(mesh.triangles), "clean_triangles": len(cm.triangles),
-                "sh_degree": cfg.merge.sh_degree, "lod": cfg.merge.lod,
-                "tsdf": {**st, "frame_scale": scale}, "merge_seconds": t1 - t0, "mesh_seconds": time.perf_counter() - t1,
-                "frame": "input world frame (the COLMAP model's)"}
+        info = {
+            "hash": h,
+            "sources": sources,
+            "anchors": merged.num_anchors,
+            "gaussians": n_ply,
+            "anchors_per_block": {str(i): m.num_anchors for i, m in merged.blocks},
+            "mesh_triangles": len(mesh.triangles),
+            "clean_triangles": len(cm.triangles),
+            "sh_degree": cfg.merge.sh_degree,
+            "lod": cfg.merge.lod,
+            "tsdf": {**st, "frame_scale": scale},
+            "merge_seconds": t1 - t0,
+            "mesh_seconds": time.perf_counter() - t1,
+            "frame": "input world frame (the COLMAP model's)",
+        }
         write_json(tmp / "merge.json", info)
     return out
 
 
-EMPTY_PLY = ("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\n"
-             "element face 0\nproperty list uchar int vertex_indices\nend_header\n")
+EMPTY_PLY = (
+    "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\n"
+    "element face 0\nproperty list uchar int vertex_indices\nend_header\n"
+)
 
 
 def _write_mesh(path: Path, mesh) -> None:
     import open3d as o3d
-    if len(mesh.vertices) == 0:          # Open3D will not write an empty mesh; an empty PLY reads back empty
+
+    if len(mesh.vertices) == 0:  # Open3D will not write an empty mesh; an empty PLY reads back empty
         from core.atomic import write_text
+
         write_text(path, EMPTY_PLY, durable=False)
         return
-    if not o3d.io.write_triangle_mesh(str(path), mesh):      # Open3D reports failure only as False
+    if not o3d.io.write_triangle_mesh(str(path), mesh):  # Open3D reports failure only as False
         raise OSError(errno.EIO, "Open3D could not write the mesh (disk full or not writable?)", str(path))
 
 
@@ -236,6 +291,7 @@ def _merge_up_to_date(out: Path, h: str, sources: dict) -> bool:
     """The merge is reused while its settings, plan and block results match and model.pt loads
     (a corrupt model is merged again rather than failing every eval)."""
     from merger.merge import MergedModelError, load_merged_state
+
     try:
         info = json.loads((out / "merge.json").read_text())
     except (OSError, ValueError):
@@ -259,12 +315,15 @@ def ply_metrics(path: Path, scene, indices, dev, response=None) -> dict:
     from merger.ply import read_ply
     from worker.device import image_to, mask_to
     from worker.tone import Tone, expose
+
     g = read_ply(path)
     tone = None if response is None else Tone(response, dev)
     out = {}
     for i in indices:
         c = scene.cameras[i]
-        img = expose(render_splats(g, c.viewmat, c.K, c.width, c.height, dev, g["background"]).image, scene.gain(i), tone)
+        img = expose(
+            render_splats(g, c.viewmat, c.K, c.width, c.height, dev, g["background"]).image, scene.gain(i), tone
+        )
         out[c.name] = image_metrics(img, image_to(scene.image_u8(i), dev), mask_to(scene.mask_u8(i), dev))
     return out
 
@@ -273,12 +332,15 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
     import cv2
     import open3d as o3d
     import torch
+
     from merger.evaluate import border_distance, image_metrics, mesh_metrics
     from merger.merge import load_merged
     from planner.align import apply
-    from worker.train import level_fn, load_block_model, render_view, plan_views
+    from worker.train import level_fn, load_block_model, plan_views, render_view
+
     run_dir = Path(run_dir)
     from worker.device import image_to, mask_to
+
     dev = driver_device(cfg)
     check_merged(run_dir, plan)
     merged = load_merged(run_dir / "merged" / "model.pt", cfg).to(dev)
@@ -308,13 +370,21 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
         m["ply_ssim"] = float(np.mean([x["ssim"] for x in ply.values()]))
         xy = np.stack([v.center[:2].cpu().numpy() for v in views])
         bd = border_distance(xy, plan)
-        cell = np.median([abs(b.bounds.max[0] - b.bounds.min[0]) for b in plan.blocks
-                          if b.bounds.max[0] is not None and b.bounds.min[0] is not None] or [np.inf])
+        cell = np.median(
+            [
+                abs(b.bounds.max[0] - b.bounds.min[0])
+                for b in plan.blocks
+                if b.bounds.max[0] is not None and b.bounds.min[0] is not None
+            ]
+            or [np.inf]
+        )
         near = bd < max(0.15 * cell, 1e-9) if np.isfinite(cell) else bd < np.percentile(bd, 30)
         ps = np.array([x["psnr"] for x in per.values()])
-        m["seam"] = {"border_psnr": float(ps[near].mean()) if near.any() else None,
-                     "interior_psnr": float(ps[~near].mean()) if (~near).any() else None,
-                     "border_views": int(near.sum())}
+        m["seam"] = {
+            "border_psnr": float(ps[near].mean()) if near.any() else None,
+            "interior_psnr": float(ps[~near].mean()) if (~near).any() else None,
+            "border_views": int(near.sum()),
+        }
     merge_info = json.loads((run_dir / "merged" / "merge.json").read_text())
     m["gaussians"] = merge_info["gaussians"]
     m["anchors"] = merge_info["anchors"]
@@ -323,7 +393,9 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
         r = run_dir / "blocks" / str(b.id) / "result.json"
         if r.is_file():
             blocks[str(b.id)] = json.loads(r.read_text())
-    m["blocks"] = {k: {"test_psnr": v.get("test_psnr"), "train_seconds": v.get("train_seconds")} for k, v in blocks.items()}
+    m["blocks"] = {
+        k: {"test_psnr": v.get("test_psnr"), "train_seconds": v.get("train_seconds")} for k, v in blocks.items()
+    }
     # the same test views rendered by the block that owns them (its core camera), before pruning
     own = []
     for b in plan.blocks:
@@ -334,15 +406,23 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
         with torch.no_grad():
             for v in vs:
                 _, o = render_view(bm, v, level_fn(plan.lv()), background=merged.background_for(v))
-                own.append((scene.cameras[v.index].name,
-                            image_metrics(o.image, image_to(scene.image_u8(v.index), dev),
-                                          mask_to(scene.mask_u8(v.index), dev))["psnr"]))
+                own.append(
+                    (
+                        scene.cameras[v.index].name,
+                        image_metrics(
+                            o.image, image_to(scene.image_u8(v.index), dev), mask_to(scene.mask_u8(v.index), dev)
+                        )["psnr"],
+                    )
+                )
     if own:
         m["block_own_psnr"] = float(np.mean([p for _, p in own]))
         m["merged_minus_block_psnr"] = float(np.mean([per[n]["psnr"] - p for n, p in own]))
-    m["timings"] = {"plan_s": sum(plan.timings.values()), "merge_s": merge_info["merge_seconds"],
-                    "mesh_s": merge_info["mesh_seconds"],
-                    "train_s": {k: v.get("train_seconds") for k, v in blocks.items()}}
+    m["timings"] = {
+        "plan_s": sum(plan.timings.values()),
+        "merge_s": merge_info["merge_seconds"],
+        "mesh_s": merge_info["mesh_seconds"],
+        "train_s": {k: v.get("train_seconds") for k, v in blocks.items()},
+    }
     if cfg.scene.gt_mesh is not None:
         gt = o3d.io.read_triangle_mesh(str(cfg.scene.gt_mesh))
         if len(gt.triangles) == 0:
@@ -350,7 +430,8 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False) -> dict:
         mesh = o3d.io.read_triangle_mesh(str(run_dir / "merged" / "mesh_clean.ply"))
         # compare in the aligned frame, inside the survey area: the 1-99 % box of the SfM points
         # cut to the ground box of the camera centres (the edges are seen only at grazing angles)
-        gt.transform(plan.T); mesh.transform(plan.T)
+        gt.transform(plan.T)
+        mesh.transform(plan.T)
         pts = apply(plan.T, scene.points)
         cc = apply(plan.T, np.stack([c.center for c in scene.cameras]))
         lo = np.maximum(np.quantile(pts, 0.01, 0), cc.min(0))

@@ -1,4 +1,5 @@
 """`status`: fold every journal event of a run into a table of blocks and stages."""
+
 from __future__ import annotations
 
 import socket
@@ -17,12 +18,31 @@ def summarize(run_dir: Path) -> dict:
     for e in ev:
         b, k = e.get("block"), e["event"]
         if b is not None:
-            s = blocks.setdefault(int(b), {"block": int(b), "state": "queued", "attempts": 0, "iteration": None,
-                                           "total": None, "psnr": None, "host": None, "device": None,
-                                           "started": None, "finished": None, "error": None, "resumed_from": None})
+            s = blocks.setdefault(
+                int(b),
+                {
+                    "block": int(b),
+                    "state": "queued",
+                    "attempts": 0,
+                    "iteration": None,
+                    "total": None,
+                    "psnr": None,
+                    "host": None,
+                    "device": None,
+                    "started": None,
+                    "finished": None,
+                    "error": None,
+                    "resumed_from": None,
+                },
+            )
             if k in ("started", "retried"):
-                s.update(state="running", attempts=s["attempts"] + 1, host=e.get("host"), device=e.get("device"),
-                         resumed_from=e.get("resumed_from"))
+                s.update(
+                    state="running",
+                    attempts=s["attempts"] + 1,
+                    host=e.get("host"),
+                    device=e.get("device"),
+                    resumed_from=e.get("resumed_from"),
+                )
                 s["started"] = s["started"] or e["time"]
             elif k == "progress":
                 s.update(iteration=e.get("iteration"), total=e.get("total"), psnr=e.get("psnr"))
@@ -41,7 +61,7 @@ def summarize(run_dir: Path) -> dict:
             elif k == "skipped":
                 s.update(state="done")
         st = e.get("stage")
-        if k == "run_started":          # a new run: the stages of the previous one are history
+        if k == "run_started":  # a new run: the stages of the previous one are history
             for g in stages.values():
                 g.update(state="pending", seconds=None)
         if st and b is None:
@@ -71,14 +91,16 @@ def summarize(run_dir: Path) -> dict:
         if s["state"] == "running" and s["heartbeat_age_s"] is not None and s["heartbeat_age_s"] > s["stale_after_s"]:
             s["state"] = "stale"
     from core.lock import read_lock
+
     lock = read_lock(run_dir)
     holder = None
     if lock:
         from core.lock import _alive
+
         live = lock.get("host") != socket.gethostname() or _alive(int(lock.get("pid", -1)))
         holder = {**lock, "alive": live}
     live = bool(holder and holder["alive"])
-    for g in stages.values():       # "running" with no live operator: it was cut off
+    for g in stages.values():  # "running" with no live operator: it was cut off
         if g["state"] == "running" and not live:
             g["state"] = "stopped"
     for s in blocks.values():
@@ -88,26 +110,42 @@ def summarize(run_dir: Path) -> dict:
     config = None
     if cfg_p.is_file():
         import yaml
+
         try:
             config = yaml.safe_load(cfg_p.read_text())
         except yaml.YAMLError:
             config = None
-    return {"run_dir": str(run_dir), "events": len(ev), "lock": holder, "blocks": [blocks[k] for k in sorted(blocks)],
-            "stages": list(stages.values()), "config_file": str(cfg_p) if cfg_p.is_file() else None,
-            "config": config}
+    return {
+        "run_dir": str(run_dir),
+        "events": len(ev),
+        "lock": holder,
+        "blocks": [blocks[k] for k in sorted(blocks)],
+        "stages": list(stages.values()),
+        "config_file": str(cfg_p) if cfg_p.is_file() else None,
+        "config": config,
+    }
 
 
 def render_table(s: dict):
     from rich.console import Console
     from rich.table import Table
+
     c = Console()
     t = Table(title=f"blocks of {s['run_dir']}")
     for col in ("block", "state", "attempts", "iteration", "PSNR", "host", "device", "error"):
         t.add_column(col)
     for b in s["blocks"]:
         it = f"{b['iteration']}/{b['total']}" if b["iteration"] is not None else ""
-        t.add_row(str(b["block"]), b["state"], str(b["attempts"]), it, f"{b['psnr']:.2f}" if b["psnr"] else "",
-                  b["host"] or "", b["device"] or "", (b["error"] or "")[:60])
+        t.add_row(
+            str(b["block"]),
+            b["state"],
+            str(b["attempts"]),
+            it,
+            f"{b['psnr']:.2f}" if b["psnr"] else "",
+            b["host"] or "",
+            b["device"] or "",
+            (b["error"] or "")[:60],
+        )
     c.print(t)
     t2 = Table(title="stages")
     for col in ("stage", "state", "seconds"):
@@ -117,9 +155,12 @@ def render_table(s: dict):
     c.print(t2)
     if s.get("lock"):
         lk = s["lock"]
-        c.print(f"held by `{lk.get('command')}` (pid {lk.get('pid')} on {lk.get('host')})"
-                + ("" if lk["alive"] else " [red]- that process is gone (stale lock)[/red]"))
+        c.print(
+            f"held by `{lk.get('command')}` (pid {lk.get('pid')} on {lk.get('host')})"
+            + ("" if lk["alive"] else " [red]- that process is gone (stale lock)[/red]")
+        )
     if s.get("config"):
         import yaml
+
         c.print(f"[bold]config[/bold] ({s['config_file']}):")
         c.print(yaml.safe_dump(s["config"], sort_keys=False).rstrip(), markup=False, highlight=False)

@@ -1,6 +1,7 @@
 """Submit a run as a Ray job. Shared-storage assumption: every node sees the repository, the
 config, the images and the run folder at the same paths (a shared volume), because the job's
 entrypoint and all block workers read and write those paths directly."""
+
 from __future__ import annotations
 
 import asyncio
@@ -19,20 +20,40 @@ async def _follow(client, job: str) -> None:
         sys.stdout.flush()
 
 
-def submit_job(config: Path, address: str, wait: bool = True, python: str | None = None,
-               timeout: float | None = None, log_every_s: float = 30.0, overrides=()) -> int:
+def submit_job(
+    config: Path,
+    address: str,
+    wait: bool = True,
+    python: str | None = None,
+    timeout: float | None = None,
+    log_every_s: float = 30.0,
+    overrides=(),
+) -> int:
     from ray.job_submission import JobStatus, JobSubmissionClient
+
     os.environ.setdefault("RAY_AUTH_MODE", "token")
     client = JobSubmissionClient(address)
     py = python or sys.executable
     import shlex
+
     # no --quiet: without a terminal `run` prints one line per block every `log_every_s`
-    entry = " ".join([shlex.quote(py), "-m", "orchestrator.cli", "run", shlex.quote(str(Path(config).resolve())),
-                      "--log-every-s", str(log_every_s)] + [f"--set {shlex.quote(o)}" for o in overrides])
-    for attempt in range(60):     # a freshly started head needs a few seconds for its job agent
+    entry = " ".join(
+        [
+            shlex.quote(py),
+            "-m",
+            "orchestrator.cli",
+            "run",
+            shlex.quote(str(Path(config).resolve())),
+            "--log-every-s",
+            str(log_every_s),
+        ]
+        + [f"--set {shlex.quote(o)}" for o in overrides]
+    )
+    for attempt in range(60):  # a freshly started head needs a few seconds for its job agent
         try:
-            job = client.submit_job(entrypoint=entry, runtime_env={
-                "env_vars": {"RAY_AUTH_MODE": "token", "PYTHONPATH": str(REPO)}})
+            job = client.submit_job(
+                entrypoint=entry, runtime_env={"env_vars": {"RAY_AUTH_MODE": "token", "PYTHONPATH": str(REPO)}}
+            )
             break
         except RuntimeError as e:
             if "No available agent" not in str(e) or attempt == 59:
@@ -47,7 +68,7 @@ def submit_job(config: Path, address: str, wait: bool = True, python: str | None
         st = client.get_job_status(job)
         print(f"job {job}: still {st.value} after {timeout:.0f} s", flush=True)
         return 3
-    while True:                       # the log ends a moment before the status is final
+    while True:  # the log ends a moment before the status is final
         st = client.get_job_status(job)
         if st in (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.STOPPED):
             print(f"job {job}: {st.value}", flush=True)

@@ -1,5 +1,6 @@
 """Live and offline viewing with the rerun CLI, always bound to 127.0.0.1 (the Python API's
 servers bind every interface)."""
+
 from __future__ import annotations
 
 import os
@@ -16,8 +17,16 @@ WEB_PORT = 9090
 
 def serve(rrd: Path | None, grpc_port: int = GRPC_PORT, web_port: int = WEB_PORT):
     """Start `rerun --serve-web --bind 127.0.0.1`; returns (process, gRPC URL for the writers)."""
-    cmd = [rerun_bin(), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
-           "--web-viewer-port", str(web_port)]
+    cmd = [
+        rerun_bin(),
+        "--serve-web",
+        "--bind",
+        "127.0.0.1",
+        "--port",
+        str(grpc_port),
+        "--web-viewer-port",
+        str(web_port),
+    ]
     if rrd is not None:
         cmd.append(str(rrd))
     p = subprocess.Popen(cmd, start_new_session=True)

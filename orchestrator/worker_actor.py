@@ -1,5 +1,6 @@
 """The Ray actor that trains blocks. Its state is all on disk: a restarted actor re-reads the
 config and the scene and `train_block` resumes from the block's last checkpoint."""
+
 from __future__ import annotations
 
 import os
@@ -19,17 +20,20 @@ def actor_device(setting: str, gpu_ids: list[str], cuda_available: bool):
     build of torch) trains on the CPU under `auto` and is an error under `cuda`; the journal
     records the device actually used."""
     import torch
+
     if setting != "cpu" and gpu_ids and cuda_available:
         return torch.device("cuda", 0)
     if setting == "cuda":
-        raise DeviceError(f"train.device: 'cuda' but this actor (GPU ids {gpu_ids or 'none'}) has no usable "
-                          "CUDA device in torch")
+        raise DeviceError(
+            f"train.device: 'cuda' but this actor (GPU ids {gpu_ids or 'none'}) has no usable CUDA device in torch"
+        )
     return torch.device("cpu")
 
 
 class BlockWorker:
     def __init__(self, config_path: str, run_dir: str, threads: int):
         import torch
+
         self.config_path, self.run_dir, self.threads = config_path, Path(run_dir), threads
         torch.set_num_threads(max(1, threads))
         self._cfg = self._scene = None
@@ -38,17 +42,20 @@ class BlockWorker:
         if self._cfg is None:
             from core.config import load_config
             from core.scene import scene_from_config
+
             self._cfg = load_config(self.config_path)
             self._cfg.output = self.run_dir
-            self._scene = scene_from_config(self._cfg, check_images=False, tracks=False)   # once per actor
+            self._scene = scene_from_config(self._cfg, check_images=False, tracks=False)  # once per actor
         return self._cfg, self._scene
 
     def train(self, block_id: int) -> dict:
         import ray
         import torch
+
         from orchestrator.dashboard import Dashboard
         from orchestrator.journal import Journal
         from worker.train import train_block
+
         cfg, scene = self._load()
         folder = self.run_dir / "blocks" / str(block_id)
         folder.mkdir(parents=True, exist_ok=True)
@@ -56,6 +63,7 @@ class BlockWorker:
         n = int(attempts.read_text()) + 1 if attempts.exists() else 1
         attempts.write_text(str(n))
         from worker.checkpoint import peek_iteration
+
         ckpt_iter = peek_iteration(folder)
         journal = Journal.open_new(folder)
         ctx = ray.get_runtime_context()
@@ -66,10 +74,16 @@ class BlockWorker:
             journal.log("failed", block=block_id, error=str(e), attempt=n)
             journal.close()
             raise
-        where = {"block": block_id, "node_id": ctx.get_node_id(), "host": socket.gethostname(),
-                 "device": describe(dev), "gpu_ids": gpu_ids,
-                 "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
-                 "attempt": n, "threads": torch.get_num_threads()}
+        where = {
+            "block": block_id,
+            "node_id": ctx.get_node_id(),
+            "host": socket.gethostname(),
+            "device": describe(dev),
+            "gpu_ids": gpu_ids,
+            "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
+            "attempt": n,
+            "threads": torch.get_num_threads(),
+        }
         journal.log("retried" if n > 1 else "started", **where, resumed_from=ckpt_iter)
         dash = Dashboard(self.run_dir, f"block-{block_id}")
         t0 = time.time()
@@ -79,14 +93,25 @@ class BlockWorker:
                 dash.renders(block_id, ev["iteration"], ev["color"], ev["depth"], ev["normal"])
                 return
             if ev["event"] == "progress":
-                write_json(folder / "progress.json", {**ev, "pid": os.getpid(), "host": where["host"],
-                                                      "attempt": n, "time": time.time()}, durable=False)
+                write_json(
+                    folder / "progress.json",
+                    {**ev, "pid": os.getpid(), "host": where["host"], "attempt": n, "time": time.time()},
+                    durable=False,
+                )
                 dash.progress(block_id, ev)
             journal.log(ev["event"], **{k: v for k, v in ev.items() if k != "event"}, block=block_id)
 
         try:
-            result = train_block(self.run_dir / "plan", block_id, scene, cfg, folder, progress=progress, device=dev,
-                                 should_stop=stop_poller(self.run_dir))
+            result = train_block(
+                self.run_dir / "plan",
+                block_id,
+                scene,
+                cfg,
+                folder,
+                progress=progress,
+                device=dev,
+                should_stop=stop_poller(self.run_dir),
+            )
         except Exception as e:
             journal.log("failed", block=block_id, error=f"{type(e).__name__}: {e}", attempt=n)
             raise
@@ -97,10 +122,22 @@ class BlockWorker:
             journal.close()
             return {**result, "host": where["host"], "attempt": n}
         from core.memory import peak_rss_mb
+
         c = scene.cache
-        mem = {"peak_rss_mb": peak_rss_mb(), "pid": os.getpid(),
-               "cache": {"hits": c.hits, "misses": c.misses, "bytes": c.nbytes, "budget": c.budget}}
-        journal.log("done", block=block_id, **mem, seconds=time.time() - t0, test_psnr=result.get("test_psnr"),
-                    attempt=n, host=where["host"], node_id=where["node_id"])
+        mem = {
+            "peak_rss_mb": peak_rss_mb(),
+            "pid": os.getpid(),
+            "cache": {"hits": c.hits, "misses": c.misses, "bytes": c.nbytes, "budget": c.budget},
+        }
+        journal.log(
+            "done",
+            block=block_id,
+            **mem,
+            seconds=time.time() - t0,
+            test_psnr=result.get("test_psnr"),
+            attempt=n,
+            host=where["host"],
+            node_id=where["node_id"],
+        )
         journal.close()
         return {**result, **mem, "host": where["host"], "node_id": where["node_id"], "attempt": n}

@@ -4,6 +4,7 @@ The up axis is the normal of the dominant ground plane of the sparse points (PCA
 RANSAC refinement restricted to near-PCA normals, so a large roof cannot win), oriented towards
 the cameras. Without enough points, the cameras' mean viewing direction (aerial sets look down)
 is used. The first ground axis follows the longest spread of the camera centres."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -56,8 +57,9 @@ def estimate_up(points: np.ndarray, centers: np.ndarray, forwards: np.ndarray, s
     return up / np.linalg.norm(up)
 
 
-def alignment(points: np.ndarray, centers: np.ndarray, forwards: np.ndarray,
-              up: np.ndarray | None = None, seed: int = 0) -> np.ndarray:
+def alignment(
+    points: np.ndarray, centers: np.ndarray, forwards: np.ndarray, up: np.ndarray | None = None, seed: int = 0
+) -> np.ndarray:
     """4x4 world -> aligned. Origin at the points' median ground position."""
     up = estimate_up(points, centers, forwards, seed) if up is None else np.asarray(up, float) / np.linalg.norm(up)
     cc = centers - centers.mean(0)

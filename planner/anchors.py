@@ -1,5 +1,6 @@
 """Level-of-detail anchors (Octree-GS): level i holds the unique voxel centres of the SfM points
 at voxel size v_i = v_0 / fork^i. K and v_0 come from the scene unless set."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -12,12 +13,13 @@ class Levels:
     """The anchor lattice: level i has voxels of v0 / fork^i, all anchored at `origin` (so finer
     voxels nest in coarser ones and densification lands on the planner's voxels), and the level
     rule a camera at distance d renders with."""
+
     K: int
     v0: float
     fork: int
     d_min: float
     d_max: float
-    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)   # plans before the origin was stored: 0
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)  # plans before the origin was stored: 0
 
     def voxel(self, level) -> np.ndarray:
         return self.v0 / self.fork ** np.asarray(level, float)
@@ -54,7 +56,7 @@ def derive_levels(points, dists, K=None, v0=None, fork=2, base_layer=7, min_voxe
         K = int(round(np.log(d_max / d_min) / np.log(fork))) + 1
     if v0 is None:
         lo, hi = np.quantile(points, 0.005, 0), np.quantile(points, 0.995, 0)
-        v0 = float(np.linalg.norm(hi - lo)) / fork ** base_layer
+        v0 = float(np.linalg.norm(hi - lo)) / fork**base_layer
     if min_voxel is not None:
         K = max(1, min(K, int(np.floor(np.log(v0 / min_voxel) / np.log(fork))) + 1))
     origin = tuple(float(x) for x in points.min(0)) if len(points) else (0.0, 0.0, 0.0)
@@ -77,15 +79,16 @@ def anchor_normals(xyz: np.ndarray, points: np.ndarray, k: int = 16, max_flatnes
     an edge, a corner, foliage). Training uses them as an orientation prior: a wall's Gaussians
     otherwise start, like everything the shared decoders make, as flat discs lying horizontally."""
     import open3d as o3d
+
     if len(points) < k or len(xyz) == 0:
         return np.zeros((len(xyz), 3), np.float32)
     nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points.astype(np.float32)))
     nns.knn_index()
     idx, _ = nns.knn_search(o3d.core.Tensor(xyz.astype(np.float32)), k)
-    nb = points[idx.numpy().astype(np.int64)]                      # [A,k,3]
+    nb = points[idx.numpy().astype(np.int64)]  # [A,k,3]
     c = nb - nb.mean(1, keepdims=True)
-    w, v = np.linalg.eigh(np.einsum("aki,akj->aij", c, c))          # ascending eigenvalues
+    w, v = np.linalg.eigh(np.einsum("aki,akj->aij", c, c))  # ascending eigenvalues
     n = v[:, :, 0]
-    n = n * np.where(n[:, 2:3] < 0, -1.0, 1.0)                       # a sign convention only
+    n = n * np.where(n[:, 2:3] < 0, -1.0, 1.0)  # a sign convention only
     flat = w[:, 0] / np.maximum(w[:, 1], 1e-300)
     return np.where((flat <= max_flatness)[:, None], n, 0.0).astype(np.float32)

@@ -1,10 +1,12 @@
 """Equal-camera cells on the aligned ground plane (VastGaussian): sort by the first ground axis
 into m groups, each by the second into n. Cells do not overlap; outer ones are open (None)."""
+
 from __future__ import annotations
 
 import logging
 
 import numpy as np
+
 from core.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -22,12 +24,12 @@ def split_cells(xy: np.ndarray, m: int, n: int):
         raise PartitionError(f"partition.cells {m}x{n} asks for {m * n} cells but the scene has {N} cameras")
     spread = xy.max(0) - xy.min(0)
     if n > 1 and spread[1] < 0.01 * max(spread[0], 1e-12):
-        log.warning("cameras lie on a line along the first ground axis: using %dx1 cells instead of %dx%d",
-                    m * n, m, n)
+        log.warning("cameras lie on a line along the first ground axis: using %dx1 cells instead of %dx%d", m * n, m, n)
         m, n = m * n, 1
     if m > 1 and spread[0] < 0.01 * max(spread[1], 1e-12):
-        log.warning("cameras lie on a line along the second ground axis: using 1x%d cells instead of %dx%d",
-                    m * n, m, n)
+        log.warning(
+            "cameras lie on a line along the second ground axis: using 1x%d cells instead of %dx%d", m * n, m, n
+        )
         m, n = 1, m * n
     label = np.empty(N, np.int64)
     cells = []
@@ -47,10 +49,14 @@ def split_cells(xy: np.ndarray, m: int, n: int):
 def in_cell(xy: np.ndarray, cell) -> np.ndarray:
     (x0, y0), (x1, y1) = cell
     m = np.ones(len(xy), bool)
-    if x0 is not None: m &= xy[:, 0] >= x0
-    if x1 is not None: m &= xy[:, 0] < x1
-    if y0 is not None: m &= xy[:, 1] >= y0
-    if y1 is not None: m &= xy[:, 1] < y1
+    if x0 is not None:
+        m &= xy[:, 0] >= x0
+    if x1 is not None:
+        m &= xy[:, 0] < x1
+    if y0 is not None:
+        m &= xy[:, 1] >= y0
+    if y1 is not None:
+        m &= xy[:, 1] < y1
     return m
 
 

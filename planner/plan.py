@@ -1,6 +1,7 @@
 """The plan: alignment, anchor levels, cells, camera assignment and per-block anchor sets.
 `make_plan` is a pure function of the scene and the partition config; `write_plan` puts it on
 disk atomically as RUN_DIR/plan/plan.json + blocks/<id>.npz + partition.png."""
+
 from __future__ import annotations
 
 import logging
@@ -33,7 +34,7 @@ class LevelsModel(BaseModel):
     fork: int
     d_min: float
     d_max: float
-    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)   # the lattice origin (0 in older plans)
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the lattice origin (0 in older plans)
 
 
 class Block(BaseModel):
@@ -71,6 +72,7 @@ class Plan(BaseModel):
     def tone(self):
         """The camera's response (`core.exposure.Response`), or None: one factor per photo."""
         from core.exposure import Response
+
         r = self.response
         return None if r is None else Response(np.asarray(r["slope"], dtype=np.float64), int(r["pairs"]))
 
@@ -80,8 +82,13 @@ def camera_set(scene, T: np.ndarray) -> CameraSet:
     Ti = np.linalg.inv(T)
     R = np.stack([c.R @ Ti[:3, :3] for c in scene.cameras])
     t = np.stack([c.R @ Ti[:3, 3] + c.t for c in scene.cameras])
-    return CameraSet(np.stack([c.K for c in scene.cameras]), R, t,
-                     np.array([c.width for c in scene.cameras]), np.array([c.height for c in scene.cameras]))
+    return CameraSet(
+        np.stack([c.K for c in scene.cameras]),
+        R,
+        t,
+        np.array([c.width for c in scene.cameras]),
+        np.array([c.height for c in scene.cameras]),
+    )
 
 
 def assign(cams: CameraSet, xyz, level, levels: Levels, anchor_cell, n_cells, progress=None):
@@ -104,8 +111,7 @@ def assign(cams: CameraSet, xyz, level, levels: Levels, anchor_cell, n_cells, pr
     return assigned, train
 
 
-def make_plan(scene, pcfg, config_hash: str = "", progress: Callable | None = None, seed: int = 0,
-              held_out=None):
+def make_plan(scene, pcfg, config_hash: str = "", progress: Callable | None = None, seed: int = 0, held_out=None):
     """`held_out`: with photo exposures, the held-out photos left out of the camera's response
     (`core.exposure.response_from_tracks`); None fits no response."""
     t0 = time.perf_counter()
@@ -129,6 +135,7 @@ def make_plan(scene, pcfg, config_hash: str = "", progress: Callable | None = No
     response = None
     if held_out is not None and scene.use_exposure:
         from core.exposure import response_from_tracks
+
         r = response_from_tracks(scene, held_out)
         response = None if r is None else {"slope": r.slope.round(4).tolist(), "pairs": r.pairs}
     names = [c.name for c in scene.cameras]
@@ -140,22 +147,45 @@ def make_plan(scene, pcfg, config_hash: str = "", progress: Callable | None = No
         # core cameras always train their own cell, even where they see none of its anchors
         cam_idx = sorted(set(np.where(assigned[:, k])[0]) | set(np.where(cam_label == k)[0]))
         sel = np.where(tr)[0]
-        arrays.append({"xyz": xyz[sel].astype(np.float32), "level": level[sel], "core": core[sel],
-                       "normal": normal[sel]})
-        blocks.append(Block(id=k, bounds=Bounds(min=cell[0], max=cell[1]), core_cameras=core_cams,
-                            cameras=[names[i] for i in cam_idx], core_anchors=int(core.sum()),
-                            train_anchors=int(len(sel)), anchor_file=f"blocks/{k}.npz"))
-    plan = Plan(config_hash=config_hash, alignment=T.tolist(), levels=LevelsModel(**levels.__dict__),
-                cells=(m, n), blocks=blocks, n_anchors=int(len(xyz)), response=response,
-                timings={"align_s": t1 - t0, "anchors_s": t2 - t1, "assign_s": t3 - t2,
-                         "response_s": time.perf_counter() - t3})
-    extras = {"xyz": xyz, "level": level, "anchor_cell": anchor_cell, "cam_label": cam_label,
-              "assigned": assigned, "centers": cc, "cells": cells}
+        arrays.append(
+            {"xyz": xyz[sel].astype(np.float32), "level": level[sel], "core": core[sel], "normal": normal[sel]}
+        )
+        blocks.append(
+            Block(
+                id=k,
+                bounds=Bounds(min=cell[0], max=cell[1]),
+                core_cameras=core_cams,
+                cameras=[names[i] for i in cam_idx],
+                core_anchors=int(core.sum()),
+                train_anchors=int(len(sel)),
+                anchor_file=f"blocks/{k}.npz",
+            )
+        )
+    plan = Plan(
+        config_hash=config_hash,
+        alignment=T.tolist(),
+        levels=LevelsModel(**levels.__dict__),
+        cells=(m, n),
+        blocks=blocks,
+        n_anchors=int(len(xyz)),
+        response=response,
+        timings={"align_s": t1 - t0, "anchors_s": t2 - t1, "assign_s": t3 - t2, "response_s": time.perf_counter() - t3},
+    )
+    extras = {
+        "xyz": xyz,
+        "level": level,
+        "anchor_cell": anchor_cell,
+        "cam_label": cam_label,
+        "assigned": assigned,
+        "centers": cc,
+        "cells": cells,
+    }
     return plan, arrays, extras
 
 
 def write_plan(run_dir: Path, plan: Plan, arrays, extras) -> Path:
     from .picture import partition_picture
+
     out = Path(run_dir) / "plan"
     with atomic_dir(out) as tmp:
         (tmp / "blocks").mkdir()

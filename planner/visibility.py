@@ -2,6 +2,7 @@
 a low-resolution depth buffer over all anchors (the nearest anchor per buffer pixel wins, as in
 painter's order). Anchors are bucketed on a ground grid so each camera only projects the buckets
 whose boxes touch its frustum. Pure numpy; memory O(anchors + visible anchors of one camera)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -13,10 +14,11 @@ import numpy as np
 @dataclass
 class CameraSet:
     """Cameras in the aligned frame as arrays (one camera model: pinhole, world->camera)."""
-    K: np.ndarray   # [C,3,3]
-    R: np.ndarray   # [C,3,3]
-    t: np.ndarray   # [C,3]
-    width: np.ndarray   # [C]
+
+    K: np.ndarray  # [C,3,3]
+    R: np.ndarray  # [C,3,3]
+    t: np.ndarray  # [C,3]
+    width: np.ndarray  # [C]
     height: np.ndarray  # [C]
 
     @property
@@ -43,26 +45,30 @@ class AnchorGrid:
         nonempty = self.stop > self.start
         self.buckets = np.nonzero(nonempty)[0]
         pad = voxel.max()
-        bmin = np.full((G * G, 3), np.inf); bmax = np.full((G * G, 3), -np.inf)
-        np.minimum.at(bmin, key, xyz - pad); np.maximum.at(bmax, key, xyz + pad)
+        bmin = np.full((G * G, 3), np.inf)
+        bmax = np.full((G * G, 3), -np.inf)
+        np.minimum.at(bmin, key, xyz - pad)
+        np.maximum.at(bmax, key, xyz + pad)
         self.bmin, self.bmax = bmin[self.buckets], bmax[self.buckets]
         corners = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(8, 3)
         self.corners = np.where(corners[None].astype(bool), self.bmax[:, None], self.bmin[:, None])  # [B,8,3]
 
     def candidates(self, K, R, t, w, h) -> np.ndarray:
         """Anchor indices in buckets whose box may intersect the frustum."""
-        Xc = self.corners @ R.T + t                      # [B,8,3]
+        Xc = self.corners @ R.T + t  # [B,8,3]
         z = Xc[..., 2]
         front = z > 1e-6
         uv = (Xc @ K.T)[..., :2] / np.where(front, z, 1.0)[..., None]
         # conservative: a box is culled only if all corners are behind, or all in front but off one side
         all_behind = ~front.any(1)
         allf = front.all(1)
-        off = allf & ((uv[..., 0] < 0).all(1) | (uv[..., 0] > w).all(1) | (uv[..., 1] < 0).all(1) | (uv[..., 1] > h).all(1))
+        off = allf & (
+            (uv[..., 0] < 0).all(1) | (uv[..., 0] > w).all(1) | (uv[..., 1] < 0).all(1) | (uv[..., 1] > h).all(1)
+        )
         keep = self.buckets[~(all_behind | off)]
         if len(keep) == 0:
             return np.zeros(0, np.int64)
-        return np.concatenate([self.order[self.start[b]:self.stop[b]] for b in keep])
+        return np.concatenate([self.order[self.start[b] : self.stop[b]] for b in keep])
 
 
 def buffer_scale(cams: CameraSet, xyz: np.ndarray, pixel_voxel: float, factor: float = 1.5) -> np.ndarray:
@@ -78,7 +84,9 @@ def buffer_scale(cams: CameraSet, xyz: np.ndarray, pixel_voxel: float, factor: f
     return out
 
 
-def visible_anchors(cams: CameraSet, grid: AnchorGrid, scale: np.ndarray) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+def visible_anchors(
+    cams: CameraSet, grid: AnchorGrid, scale: np.ndarray
+) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
     """Yield (camera index, visible anchor indices, their camera depths) for each camera."""
     xyz, vox = grid.xyz, grid.voxel
     for c in range(len(cams)):

@@ -6,6 +6,7 @@ Each JPEG keeps its original's exposure (EXIF exposure time, f-number, ISO: `cor
 
     .venv/bin/python scripts/make_test_data.py ../shared/data/brighton_beach tests/data/brighton_beach
 """
+
 from __future__ import annotations
 
 import shutil
@@ -13,7 +14,6 @@ import sys
 from pathlib import Path
 
 import cv2
-import numpy as np
 import pycolmap
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -25,7 +25,9 @@ def copy_exposure(src: Path, dst: Path) -> None:
     """Give the JPEG `dst` the EXIF exposure tags of `src` (time, f-number, ISO), as a segment
     inserted after its JFIF header: its pixels stay byte for byte what they were."""
     from PIL import Image
+
     from core.exposure import EXIF_IFD, EXPOSURE_TIME, F_NUMBER, ISO
+
     with Image.open(src) as im:
         ex = im.getexif().get_ifd(EXIF_IFD)
     e = Image.Exif()
@@ -34,7 +36,7 @@ def copy_exposure(src: Path, dst: Path) -> None:
     data = dst.read_bytes()
     if data[:2] != b"\xff\xd8":
         raise SystemExit(f"{dst}: not a JPEG")
-    pos = 4 + int.from_bytes(data[4:6], "big") if data[2:4] == b"\xff\xe0" else 2     # after APP0 (JFIF)
+    pos = 4 + int.from_bytes(data[4:6], "big") if data[2:4] == b"\xff\xe0" else 2  # after APP0 (JFIF)
     dst.write_bytes(data[:pos] + b"\xff\xe1" + (len(payload) + 2).to_bytes(2, "big") + payload + data[pos:])
 
 
@@ -52,17 +54,23 @@ def main(src: Path, dst: Path):
         cams.append(f"{cid} SIMPLE_RADIAL {w} {h} {f * SCALE!r} {cx * SCALE!r} {cy * SCALE!r} {k!r}")
     (txt / "cameras.txt").write_text("# Camera list\n" + "\n".join(cams) + "\n")
     lines = ["# Image list"]
-    remap = {}                 # (image, old point2D index) -> index among the observations kept
+    remap = {}  # (image, old point2D index) -> index among the observations kept
     for iid, im in sorted(rec.images.items()):
         kept = [i for i, p in enumerate(im.points2D) if p.has_point3D()]
         remap.update({(iid, old): new for new, old in enumerate(kept)})
-        q = [float(x) for x in im.cam_from_world().rotation.quat]     # x, y, z, w
+        q = [float(x) for x in im.cam_from_world().rotation.quat]  # x, y, z, w
         t = [float(x) for x in im.cam_from_world().translation]
         lines.append(f"{iid} {q[3]!r} {q[0]!r} {q[1]!r} {q[2]!r} {t[0]!r} {t[1]!r} {t[2]!r} {im.camera_id} {im.name}")
-        lines.append(" ".join(f"{float(p.xy[0]) * SCALE!r} {float(p.xy[1]) * SCALE!r} {p.point3D_id}"
-                              for p in (im.points2D[i] for i in kept)))
+        lines.append(
+            " ".join(
+                f"{float(p.xy[0]) * SCALE!r} {float(p.xy[1]) * SCALE!r} {p.point3D_id}"
+                for p in (im.points2D[i] for i in kept)
+            )
+        )
         raw = cv2.imread(str(src / "images" / im.name), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-        small = cv2.resize(raw, (round(raw.shape[1] * SCALE), round(raw.shape[0] * SCALE)), interpolation=cv2.INTER_AREA)
+        small = cv2.resize(
+            raw, (round(raw.shape[1] * SCALE), round(raw.shape[0] * SCALE)), interpolation=cv2.INTER_AREA
+        )
         cv2.imwrite(str(dst / "images" / im.name), small, [cv2.IMWRITE_JPEG_QUALITY, 90])
         copy_exposure(src / "images" / im.name, dst / "images" / im.name)
     (txt / "images.txt").write_text("\n".join(lines) + "\n")
@@ -70,8 +78,9 @@ def main(src: Path, dst: Path):
     for pid, p in sorted(rec.points3D.items()):
         track = " ".join(f"{e.image_id} {remap[e.image_id, e.point2D_idx]}" for e in p.track.elements)
         x, y, z = (float(v) for v in p.xyz)
-        pts.append(f"{pid} {x!r} {y!r} {z!r} {int(p.color[0])} {int(p.color[1])} "
-                   f"{int(p.color[2])} {float(p.error)!r} {track}")
+        pts.append(
+            f"{pid} {x!r} {y!r} {z!r} {int(p.color[0])} {int(p.color[1])} {int(p.color[2])} {float(p.error)!r} {track}"
+        )
     (txt / "points3D.txt").write_text("\n".join(pts) + "\n")
     binary = dst / "sparse" / "0"
     binary.mkdir(parents=True, exist_ok=True)
@@ -83,8 +92,9 @@ def main(src: Path, dst: Path):
         "the 1600x900 copy in the shared data folder beside the repository), with its COLMAP model scaled to match\n"
         "(`sparse/0` binary, `sparse/0_txt` text: 1 SIMPLE_RADIAL camera, 18 images, 3,390 points).\n"
         "Made by `scripts/make_test_data.py`.\n\n"
-        "Images: OpenDroneMap sample dataset \"drone_dataset_brighton_beach\" by Piero Toffanin,\n"
-        "BSD 2-Clause licence (see LICENSE).\n")
+        'Images: OpenDroneMap sample dataset "drone_dataset_brighton_beach" by Piero Toffanin,\n'
+        "BSD 2-Clause licence (see LICENSE).\n"
+    )
     print(f"wrote {dst}: {len(rec.images)} images, {len(rec.points3D)} points")
 
 

@@ -7,7 +7,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).parent))
 os.environ.setdefault("RAY_AUTH_MODE", "token")
-BRIGHTON = ROOT / "tests" / "data" / "brighton_beach"     # 800x450 copy of the real flight (README there)
+BRIGHTON = ROOT / "tests" / "data" / "brighton_beach"  # 800x450 copy of the real flight (README there)
 
 
 TINY = dict(width=64, height=48, focal=50.0, grid=3, n_oblique=4, n_points=8000, supersample=1)
@@ -15,15 +15,23 @@ TINY = dict(width=64, height=48, focal=50.0, grid=3, n_oblique=4, n_points=8000,
 
 def write_config(path: Path, scene_dir: Path, out: Path, **over) -> Path:
     import yaml
-    cfg = {"scene": {"colmap": str(scene_dir / "sparse" / "0"), "images": str(scene_dir / "images"),
-                     "gt_mesh": str(scene_dir / "gt_mesh.ply"), "test_every": 5},
-           "partition": {"cells": [2, 1]},
-           "train": {"iterations": 40, "checkpoint_every": 10, "log_every": 10, "n_offsets": 4},
-           "cluster": {"workers": 2}, "output": str(out),
-           # room for one TSDF grid: in a test process (Ray, torch, open3d loaded) the default 1.5 GB
-           # leaves tens of MB and the tiny scene's fusion splits into 50-150 tiles (3-4x the time);
-           # tiling has its own tests (test_merger, test_scale)
-           "merge": {"memory_budget_mb": 4000}}
+
+    cfg = {
+        "scene": {
+            "colmap": str(scene_dir / "sparse" / "0"),
+            "images": str(scene_dir / "images"),
+            "gt_mesh": str(scene_dir / "gt_mesh.ply"),
+            "test_every": 5,
+        },
+        "partition": {"cells": [2, 1]},
+        "train": {"iterations": 40, "checkpoint_every": 10, "log_every": 10, "n_offsets": 4},
+        "cluster": {"workers": 2},
+        "output": str(out),
+        # room for one TSDF grid: in a test process (Ray, torch, open3d loaded) the default 1.5 GB
+        # leaves tens of MB and the tiny scene's fusion splits into 50-150 tiles (3-4x the time);
+        # tiling has its own tests (test_merger, test_scale)
+        "merge": {"memory_budget_mb": 4000},
+    }
     for k, v in over.items():
         cfg.setdefault(k, {}).update(v) if isinstance(v, dict) else cfg.__setitem__(k, v)
     path.write_text(yaml.safe_dump(cfg))
@@ -34,6 +42,7 @@ def write_config(path: Path, scene_dir: Path, out: Path, **over) -> Path:
 def tiny_scene(tmp_path_factory) -> Path:
     """A small demo scene (13 images of 64x48) for tests that train."""
     from core.demo_scene import DemoSpec, write_demo_scene
+
     d = tmp_path_factory.mktemp("tiny") / "scene"
     write_demo_scene(d, DemoSpec(**TINY))
     return d
@@ -43,6 +52,7 @@ def tiny_scene(tmp_path_factory) -> Path:
 def demo_scene_dir(tmp_path_factory) -> Path:
     """The default demo scene, as `giga-orchestrate demo` makes it."""
     from core.demo_scene import DemoSpec, write_demo_scene
+
     d = tmp_path_factory.mktemp("demo") / "scene"
     write_demo_scene(d, DemoSpec())
     return d
@@ -52,7 +62,13 @@ def demo_scene_dir(tmp_path_factory) -> Path:
 def ray_session():
     """One real local Ray cluster for the whole session (2 CPUs)."""
     import ray
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"RAY_AUTH_MODE": "token"}})
+
+    ray.init(
+        address="local",
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        runtime_env={"env_vars": {"RAY_AUTH_MODE": "token"}},
+    )
     yield ray
     ray.shutdown()

@@ -1,6 +1,7 @@
 """Job submission to a two-node cluster started with `ray start` (issues 6 and 8). This module
 runs before any test that starts the session's Ray cluster: a second `ray start` node would share
 its default temp folder with that cluster and the job agent would not answer."""
+
 import os
 import secrets
 import subprocess
@@ -9,6 +10,7 @@ import time
 from pathlib import Path
 
 from conftest import ROOT, write_config
+
 from orchestrator.journal import read_events
 
 PY = sys.executable
@@ -17,12 +19,17 @@ CLI = [PY, "-m", "orchestrator.cli"]
 
 def _free_port():
     import socket
-    s = socket.socket(); s.bind(("127.0.0.1", 0)); p = s.getsockname()[1]; s.close()
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
     return p
 
 
 def _ray_pids():
     import psutil
+
     out = []
     for p in psutil.process_iter(["name", "cmdline"]):
         try:
@@ -38,6 +45,7 @@ def _kill_started(temp_dir):
     children (the dashboard agent renames itself `ray::DashboardAgent`, so its command line no
     longer names the folder; left behind, it spins a core for the rest of the suite)."""
     import psutil
+
     procs = {}
     for proc in psutil.process_iter(["cmdline"]):
         try:
@@ -58,7 +66,8 @@ def _kill_started(temp_dir):
 def test_submit_job_two_nodes(tiny_scene, tmp_path):
     """`ray start --head` + a second `ray start --address` node, then `submit`: blocks train on both."""
     import shutil
-    temp = Path("/tmp") / f"rt{os.getpid()}"      # Ray's socket paths must stay short
+
+    temp = Path("/tmp") / f"rt{os.getpid()}"  # Ray's socket paths must stay short
     shutil.rmtree(temp, ignore_errors=True)
     port, dash = _free_port(), _free_port()
     # The cluster's token travels in RAY_AUTH_TOKEN, as the README tells users: on a fresh machine
@@ -68,27 +77,54 @@ def test_submit_job_two_nodes(tiny_scene, tmp_path):
     ray_bin = str(Path(PY).with_name("ray"))
     before = set(_ray_pids())
     try:
-        for args in (["--head", f"--port={port}", "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}",
-                      "--include-dashboard=true", f"--temp-dir={temp}"], [f"--address=127.0.0.1:{port}"]):
-            r = subprocess.run([ray_bin, "start", *args, "--num-cpus=1", "--disable-usage-stats"], env=env,
-                               capture_output=True, text=True, timeout=120)
+        for args in (
+            [
+                "--head",
+                f"--port={port}",
+                "--dashboard-host=127.0.0.1",
+                f"--dashboard-port={dash}",
+                "--include-dashboard=true",
+                f"--temp-dir={temp}",
+            ],
+            [f"--address=127.0.0.1:{port}"],
+        ):
+            r = subprocess.run(
+                [ray_bin, "start", *args, "--num-cpus=1", "--disable-usage-stats"],
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
             assert r.returncode == 0, f"ray start {args[0]}: " + r.stdout[-2000:] + r.stderr[-2000:]
-        cfg = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run", train={"iterations": 40},
-                           cluster={"workers": 2})
-        r = subprocess.run(CLI + ["submit", str(cfg), "--address", f"http://127.0.0.1:{dash}"], cwd=ROOT, env=env,
-                           capture_output=True, text=True, timeout=600)
+        cfg = write_config(
+            tmp_path / "s.yaml", tiny_scene, tmp_path / "run", train={"iterations": 40}, cluster={"workers": 2}
+        )
+        r = subprocess.run(
+            CLI + ["submit", str(cfg), "--address", f"http://127.0.0.1:{dash}"],
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
         assert "SUCCEEDED" in r.stdout
         ev = read_events(tmp_path / "run")
         nodes = {e["node_id"] for e in ev if e["event"] == "started"}
         assert len(nodes) == 2, "blocks did not train on both nodes"
-        r2 = subprocess.run(CLI + ["submit", str(cfg), "--address", f"http://127.0.0.1:{dash}", "--no-wait"], cwd=ROOT,
-                            env=env, capture_output=True, text=True, timeout=120)
+        r2 = subprocess.run(
+            CLI + ["submit", str(cfg), "--address", f"http://127.0.0.1:{dash}", "--no-wait"],
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert r2.returncode == 0 and r2.stdout.strip().startswith("raysubmit_")
     finally:
         _kill_started(temp)
         shutil.rmtree(temp, ignore_errors=True)
-        cur = Path("/tmp/ray/ray_current_cluster")      # `ray start` records itself here; undo ours
+        cur = Path("/tmp/ray/ray_current_cluster")  # `ray start` records itself here; undo ours
         if cur.exists() and f":{port}" in cur.read_text():
             cur.unlink()
     time.sleep(1.0)

@@ -1,12 +1,13 @@
 """Config schema, `validate` and `inspect` on good and broken inputs."""
+
 import json
 import shutil
 
 import pytest
 import yaml
+from conftest import BRIGHTON, ROOT
 from typer.testing import CliRunner
 
-from conftest import BRIGHTON, ROOT
 from orchestrator.cli import app
 
 runner = CliRunner()
@@ -14,16 +15,26 @@ runner = CliRunner()
 
 def cfg_for(tmp_path, colmap, images, **scene):
     p = tmp_path / "scene.yaml"
-    p.write_text(yaml.safe_dump({"scene": {"colmap": str(colmap), "images": str(images), **scene},
-                                 "output": "out"}))
+    p.write_text(yaml.safe_dump({"scene": {"colmap": str(colmap), "images": str(images), **scene}, "output": "out"}))
     return p
 
 
 def test_help_lists_commands():
     r = runner.invoke(app, ["--help"])
     assert r.exit_code == 0
-    for c in ("run", "plan", "train-block", "validate", "inspect", "status", "eval", "view", "submit",
-              "demo", "demo-scene"):
+    for c in (
+        "run",
+        "plan",
+        "train-block",
+        "validate",
+        "inspect",
+        "status",
+        "eval",
+        "view",
+        "submit",
+        "demo",
+        "demo-scene",
+    ):
         assert c in r.output
 
 
@@ -41,7 +52,7 @@ def test_validate_and_inspect_demo(demo_scene_dir, tmp_path):
     n_img = len(list((demo_scene_dir / "images").glob("*.png")))
     assert info["images"] == info["registered_images"] == n_img
     assert info["camera_models"] == ["PINHOLE"] and info["points"] > 1000
-    assert info["exposure"].startswith("none recorded")          # the demo's PNGs carry no EXIF
+    assert info["exposure"].startswith("none recorded")  # the demo's PNGs carry no EXIF
     assert all(lo < hi for lo, hi in zip(info["bbox"]["min"], info["bbox"]["max"]))
 
 
@@ -56,7 +67,7 @@ def test_inspect_brighton():
     assert "photo exposure: EXIF, 0.80-1.56x the median" in r.output
     line = next(x for x in r.output.splitlines() if "camera response from" in x)
     shadows, mid, highlights = (float(v) for v in line.split("power ")[1].split(" / "))
-    assert highlights < mid < shadows                  # the tone curve's shoulder
+    assert highlights < mid < shadows  # the tone curve's shoulder
 
 
 def test_paths_relative_to_yaml(demo_scene_dir, tmp_path):
@@ -66,14 +77,18 @@ def test_paths_relative_to_yaml(demo_scene_dir, tmp_path):
     p = sub / "s.yaml"
     p.write_text(yaml.safe_dump({"scene": {"colmap": "../scene/sparse/0", "images": "../scene/images"}}))
     from core.config import load_config
+
     c = load_config(p)
     assert c.scene.colmap == (tmp_path / "scene" / "sparse" / "0").resolve()
 
 
 def test_unknown_key_and_negative_downscale(demo_scene_dir, tmp_path):
     p = tmp_path / "bad.yaml"
-    p.write_text(yaml.safe_dump({"scene": {"colmap": "x", "images": "y", "downscale": -2, "tset_every": 3},
-                                 "trian": {"iterations": 5}}))
+    p.write_text(
+        yaml.safe_dump(
+            {"scene": {"colmap": "x", "images": "y", "downscale": -2, "tset_every": 3}, "trian": {"iterations": 5}}
+        )
+    )
     r = runner.invoke(app, ["validate", str(p)])
     assert r.exit_code == 2
     err = r.stderr
@@ -86,16 +101,17 @@ def test_a_run_folder_written_before_a_key_was_retired_still_loads(tmp_path):
     """RUN_DIR/config.yaml lists every key of the version that wrote it: a retired key there
     is dropped with a warning naming the file and the key; any other unknown key still fails."""
     from core.config import ConfigError, load_config, save_config
+
     cfg = load_config(ROOT / "configs" / "brighton_beach.yaml")
     old = tmp_path / "run" / "config.yaml"
     save_config(cfg, old)
     data = yaml.safe_load(old.read_text())
-    data["train"]["lambda_dssim"] = 0.2                  # as versions before its removal wrote it
+    data["train"]["lambda_dssim"] = 0.2  # as versions before its removal wrote it
     old.write_text(yaml.safe_dump(data))
     with pytest.warns(UserWarning, match=r"config\.yaml: train\.lambda_dssim is no longer a setting"):
         again = load_config(old)
     assert again.model_dump() == cfg.model_dump()
-    data["train"]["lambda_dsim"] = data["train"].pop("lambda_dssim")        # a misspelling is no retired key
+    data["train"]["lambda_dsim"] = data["train"].pop("lambda_dssim")  # a misspelling is no retired key
     old.write_text(yaml.safe_dump(data))
     with pytest.raises(ConfigError, match="train.lambda_dsim"):
         load_config(old)
@@ -133,6 +149,7 @@ def test_corrupt_binary(demo_scene_dir, tmp_path):
 
 def test_empty_model(tmp_path):
     import pycolmap
+
     d = tmp_path / "empty"
     d.mkdir()
     pycolmap.Reconstruction().write(str(d))
@@ -150,6 +167,7 @@ def test_missing_model_folder(tmp_path):
 
 def test_reject_distortion_when_asked():
     from core.scene import SceneError, load_scene
+
     with pytest.raises(SceneError, match="SIMPLE_RADIAL"):
         load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", distorted="reject")
 
@@ -159,8 +177,10 @@ def test_demo_on_a_fresh_clone_writes_the_small_scene_then_runs(tmp_path, monkey
     it leaves out arrives as typer's OptionInfo (truthy), which once sent a fresh clone's demo
     into the 2,000-photo survey path and failed. The run itself is the part stubbed here (the
     pipeline is tested elsewhere); the scene is written for real."""
-    import orchestrator.cli as cli
     from typer.models import OptionInfo
+
+    import orchestrator.cli as cli
+
     (tmp_path / "configs").mkdir()
     shutil.copy(ROOT / "configs" / "demo.yaml", tmp_path / "configs" / "demo.yaml")
     monkeypatch.setattr(cli, "REPO", tmp_path)
@@ -170,7 +190,7 @@ def test_demo_on_a_fresh_clone_writes_the_small_scene_then_runs(tmp_path, monkey
     assert r.exit_code == 0, r.output
     meta = json.loads((tmp_path / ".demo" / "scene" / "demo.json").read_text())
     assert len(list((tmp_path / ".demo" / "scene" / "images").iterdir())) == 37, meta
-    (a, kw), = calls
+    ((a, kw),) = calls
     assert a[0] == tmp_path / "configs" / "demo.yaml"
     assert not any(isinstance(v, OptionInfo) for v in [*a, *kw.values()]), kw
 
@@ -181,25 +201,30 @@ def test_held_out_images_by_name(tmp_path):
     is one line naming the key, exit 2."""
     from core.config import load_config, stage_of
     from core.scene import scene_from_config
+
     cfg_path = ROOT / "configs" / "brighton_beach.yaml"
     names = ["DJI_0033.JPG", "DJI_0021.JPG"]
     cfg = load_config(cfg_path, overrides=[f"scene.test_images=[{', '.join(names)}]"])
     scene = scene_from_config(cfg, check_images=False)
     held = scene.held_out(cfg.scene)
     assert held == sorted(held) and [scene.cameras[i].name for i in held] == sorted(names)
-    every6 = scene.held_out(load_config(cfg_path).scene)              # the shipped split: test_every 6
+    every6 = scene.held_out(load_config(cfg_path).scene)  # the shipped split: test_every 6
     assert [scene.cameras[i].name for i in every6] == ["DJI_0018.JPG", "DJI_0024.JPG", "DJI_0030.JPG"]
     assert scene.held_out(load_config(cfg_path, overrides=["scene.test_images=[]"]).scene) == []
-    assert stage_of("scene.test_images") == "plan"                     # a new split redoes the work
+    assert stage_of("scene.test_images") == "plan"  # a new split redoes the work
     r = runner.invoke(app, ["validate", str(cfg_path), "--no-decode", "--set", "scene.test_images=[DJI_0027.JPG]"])
     assert r.exit_code == 0 and "held out for evaluation: 1 image (DJI_0027.JPG)" in r.output, r.output
-    bad = {"[DJI_0027.jpg]": ("scene.test_images", "'DJI_0027.jpg' not in the COLMAP model"),
-           "[DJI_0021.JPG, DJI_0021.JPG]": ("scene.test_images", "DJI_0021.JPG more than once"),
-           "[" + ", ".join(f"DJI_00{i}.JPG" for i in range(18, 36)) + "]": ("scene.test_images", "every image")}
+    bad = {
+        "[DJI_0027.jpg]": ("scene.test_images", "'DJI_0027.jpg' not in the COLMAP model"),
+        "[DJI_0021.JPG, DJI_0021.JPG]": ("scene.test_images", "DJI_0021.JPG more than once"),
+        "[" + ", ".join(f"DJI_00{i}.JPG" for i in range(18, 36)) + "]": ("scene.test_images", "every image"),
+    }
     for value, needles in bad.items():
         r = runner.invoke(app, ["validate", str(cfg_path), "--no-decode", "--set", f"scene.test_images={value}"])
         assert r.exit_code == 2 and "Traceback" not in r.output and len(r.output.strip().splitlines()) <= 3, r.output
         assert all(n in r.output for n in needles), r.output
-    out = tmp_path / "run"                                # refused when the scene loads: no run folder
-    r = runner.invoke(app, ["plan", str(cfg_path), "--set", "scene.test_images=[DJI_0027.jpg]", "--set", f"output={out}"])
+    out = tmp_path / "run"  # refused when the scene loads: no run folder
+    r = runner.invoke(
+        app, ["plan", str(cfg_path), "--set", "scene.test_images=[DJI_0027.jpg]", "--set", f"output={out}"]
+    )
     assert r.exit_code == 2 and "scene.test_images" in r.output and not out.exists(), r.output

@@ -1,14 +1,14 @@
 """One device through the worker, checkpoints across devices, actor placement (Ray's logical
 GPUs on a CPU machine) and the clear error for `train.device: cuda` without a GPU."""
+
 import json
 import subprocess
 import sys
-import textwrap
 
 import pytest
 import torch
-
 from conftest import ROOT, write_config
+
 from orchestrator.placement import PlacementError, plan_placement, wait_for_gpus
 
 CUDA = torch.cuda.is_available()
@@ -17,6 +17,7 @@ DEVICES = ["cpu"] + (["cuda"] if CUDA else [])
 
 def cfg_with(tmp_path, tiny_scene, **over):
     from core.config import load_config
+
     return load_config(write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run", **over))
 
 
@@ -38,9 +39,20 @@ def test_checkpoint_round_trip_across_devices(tiny_scene, tmp_path, first, secon
     from orchestrator.stages import stage_plan
     from worker.checkpoint import load
     from worker.train import train_block
-    cfg = cfg_with(tmp_path, tiny_scene, train={"iterations": 30, "checkpoint_every": 15, "n_offsets": 4,
-                                               "densify_every": 10, "densify_from": 0.1, "multiview_from": 0.5,
-                                               "device": first})
+
+    cfg = cfg_with(
+        tmp_path,
+        tiny_scene,
+        train={
+            "iterations": 30,
+            "checkpoint_every": 15,
+            "n_offsets": 4,
+            "densify_every": 10,
+            "densify_from": 0.1,
+            "multiview_from": 0.5,
+            "device": first,
+        },
+    )
     scene = scene_from_config(cfg)
     stage_plan(cfg, scene, cfg.output, quiet=True)
     torch.set_num_threads(1)
@@ -51,7 +63,7 @@ def test_checkpoint_round_trip_across_devices(tiny_scene, tmp_path, first, secon
     assert all_cpu(load(b / "ckpt.pt")), "checkpoints hold CPU tensors"
     assert ck["model"]["xyz"].device.type == second
     cfg2 = cfg.model_copy(deep=True)
-    cfg2.train.device = second                 # the device is not part of the training's identity
+    cfg2.train.device = second  # the device is not part of the training's identity
     cfg2.train.threads = 1
     rb = train_block(cfg.output / "plan", 0, scene, cfg2, b, device=torch.device(second))
     assert rb["resumed_from"] == 15 and rb["device"].startswith(second)
@@ -67,9 +79,20 @@ def test_worker_state_lives_on_the_device(tiny_scene, tmp_path):
     from core.scene import scene_from_config
     from orchestrator.stages import stage_plan
     from worker.train import BlockTrainer
+
     dev = torch.device("cuda" if CUDA else "cpu")
-    cfg = cfg_with(tmp_path, tiny_scene, train={"iterations": 20, "n_offsets": 4, "densify_every": 5,
-                                               "densify_from": 0.1, "local_from": 0.2, "multiview_from": 0.2})
+    cfg = cfg_with(
+        tmp_path,
+        tiny_scene,
+        train={
+            "iterations": 20,
+            "n_offsets": 4,
+            "densify_every": 5,
+            "densify_from": 0.1,
+            "local_from": 0.2,
+            "multiview_from": 0.2,
+        },
+    )
     scene = scene_from_config(cfg)
     stage_plan(cfg, scene, cfg.output, quiet=True)
     t = BlockTrainer(cfg.output / "plan", 0, scene, cfg, tmp_path / "blk", device=dev)
@@ -77,7 +100,7 @@ def test_worker_state_lives_on_the_device(tiny_scene, tmp_path):
     for it in range(20):
         seen.update(t.step(it))
     assert all(v.device.type == dev.type for v in seen.values())
-    assert {"ncc", "geo", "local"} <= set(seen)           # the multi-view and local losses ran
+    assert {"ncc", "geo", "local"} <= set(seen)  # the multi-view and local losses ran
     assert all(p.device.type == dev.type for p in t.model.parameters())
     assert t.model.xyz.device.type == dev.type and t.stats.grad.device.type == dev.type
     for st in t.opt.state.values():
@@ -87,8 +110,9 @@ def test_worker_state_lives_on_the_device(tiny_scene, tmp_path):
 def test_actor_device_rule():
     from orchestrator.worker_actor import actor_device
     from worker.device import DeviceError
-    assert actor_device("auto", ["3"], True) == torch.device("cuda", 0)   # Ray maps the actor's GPU to cuda:0
-    assert actor_device("auto", ["3"], False).type == "cpu"             # logical GPU, no CUDA: the truth is cpu
+
+    assert actor_device("auto", ["3"], True) == torch.device("cuda", 0)  # Ray maps the actor's GPU to cuda:0
+    assert actor_device("auto", ["3"], False).type == "cpu"  # logical GPU, no CUDA: the truth is cpu
     assert actor_device("cpu", ["0"], True).type == "cpu"
     with pytest.raises(DeviceError, match="train.device"):
         actor_device("cuda", ["0"], False)
@@ -98,6 +122,7 @@ def test_actor_device_rule():
 
 def test_resolve_device_cuda_without_gpu_is_an_error():
     from worker.device import DeviceError, resolve_device
+
     if CUDA:
         assert resolve_device("cuda").type == "cuda"
     else:
@@ -116,8 +141,8 @@ def test_placement_sizes(tiny_scene, tmp_path):
     assert p.kind == "cpu" and p.actors == 8 and p.options == {"num_cpus": 2}
     cfg.cluster.cpus_per_worker = 1
     one = plan_placement(cfg, {"CPU": 2}, n_blocks=1, node_cpus=[2])
-    assert one.actors == 1 and one.threads == 2          # one block on 2 cores trains with 2 threads
-    assert plan_placement(cfg, {"CPU": 4}, n_blocks=1, node_cpus=[2, 2]).threads == 1   # no node has 4
+    assert one.actors == 1 and one.threads == 2  # one block on 2 cores trains with 2 threads
+    assert plan_placement(cfg, {"CPU": 4}, n_blocks=1, node_cpus=[2, 2]).threads == 1  # no node has 4
     cfg.train.device = "cuda"
     with pytest.raises(PlacementError, match="train.device"):
         plan_placement(cfg, {"CPU": 8}, n_blocks=2)
@@ -128,14 +153,26 @@ def test_wait_for_gpus_polls_until_they_join(tiny_scene, tmp_path):
     clock = [0.0]
     seen = iter([{"CPU": 4}, {"CPU": 4}, {"CPU": 12, "GPU": 1}, {"CPU": 20, "GPU": 2}])
     said = []
-    res = wait_for_gpus(cfg, lambda: next(seen), said.append, joined=True,
-                        sleep=lambda s: clock.__setitem__(0, clock[0] + s), clock=lambda: clock[0])
+    res = wait_for_gpus(
+        cfg,
+        lambda: next(seen),
+        said.append,
+        joined=True,
+        sleep=lambda s: clock.__setitem__(0, clock[0] + s),
+        clock=lambda: clock[0],
+    )
     assert res["GPU"] == 2 and said and "0 of 2" in said[0] and "cluster.expect_gpus" in said[0]
     # a local cluster never waits; a joined one gives up at the deadline
     assert wait_for_gpus(cfg, lambda: {"CPU": 2}, said.append, joined=False) == {"CPU": 2}
     clock[0] = 0.0
-    res = wait_for_gpus(cfg, lambda: {"CPU": 2}, said.append, joined=True,
-                        sleep=lambda s: clock.__setitem__(0, clock[0] + s), clock=lambda: clock[0])
+    res = wait_for_gpus(
+        cfg,
+        lambda: {"CPU": 2},
+        said.append,
+        joined=True,
+        sleep=lambda s: clock.__setitem__(0, clock[0] + s),
+        clock=lambda: clock[0],
+    )
     assert res == {"CPU": 2} and clock[0] >= 60
 
 
@@ -152,9 +189,9 @@ def test_logical_gpus_one_actor_each_and_the_journal_tells_the_truth(tiny_scene,
     """ray.init(num_gpus=2) on a CPU machine: two GPU actors, each with the CUDA_VISIBLE_DEVICES
     Ray gave it; without CUDA in torch they train on the CPU and the journal says so."""
     from orchestrator.journal import read_events
+
     cfgp = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run", train={"iterations": 20})
-    r = subprocess.run([sys.executable, "-c", SCRIPT, str(cfgp)], cwd=ROOT, capture_output=True, text=True,
-                       timeout=600)
+    r = subprocess.run([sys.executable, "-c", SCRIPT, str(cfgp)], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     ev = read_events(tmp_path / "run")
     actors = [e for e in ev if e["event"] == "actors"]
@@ -173,9 +210,14 @@ def test_logical_gpus_one_actor_each_and_the_journal_tells_the_truth(tiny_scene,
 @pytest.mark.skipif(CUDA, reason="needs a machine without CUDA")
 def test_cuda_without_gpu_exits_2_naming_the_setting(tiny_scene, tmp_path):
     cfgp = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run", train={"device": "cuda"})
-    r = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(cfgp), "-q"], cwd=ROOT,
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "orchestrator.cli", "run", str(cfgp), "-q"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     lines = [l for l in r.stderr.splitlines() if l.strip()]
     assert r.returncode == 2 and len(lines) == 1 and "train.device" in lines[0], r.stderr
-    assert not (tmp_path / "run" / "plan").exists()          # before any work
+    assert not (tmp_path / "run" / "plan").exists()  # before any work
     assert not (tmp_path / "run" / "blocks").exists()

@@ -1,15 +1,14 @@
 """Container images and cluster manifests: they parse, carry what a cluster needs, install
 exactly the project's declared packages, and pass the linters."""
+
 import re
-import shutil
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
+import tomllib
 import yaml
-
 from conftest import ROOT
 
 D = ROOT / "docker"
@@ -93,10 +92,23 @@ def test_linters():
     yl = BIN / "yamllint"
     if not hl.exists() or not yl.exists():
         pytest.skip("hadolint/yamllint not installed (pip install -e '.[dev]')")
-    r = subprocess.run([str(hl), "--config", str(D / "hadolint.yaml"), str(D / "Dockerfile.cpu"),
-                        str(D / "Dockerfile.cuda")], capture_output=True, text=True)
+    r = subprocess.run(
+        [str(hl), "--config", str(D / "hadolint.yaml"), str(D / "Dockerfile.cpu"), str(D / "Dockerfile.cuda")],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
-    r = subprocess.run([str(yl), "-s", "-c", str(D / "yamllint.yaml"), str(D / "kuberay-cluster.yaml"),
-                        str(D / "ray-cluster.yaml"), *map(str, (ROOT / "configs").glob("*.yaml"))],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            str(yl),
+            "-s",
+            "-c",
+            str(D / "yamllint.yaml"),
+            str(D / "kuberay-cluster.yaml"),
+            str(D / "ray-cluster.yaml"),
+            *map(str, (ROOT / "configs").glob("*.yaml")),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stdout + r.stderr

@@ -1,6 +1,7 @@
 """Export conventions a splat viewer depends on: the SH basis (against gsplat's own PyTorch
 reference), the PLY's f_rest layout (as 3DGS's loader reshapes it), and the SH fit recovering a
 known view-dependent colour."""
+
 import numpy as np
 import pytest
 import torch
@@ -9,7 +10,9 @@ import torch
 @pytest.mark.parametrize("degree", [0, 1, 2, 3])
 def test_sh_basis_matches_gsplat_reference(degree):
     from gsplat.cuda._torch_impl import _spherical_harmonics
+
     from merger.sh import eval_sh, n_coeffs
+
     g = torch.Generator().manual_seed(degree)
     dirs = torch.randn(500, 3, generator=g, dtype=torch.float64) * 3
     coeffs = torch.randn(500, n_coeffs(degree), 3, generator=g, dtype=torch.float64)
@@ -21,11 +24,17 @@ def test_ply_sh_layout_is_what_3dgs_loads(tmp_path):
     """3DGS's loader: f_dc_0..2 is band 0; f_rest_* sorted by index, reshaped (N, 3, B-1): all
     red coefficients first. Read here by property name from the raw file, as it does."""
     from merger.ply import read_ply, write_ply
+
     rng = np.random.default_rng(0)
     N, B = 7, 16
     sh = rng.normal(size=(N, B, 3))
-    g = {"means": rng.normal(size=(N, 3)), "quats": np.tile([1.0, 0, 0, 0], (N, 1)),
-         "scales": np.full((N, 3), 0.1), "opacities": np.full(N, 0.5), "sh": sh}
+    g = {
+        "means": rng.normal(size=(N, 3)),
+        "quats": np.tile([1.0, 0, 0, 0], (N, 1)),
+        "scales": np.full((N, 3), 0.1),
+        "opacities": np.full(N, 0.5),
+        "sh": sh,
+    }
     write_ply(tmp_path / "a.ply", g)
     raw = (tmp_path / "a.ply").read_bytes()
     end = raw.index(b"end_header\n") + len(b"end_header\n")
@@ -43,11 +52,18 @@ def test_ply_background_comment_is_skipped_by_ply_readers(tmp_path):
     """The model's background travels as a header comment: Open3D's PLY reader (rply) still
     reads every Gaussian where it lies, and ours gives the colour back."""
     import open3d as o3d
+
     from merger.ply import read_ply, write_ply
+
     rng = np.random.default_rng(1)
-    g = {"means": rng.normal(size=(5, 3)), "quats": np.tile([1.0, 0, 0, 0], (5, 1)),
-         "scales": np.full((5, 3), 0.1), "opacities": np.full(5, 0.5), "colors": np.full((5, 3), 0.3),
-         "background": np.array([0.25, 0.5, 0.75])}
+    g = {
+        "means": rng.normal(size=(5, 3)),
+        "quats": np.tile([1.0, 0, 0, 0], (5, 1)),
+        "scales": np.full((5, 3), 0.1),
+        "opacities": np.full(5, 0.5),
+        "colors": np.full((5, 3), 0.3),
+        "background": np.array([0.25, 0.5, 0.75]),
+    }
     write_ply(tmp_path / "a.ply", g)
     head = (tmp_path / "a.ply").read_bytes()[:400].decode(errors="ignore")
     assert "comment background 0.2500 0.5000 0.7500" in head
@@ -61,14 +77,16 @@ def test_ply_background_comment_is_skipped_by_ply_readers(tmp_path):
 
 class _ToyModel:
     """One anchor, two offsets, colour a known degree-1 function of the view direction."""
+
     n_offsets = 2
 
     def __init__(self, true_sh):
         self.xyz = torch.zeros(1, 3)
-        self.true = true_sh                                  # [2, 4, 3]
+        self.true = true_sh  # [2, 4, 3]
 
     def view_colors(self, idx, cam_center):
         from merger.sh import eval_sh
+
         d = (self.xyz[idx] - cam_center).expand(len(idx), 3)
         return torch.stack([eval_sh(self.true[k][None].expand(len(idx), -1, -1), d) for k in range(2)], 1)
 
@@ -76,16 +94,18 @@ class _ToyModel:
 def test_sh_fit_recovers_a_view_dependent_colour():
     from merger.export import Camera, fit_sh
     from merger.sh import eval_sh
+
     g = torch.Generator().manual_seed(1)
     true = torch.randn(2, 4, 3, generator=g) * 0.1
     true[:, 0] = 0.2
     m = _ToyModel(true)
     cams = []
-    for k in range(24):                                   # cameras on a cone above the anchor
+    for k in range(24):  # cameras on a cone above the anchor
         a = 2 * np.pi * k / 24
         c = torch.tensor([10 * np.cos(a), 10 * np.sin(a), 15.0 + 3 * np.sin(3 * a)], dtype=torch.float32)
         cams.append(Camera(c, torch.eye(4), torch.eye(3), 1, 1))
     import merger.export as ex
+
     see_all = lambda xyz, cam: torch.ones(len(xyz), dtype=torch.bool)
     orig, ex._sees = ex._sees, see_all
     try:
@@ -106,17 +126,19 @@ def test_mesh_metrics_score_walls_and_roofs_apart():
     """A box on the ground as ground truth; a reconstruction with roof and ground but no walls:
     the flat faces are recalled, the walls are not, and the overall figure hides it."""
     import open3d as o3d
+
     from merger.evaluate import face_classes, mesh_metrics
+
     ground = o3d.geometry.TriangleMesh.create_box(40, 40, 0.01).translate((-20, -20, -0.01))
     box = o3d.geometry.TriangleMesh.create_box(10, 10, 10).translate((-5, -5, 0))
     gt = ground + box
     cls = face_classes(box)
-    assert (cls == 0).sum() == 8 and (cls == 1).sum() == 4           # 4 walls, top and bottom
+    assert (cls == 0).sum() == 8 and (cls == 1).sum() == 4  # 4 walls, top and bottom
     roof = o3d.geometry.TriangleMesh.create_box(10, 10, 0.01).translate((-5, -5, 10))
     pred = ground + roof
     m = mesh_metrics(pred, gt, np.array([-19.0, -19, -1]), np.array([19.0, 19, 11]), n=20000)
     assert m["n_gt_walls"] > 1000 and m["n_gt_flat"] > 1000
-    assert m["recall@tau_walls"] < 0.15                            # only samples at the edges
+    assert m["recall@tau_walls"] < 0.15  # only samples at the edges
     assert m["recall@tau_flat"] > 0.9 and m["precision@tau_flat"] > 0.9
     assert m["recall@tau"] > m["recall@tau_walls"] + 0.5
     full = mesh_metrics(gt, gt, np.array([-19.0, -19, -1]), np.array([19.0, 19, 11]), n=20000)

@@ -1,5 +1,6 @@
 """Photo exposures from EXIF (`core.exposure`): read as the camera recorded them, relative to the
 survey's median, and applied to every render of a photo's view, never to what the scene learns."""
+
 from dataclasses import replace
 from pathlib import Path
 
@@ -16,18 +17,25 @@ BRIGHTON = Path(__file__).parent / "data" / "brighton_beach"
 
 def _jpeg(path: Path, time=None, f=None, iso=None) -> Path:
     e = Image.Exif()
-    tags = {EXPOSURE_TIME: None if time is None else IFDRational(*time), F_NUMBER: None if f is None else IFDRational(f),
-            ISO: iso}
+    tags = {
+        EXPOSURE_TIME: None if time is None else IFDRational(*time),
+        F_NUMBER: None if f is None else IFDRational(f),
+        ISO: iso,
+    }
     e.get_ifd(EXIF_IFD).update({k: v for k, v in tags.items() if v is not None})
     Image.fromarray(np.full((8, 8, 3), 128, np.uint8)).save(path, exif=e)
     return path
 
 
 def test_exposure_is_time_times_iso_over_f_number_squared_relative_to_the_median(tmp_path, recwarn):
-    p = [_jpeg(tmp_path / "a.jpg", (1, 100), 2.8, 100), _jpeg(tmp_path / "b.jpg", (1, 200), 2.8, 100),
-         _jpeg(tmp_path / "c.jpg", (1, 100), 2.8, 200), _jpeg(tmp_path / "d.jpg", (1, 100), 5.6, 100),
-         _jpeg(tmp_path / "b2.jpg", (1, 200), 2.8, 100)]
-    assert np.allclose(relative_exposures(p), [2, 1, 4, 0.5, 1])    # median: 1/200 s at f/2.8, ISO 100
+    p = [
+        _jpeg(tmp_path / "a.jpg", (1, 100), 2.8, 100),
+        _jpeg(tmp_path / "b.jpg", (1, 200), 2.8, 100),
+        _jpeg(tmp_path / "c.jpg", (1, 100), 2.8, 200),
+        _jpeg(tmp_path / "d.jpg", (1, 100), 5.6, 100),
+        _jpeg(tmp_path / "b2.jpg", (1, 200), 2.8, 100),
+    ]
+    assert np.allclose(relative_exposures(p), [2, 1, 4, 0.5, 1])  # median: 1/200 s at f/2.8, ISO 100
     # a factor some photo does not record is left out for all: the times still compare
     q = p[:2] + [_jpeg(tmp_path / "e.jpg", (1, 50), 2.8, None)]
     assert np.allclose(relative_exposures(q), [1, 0.5, 2])
@@ -45,7 +53,9 @@ def test_brighton_photos_are_as_bright_as_their_recorded_exposure_says():
     the SfM points two photos share come out brighter in the one exposed longer, in proportion.
     Swapped or misread exposures would not line up."""
     import cv2
+
     from core.scene import load_scene
+
     s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=2)
     g = np.array([s.gain(i) for i in range(len(s.cameras))])
     with Image.open(BRIGHTON / "images" / "DJI_0023.JPG") as a, Image.open(BRIGHTON / "images" / "DJI_0024.JPG") as b:
@@ -58,7 +68,9 @@ def test_brighton_photos_are_as_bright_as_their_recorded_exposure_says():
         img = cv2.blur(s.image(i), (5, 5)).mean(-1)
         sel = s.track_cams == i
         xy = np.clip(s.track_xy[sel].round().astype(int), 0, [s.cameras[i].width - 1, s.cameras[i].height - 1])
-        luma.append(dict(zip(np.repeat(np.arange(len(s.points)), np.diff(s.track_offsets))[sel], img[xy[:, 1], xy[:, 0]])))
+        luma.append(
+            dict(zip(np.repeat(np.arange(len(s.points)), np.diff(s.track_offsets))[sel], img[xy[:, 1], xy[:, 0]]))
+        )
     xs, ys = [], []
     for i in range(len(luma)):
         for j in range(i + 1, len(luma)):
@@ -79,12 +91,15 @@ def test_renders_are_at_each_photos_exposure_and_the_mesh_is_coloured_at_the_sur
     the camera response the plan fitted (`exif`); the mesh's colour frames stay at the survey's
     exposure."""
     import shutil
+
+    from conftest import write_config
+
     from core.config import load_config
     from core.scene import scene_from_config
-    from conftest import write_config
     from merger.merge import Merged
     from orchestrator.stages import render_frames, stage_plan
-    from worker.train import level_fn, load_block_model, render_view, train_block, plan_views
+    from worker.train import level_fn, load_block_model, plan_views, render_view, train_block
+
     d = tmp_path / "scene"
     shutil.copytree(tiny_scene, d)
     for k, p in enumerate(sorted((d / "images").iterdir())):
@@ -93,15 +108,21 @@ def test_renders_are_at_each_photos_exposure_and_the_mesh_is_coloured_at_the_sur
             e = Image.Exif()
             e.get_ifd(EXIF_IFD)[EXPOSURE_TIME] = IFDRational(1, 100 * (1 + k % 2))
             im.save(p, exif=e.tobytes())
-    cfg = load_config(write_config(tmp_path / "s.yaml", d, tmp_path / "run", train={"iterations": 5, "n_offsets": 4}),
-                      [f"scene.exposure={setting}"])
+    cfg = load_config(
+        write_config(tmp_path / "s.yaml", d, tmp_path / "run", train={"iterations": 5, "n_offsets": 4}),
+        [f"scene.exposure={setting}"],
+    )
     scene = scene_from_config(cfg)
     plan = stage_plan(cfg, scene, cfg.output, quiet=True)
     r = plan.tone()
     assert (r is None) == (setting == "linear")
-    at = (lambda img: 0.5 * img) if r is None else (lambda img: torch.from_numpy(r.at_exposure(img.numpy(), 0.5)).float())
+    at = (
+        (lambda img: 0.5 * img)
+        if r is None
+        else (lambda img: torch.from_numpy(r.at_exposure(img.numpy(), 0.5)).float())
+    )
     v0, v1 = plan_views(scene, plan, [0, 1])
-    assert (v0.gain, v1.gain) == (1.0, 0.5)                # 7 photos at 1/100 s (the median), 6 at 1/200
+    assert (v0.gain, v1.gain) == (1.0, 0.5)  # 7 photos at 1/100 s (the median), 6 at 1/200
     train_block(cfg.output / "plan", 0, scene, cfg, cfg.output / "blocks" / "0")
     model, _ = load_block_model(cfg.output / "blocks" / "0", cfg)
     bg = torch.tensor([0.2, 0.4, 0.6])
@@ -119,12 +140,18 @@ def test_renders_are_at_each_photos_exposure_and_the_mesh_is_coloured_at_the_sur
 
 def test_scene_exposure_ignore_leaves_every_gain_at_one(tmp_path):
     """`ignore`, and YAML's `off` / `false` (which YAML 1.1 reads as a boolean), switch it off."""
+    from conftest import write_config
+
     from core.config import load_config
     from core.scene import scene_from_config
-    from conftest import write_config
+
     for setting, varies in (("exif", True), ("ignore", False), (False, False), (True, True)):
-        cfgp = write_config(tmp_path / f"{setting}.yaml", BRIGHTON, tmp_path / "run", scene={"downscale": 2,
-                            "exposure": setting, "gt_mesh": None})
+        cfgp = write_config(
+            tmp_path / f"{setting}.yaml",
+            BRIGHTON,
+            tmp_path / "run",
+            scene={"downscale": 2, "exposure": setting, "gt_mesh": None},
+        )
         s = scene_from_config(load_config(cfgp), check_images=False)
         g = np.array([s.gain(i) for i in range(len(s.cameras))])
         assert (g.max() / g.min() > 1.5) == varies and (np.all(g == 1) != varies)
@@ -137,9 +164,10 @@ def test_background_and_ground_backdrop_hold_the_photos_at_the_surveys_exposure(
     """What renders show behind the model is built from the photos divided by their exposure
     (renders multiply it back): a photo exposed twice as long gives the same backdrop, and the
     mean colour of photos at 0.5x, 1x and 2x is the scene's."""
+    from test_backdrop import _Flat, _smooth_photo
+
     from core.scene import background_colour
     from merger.backdrop import build_backdrop
-    from test_backdrop import _Flat, _smooth_photo
     from worker.train import aligned_views
 
     class Exposed(_Flat):
@@ -159,14 +187,18 @@ def test_background_and_ground_backdrop_hold_the_photos_at_the_surveys_exposure(
         assert np.abs(img[inner] - photo[inner]).max() < 0.03
     # through a camera response: the photo exposed 1.6x as the camera shows it, taken back
     from core.exposure import fit_response
+
     r = fit_response(*_camera_pairs(np.random.default_rng(4), points=1500)[:3])
     s = Exposed(photo, 1.0)
     s._photo, s.g = r.at_exposure(photo, 1.6).astype(np.float32), 1.6
     for resp, tol in ((r, 0.01), (None, None)):
-        img = build_backdrop(s, np.eye(4), [0], sky, texel_px=2.0, response=resp).image(
-            aligned_views(s, np.eye(4), [0])[0]).numpy()
+        img = (
+            build_backdrop(s, np.eye(4), [0], sky, texel_px=2.0, response=resp)
+            .image(aligned_views(s, np.eye(4), [0])[0])
+            .numpy()
+        )
         err = np.abs(img[inner] - photo[inner]).max()
-        assert err < tol if tol else err > 0.02         # divided by 1.6 instead: 0.038 off
+        assert err < tol if tol else err > 0.02  # divided by 1.6 instead: 0.038 off
 
     class Photos:
         gains = (0.5, 1.0, 2.0)
@@ -179,9 +211,12 @@ def test_background_and_ground_backdrop_hold_the_photos_at_the_surveys_exposure(
 
         def gain(self, i):
             return self.gains[i]
+
     assert np.allclose(background_colour("photos", Photos(), [0, 1, 2]), 60 / 255, atol=1e-3)
     p = Photos()
-    p.image_u8 = lambda i: np.full((4, 4, 3), round(255 * float(r.at_exposure(np.full(3, 0.3), p.gains[i])[0])), np.uint8)
+    p.image_u8 = lambda i: np.full(
+        (4, 4, 3), round(255 * float(r.at_exposure(np.full(3, 0.3), p.gains[i])[0])), np.uint8
+    )
     assert np.allclose(background_colour("photos", p, [0, 1, 2], response=r), 0.3, atol=3e-3)
 
 
@@ -209,6 +244,7 @@ def test_camera_response_is_recovered_from_pairs_and_maps_back_exactly():
     exposure as the camera does (within 0.01, where a straight line errs by 0.1-0.2), reports
     highlights moving less than shadows, and `to_median` undoes `at_exposure`."""
     from core.exposure import fit_response
+
     a, b, d, f, finv = _camera_pairs(np.random.default_rng(0))
     r = fit_response(a, b, d)
     c = np.linspace(0.1, 0.8, 15)[:, None].repeat(3, 1)
@@ -217,9 +253,9 @@ def test_camera_response_is_recovered_from_pairs_and_maps_back_exactly():
         assert np.abs(r.at_exposure(c, g) - true).max() < 0.01 < 0.09 < np.abs(c * g - true).max()
         assert np.allclose(r.to_median(r.at_exposure(c, g), g), c, atol=1e-9)
     s = r.slope.mean(0)
-    assert s[2] > 0.9 and s[-3] < 0.6               # 0.1 moves with the exposure, 0.8 about half as far
+    assert s[2] > 0.9 and s[-3] < 0.6  # 0.1 moves with the exposure, 0.8 about half as far
     assert np.array_equal(r.at_exposure(c, 1.0), c)
-    assert fit_response(a[:50], b[:50], d[:50]) is None          # too few pairs: one factor per photo
+    assert fit_response(a[:50], b[:50], d[:50]) is None  # too few pairs: one factor per photo
 
 
 def test_render_side_response_matches_the_reference_and_has_true_gradients():
@@ -227,6 +263,7 @@ def test_render_side_response_matches_the_reference_and_has_true_gradients():
     (numpy), past both ends of the knots too, and its gradient against finite differences."""
     from core.exposure import fit_response
     from worker.tone import Tone, expose
+
     a, b, d, *_ = _camera_pairs(np.random.default_rng(1), points=1500)
     r = fit_response(a, b, d)
     img = np.random.default_rng(2).uniform(0.0, 1.2, (9, 7, 3))
@@ -246,13 +283,14 @@ def test_brighton_response_from_the_training_tracks_predicts_the_held_out_photos
     from bench.real_response import pair_errors, through
     from core.exposure import response_from_tracks
     from core.scene import load_scene
+
     s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=2)
     test = s.test_indices(6)
     r = response_from_tracks(s, test)
     assert r is not None and r.pairs > 5000
     assert r.slope.mean(0)[-3] < 0.8 < r.slope.mean(0)[2]
-    few = response_from_tracks(s, test, max_photos=8, window=4)      # two runs of 4 photos
+    few = response_from_tracks(s, test, max_photos=8, window=4)  # two runs of 4 photos
     assert 1000 < few.pairs < r.pairs / 2 and few.slope.mean(0)[-3] < 0.8 < few.slope.mean(0)[2]
     e = pair_errors(s, test, {"linear": lambda c, gi, gt: c * gt / gi, "curve": through(r)})
     assert len(e["linear"]) > 1500
-    assert np.median(e["curve"]) < 0.8 * np.median(e["linear"])          # 0.044 against 0.080
+    assert np.median(e["curve"]) < 0.8 * np.median(e["linear"])  # 0.044 against 0.080

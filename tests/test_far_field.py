@@ -1,5 +1,6 @@
 """Far field (worker.ground): oblique photos show sky and the horizon, which no anchor can explain.
 Training leaves those pixels out like masked ones; the merged model shows the backdrop's sky."""
+
 import shutil
 
 import cv2
@@ -13,7 +14,9 @@ def low_oblique_scene(tmp_path_factory):
     """The tiny demo district at twice its photo size, with its oblique ring flown low (4 m): their
     upper rows are sky."""
     from conftest import TINY
+
     from core.demo_scene import DemoSpec, write_demo_scene
+
     d = tmp_path_factory.mktemp("low") / "scene"
     write_demo_scene(d, DemoSpec(**{**TINY, "width": 128, "height": 96, "focal": 100.0, "oblique_altitude": 4.0}))
     return d
@@ -21,14 +24,29 @@ def low_oblique_scene(tmp_path_factory):
 
 def _trainer(scene_dir, run, **train):
     from conftest import write_config
+
     from core.config import load_config
     from core.scene import scene_from_config
     from orchestrator.stages import stage_plan
     from worker.train import BlockTrainer
-    cfg = load_config(write_config(run.parent / f"{run.name}.yaml", scene_dir, run, scene={"test_every": 0},
-                                   partition={"cells": [1, 1]},
-                                   train={"iterations": 8, "local_from": 0.0, "multiview_from": 0.0,
-                                          "flatten_from": 0.0, "threads": 1, **train}))
+
+    cfg = load_config(
+        write_config(
+            run.parent / f"{run.name}.yaml",
+            scene_dir,
+            run,
+            scene={"test_every": 0},
+            partition={"cells": [1, 1]},
+            train={
+                "iterations": 8,
+                "local_from": 0.0,
+                "multiview_from": 0.0,
+                "flatten_from": 0.0,
+                "threads": 1,
+                **train,
+            },
+        )
+    )
     scene = scene_from_config(cfg)
     stage_plan(cfg, scene, run, quiet=True)
     return BlockTrainer(run / "plan", 0, scene, cfg, run / "blocks" / "0")
@@ -43,15 +61,15 @@ def test_far_pixels_are_the_photos_sky_and_leave_training(low_oblique_scene, tmp
     t = _trainer(low_oblique_scene, tmp_path / "a", skip_far_field=True)
     far = {v.index: t.far_field(v.index) for v in t.views}
     oblique = [i for i, f in far.items() if f is not None]
-    assert oblique and len(oblique) < len(far)                        # the obliques, not the nadir grid
+    assert oblique and len(oblique) < len(far)  # the obliques, not the nadir grid
     sky = []
     for i in oblique:
         f = far[i].numpy()
         assert 0.002 < f.mean() < 0.6
         photo = t.scene.image(i)
         grey = np.median(photo[f], 0)
-        assert np.ptp(grey) < 0.01                                     # the demo's grey sky
-        sky.append(np.abs(photo[f] - grey).max(-1) < 0.02)             # (its exposure varies per photo)
+        assert np.ptp(grey) < 0.01  # the demo's grey sky
+        sky.append(np.abs(photo[f] - grey).max(-1) < 0.02)  # (its exposure varies per photo)
         m = t.mask(i)[..., 0].numpy()
         np.testing.assert_array_equal(m, (~f).astype(np.float32))
     assert np.concatenate(sky).mean() > 0.85
@@ -88,13 +106,16 @@ def test_far_pixels_of_a_camera_looking_at_the_horizon():
     heights (5.7 degrees down); steeper down they are ground."""
     from worker.ground import far_pixels
     from worker.train import View
+
     H, W, f = 61, 41, 20.0
     K = torch.tensor([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
-    R = torch.tensor([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])           # looking north, level: row 30 = horizon
+    R = torch.tensor([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # looking north, level: row 30 = horizon
     c = torch.tensor([0, 0, 10.0])
-    vm = torch.eye(4); vm[:3, :3] = R; vm[:3, 3] = -R @ c
+    vm = torch.eye(4)
+    vm[:3, :3] = R
+    vm[:3, 3] = -R @ c
     far = far_pixels(View(0, vm, K, c, W, H), height=0.0)[:, W // 2]
-    el = -torch.rad2deg(torch.atan((torch.arange(H) + 0.5 - H / 2) / f))   # each row's elevation
+    el = -torch.rad2deg(torch.atan((torch.arange(H) + 0.5 - H / 2) / f))  # each row's elevation
     assert far[el > 0].all()
     assert far[(el < 0) & (el > -5.5)].all()
     assert not far[el < -5.9].any()

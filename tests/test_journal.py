@@ -1,4 +1,5 @@
 """The MCAP journal survives a killed writer; `status` reads truncated files."""
+
 import json
 import os
 import subprocess
@@ -27,24 +28,29 @@ def test_killed_writer_loses_at_most_the_last_event(tmp_path):
     # a new process gets a new file rather than appending to the crashed one
     j = Journal.open_new(tmp_path)
     assert j.path.name == "journal-1.mcap"
-    j.log("done", block=0, test_psnr=30.0); j.close()
+    j.log("done", block=0, test_psnr=30.0)
+    j.close()
     assert len(journal_files(tmp_path)) == 2
 
 
 def test_truncated_file_and_status(tmp_path):
     j = Journal.open_new(tmp_path)
-    j.log("stage_started", stage="plan"); j.log("stage_done", stage="plan", seconds=1.5)
-    j.log("started", block=0, host="h", device="cpu"); j.log("progress", block=0, iteration=10, total=20, psnr=21.0)
+    j.log("stage_started", stage="plan")
+    j.log("stage_done", stage="plan", seconds=1.5)
+    j.log("started", block=0, host="h", device="cpu")
+    j.log("progress", block=0, iteration=10, total=20, psnr=21.0)
     j.log("started", block=1, host="h", device="cpu")
     j._f.flush()
     size = os.path.getsize(j.path)
-    os.truncate(j.path, size - 10)                  # the last event is cut in half
+    os.truncate(j.path, size - 10)  # the last event is cut in half
     w = Journal.open_new(tmp_path / "blocks" / "1")
-    w.log("failed", block=1, error="OOM"); w.close()
+    w.log("failed", block=1, error="OOM")
+    w.close()
     ev = read_events(tmp_path)
     assert [e["event"] for e in ev].count("started") == 1
     from core.lock import RunLock
-    with RunLock(tmp_path, "run"):                  # an operator is alive: the block is running
+
+    with RunLock(tmp_path, "run"):  # an operator is alive: the block is running
         r = CliRunner().invoke(app, ["status", str(tmp_path), "--json"])
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)

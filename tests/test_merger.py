@@ -1,13 +1,12 @@
 """Merger: exact union of core anchors, PLY export that renders like the model, tiled TSDF equal
 to the single-grid result, and bad inputs that leave the old merge intact."""
+
 import dataclasses
-import json
 import shutil
 
 import numpy as np
 import pytest
 import torch
-
 from conftest import write_config
 
 
@@ -17,9 +16,14 @@ def trained(tiny_scene, tmp_path_factory):
     from core.scene import scene_from_config
     from orchestrator.stages import stage_plan
     from worker.train import train_block
+
     tmp = tmp_path_factory.mktemp("merge")
-    cfgp = write_config(tmp / "s.yaml", tiny_scene, tmp / "run",
-                        train={"iterations": 120, "densify_every": 20, "densify_from": 0.2, "multiview_from": 0.9})
+    cfgp = write_config(
+        tmp / "s.yaml",
+        tiny_scene,
+        tmp / "run",
+        train={"iterations": 120, "densify_every": 20, "densify_from": 0.2, "multiview_from": 0.9},
+    )
     cfg = load_config(cfgp)
     scene = scene_from_config(cfg)
     plan = stage_plan(cfg, scene, cfg.output, quiet=True)
@@ -32,6 +36,7 @@ def test_merge_is_exact_union_of_core_anchors(trained):
     from merger.merge import merge_blocks
     from planner.cells import in_cell
     from worker.checkpoint import load
+
     cfg, scene, plan = trained
     run = cfg.output
     expanded = []
@@ -40,7 +45,7 @@ def test_merge_is_exact_union_of_core_anchors(trained):
         expanded.append({tuple(np.round(x, 4)) for x in z["xyz"]})
     assert expanded[0] & expanded[1], "blocks must share expanded anchors for this test to mean anything"
     want = set()
-    for b in plan.blocks:       # every trained anchor (grown ones too) that lies in its own cell
+    for b in plan.blocks:  # every trained anchor (grown ones too) that lies in its own cell
         xyz = load(run / "blocks" / str(b.id) / "ckpt.pt")["model"]["xyz"].numpy()
         keep = in_cell(xyz[:, :2].astype(np.float64), (tuple(b.bounds.min), tuple(b.bounds.max)))
         want |= {(b.id, tuple(np.round(x, 4))) for x in xyz[keep]}
@@ -48,7 +53,7 @@ def test_merge_is_exact_union_of_core_anchors(trained):
     got = [(i, tuple(np.round(x, 4))) for i, m in merged.blocks for x in m.xyz.numpy()]
     assert len(got) == len(set(got)) == len(want) and set(got) == want
     allxyz = [x for _, x in got]
-    assert len(allxyz) == len(set(allxyz))                  # no anchor kept by two blocks
+    assert len(allxyz) == len(set(allxyz))  # no anchor kept by two blocks
 
 
 def test_exported_ply_in_a_plain_3dgs_render_scores_like_the_model(trained, tmp_path):
@@ -62,6 +67,7 @@ def test_exported_ply_in_a_plain_3dgs_render_scores_like_the_model(trained, tmp_
     from orchestrator.stages import write_splats
     from worker.losses import psnr
     from worker.train import plan_views
+
     cfg, scene, plan = trained
     merged = merge_blocks(cfg.output, cfg, plan)
     test = scene.held_out(cfg.scene)
@@ -77,8 +83,15 @@ def test_exported_ply_in_a_plain_3dgs_render_scores_like_the_model(trained, tmp_
         assert f"element vertex {n}" in head and ("property float f_rest_%d" % (n_rest - 1) in head) == (deg > 0)
         assert "property float f_rest_%d" % n_rest not in head
         g = read_ply(path)
-        ps = [psnr(render_splats(g, scene.cameras[i].viewmat, scene.cameras[i].K, scene.cameras[i].width,
-                                 scene.cameras[i].height).image, gt[i]) for i in test]
+        ps = [
+            psnr(
+                render_splats(
+                    g, scene.cameras[i].viewmat, scene.cameras[i].K, scene.cameras[i].width, scene.cameras[i].height
+                ).image,
+                gt[i],
+            )
+            for i in test
+        ]
         res[(deg, lod)] = (n, float(np.mean(ps)))
     assert res[(3, "auto")][1] > model - 0.3, (model, res)
     assert res[(0, "auto")][1] > model - 0.3, (model, res)
@@ -88,8 +101,10 @@ def test_exported_ply_in_a_plain_3dgs_render_scores_like_the_model(trained, tmp_
 
 def gt_frames(scene_dir):
     import open3d as o3d
+
     from core.scene import load_scene
     from merger.tsdf import frames_from_mesh
+
     s = load_scene(scene_dir / "sparse" / "0", scene_dir / "images")
     mesh = o3d.io.read_triangle_mesh(str(scene_dir / "gt_mesh.ply"))
     return frames_from_mesh(mesh, s.cameras, [s.image(i) for i in range(len(s.cameras))]), mesh
@@ -98,16 +113,18 @@ def gt_frames(scene_dir):
 def test_tiled_tsdf_equals_single_grid(tiny_scene):
     from merger.evaluate import _dist_to_mesh, sample_mesh
     from merger.tsdf import fuse
+
     frames, gt = gt_frames(tiny_scene)
     voxel, trunc = 0.25, 1.0
     one, s1 = fuse(frames, voxel, trunc, budget_mb=4000, depth_max=80)
     tiled, s2 = fuse(frames, voxel, trunc, budget_mb=40, depth_max=80)
     assert s1["tiles"] == 1 and s2["tiles"] >= 4
     F = np.sort(np.asarray(tiled.triangles), axis=1)
-    assert len(np.unique(F, axis=0)) == len(F)               # no duplicated faces
+    assert len(np.unique(F, axis=0)) == len(F)  # no duplicated faces
     a, b = sample_mesh(one, 50000), sample_mesh(tiled, 50000)
     tau = 0.05 * voxel
-    p = (_dist_to_mesh(one, b) < tau).mean(); r = (_dist_to_mesh(tiled, a) < tau).mean()
+    p = (_dist_to_mesh(one, b) < tau).mean()
+    r = (_dist_to_mesh(tiled, a) < tau).mean()
     assert 2 * p * r / (p + r) > 0.99
     # and the fused surface is the true one
     assert np.median(_dist_to_mesh(gt, b)) < 0.5 * voxel
@@ -119,8 +136,10 @@ def test_tiled_tsdf_equals_single_grid(tiny_scene):
 
 def test_pixel_footprint_of_a_nadir_camera():
     from merger.tsdf import frame_scale, pixel_footprint
+
     h, f = 40.0, 200.0
-    vm = np.diag([1.0, -1.0, -1.0, 1.0]); vm[2, 3] = h           # at (0, 0, h) looking down -z
+    vm = np.diag([1.0, -1.0, -1.0, 1.0])
+    vm[2, 3] = h  # at (0, 0, h) looking down -z
     K = np.array([[f, 0, 32], [0, f, 24], [0, 0, 1.0]])
     pts = np.random.default_rng(0).uniform(-10, 10, (5000, 3)) * [1, 1, 0]
     assert abs(pixel_footprint(pts, [(K, vm, 64, 48)]) - h / f) < 1e-9
@@ -131,11 +150,14 @@ def test_depth_pixels_coarser_than_voxels_fragment_the_fusion(tiny_scene):
     """Exact depth of the ground-truth mesh, fused at a voxel half a pixel's footprint: at the
     photos' resolution the surface comes out full of holes; frames resized by `frame_scale` (one
     pixel a voxel) recover it. Why `stage_merge` resizes its depth frames."""
-    import open3d as o3d
     from types import SimpleNamespace
+
+    import open3d as o3d
+
     from core.scene import load_scene
     from merger.evaluate import _dist_to_mesh, sample_mesh, visible_from
     from merger.tsdf import clean, frame_scale, frames_from_mesh, fuse, pixel_footprint
+
     s = load_scene(tiny_scene / "sparse" / "0", tiny_scene / "images")
     gt = o3d.io.read_triangle_mesh(str(tiny_scene / "gt_mesh.ply"))
     cams = [(c.K, c.viewmat, c.width, c.height) for c in s.cameras]
@@ -150,11 +172,15 @@ def test_depth_pixels_coarser_than_voxels_fragment_the_fusion(tiny_scene):
         cs = []
         for c in s.cameras:
             w, h = round(c.width * scale), round(c.height * scale)
-            K = c.K.copy(); K[0] *= w / c.width; K[1] *= h / c.height
+            K = c.K.copy()
+            K[0] *= w / c.width
+            K[1] *= h / c.height
             cs.append(SimpleNamespace(K=K, viewmat=c.viewmat, width=w, height=h))
-        mesh, _ = fuse(frames_from_mesh(gt, cs), voxel, 10 * voxel, budget_mb=2000, depth_max=200,
-                       min_weight=min_weight)
+        mesh, _ = fuse(
+            frames_from_mesh(gt, cs), voxel, 10 * voxel, budget_mb=2000, depth_max=200, min_weight=min_weight
+        )
         return float((_dist_to_mesh(clean(mesh, 0.01), g) < 0.75 * voxel).mean())
+
     assert frame_scale(fp, voxel) == pytest.approx(2.0)
     native, resized = recall(1.0), recall(frame_scale(fp, voxel))
     assert resized > 0.8 and resized > native + 0.08, (native, resized)
@@ -165,10 +191,12 @@ def test_depth_pixels_coarser_than_voxels_fragment_the_fusion(tiny_scene):
 def test_bad_block_inputs_keep_the_old_merge(trained, tmp_path):
     from merger.merge import MergeError, merge_blocks
     from orchestrator.stages import stage_merge
+
     cfg, scene, plan = trained
     run = tmp_path / "run"
     shutil.copytree(cfg.output, run)
-    c = cfg.model_copy(deep=True); c.output = run
+    c = cfg.model_copy(deep=True)
+    c.output = run
     stage_merge(c, scene, plan, run, quiet=True)
     before = (run / "merged" / "model.pt").read_bytes()
     shutil.move(run / "blocks" / "1", tmp_path / "b1")
@@ -182,7 +210,7 @@ def test_bad_block_inputs_keep_the_old_merge(trained, tmp_path):
     with pytest.raises(MergeError):
         stage_merge(c, scene, plan, run, force=True, quiet=True)
     assert (run / "merged" / "model.pt").read_bytes() == before
-    assert not list(run.glob(".merged*"))                    # no temp folders left behind
+    assert not list(run.glob(".merged*"))  # no temp folders left behind
 
 
 class _Photos:
@@ -204,9 +232,14 @@ class _Photos:
 
 def test_background_is_the_photos_mean_colour_without_masked_pixels():
     from core.scene import background_colour
-    red = np.zeros((4, 6, 3), np.uint8); red[..., 0] = 255
-    half = np.zeros((4, 6, 3), np.uint8); half[:, :3, 1] = 255; half[:, 3:, 2] = 255    # green | blue
-    keep_left = np.zeros((4, 6), np.uint8); keep_left[:, :3] = 1                         # blue is masked out
+
+    red = np.zeros((4, 6, 3), np.uint8)
+    red[..., 0] = 255
+    half = np.zeros((4, 6, 3), np.uint8)
+    half[:, :3, 1] = 255
+    half[:, 3:, 2] = 255  # green | blue
+    keep_left = np.zeros((4, 6), np.uint8)
+    keep_left[:, :3] = 1  # blue is masked out
     s = _Photos([red, half], [None, keep_left])
     got = background_colour("photos", s, [0, 1])
     np.testing.assert_allclose(got, [24 / 36, 12 / 36, 0.0], atol=1e-6)  # 24 red pixels, 12 green
@@ -226,10 +259,11 @@ def test_merged_renders_over_the_background_and_keeps_it_on_disk(trained, tmp_pa
     from merger.merge import load_merged, merge_blocks, save_merged
     from orchestrator.stages import training_indices
     from worker.train import plan_views
+
     cfg, scene, plan = trained
     train = training_indices(scene, cfg)
     bg = background_colour("photos", scene, train)
-    want = np.mean([scene.image(i).reshape(-1, 3).mean(0) for i in train], 0)   # same size photos
+    want = np.mean([scene.image(i).reshape(-1, 3).mean(0) for i in train], 0)  # same size photos
     np.testing.assert_allclose(bg, want, atol=1e-4)
     merged = merge_blocks(cfg.output, cfg, plan)
     merged.background = bg
@@ -238,7 +272,7 @@ def test_merged_renders_over_the_background_and_keeps_it_on_disk(trained, tmp_pa
     a = over.alpha.numpy()
     np.testing.assert_allclose(over.image.numpy(), black.image.numpy() + (1 - a) * bg, atol=1e-5)
     away = dataclasses.replace(v, viewmat=torch.diag(torch.tensor([-1.0, 1.0, -1.0, 1.0])) @ v.viewmat)
-    sky = merged.render(away)                                # looking away from the scene: nothing there
+    sky = merged.render(away)  # looking away from the scene: nothing there
     assert float(sky.alpha.max()) < 1e-3
     np.testing.assert_allclose(sky.image.numpy().reshape(-1, 3).mean(0), bg, atol=1e-3)
     save_merged(tmp_path / "m.pt", merged, plan)
@@ -252,6 +286,7 @@ def test_merged_renders_over_the_background_and_keeps_it_on_disk(trained, tmp_pa
 
 def test_background_setting_re_merges_only(trained, tmp_path):
     from core.config import ConfigError, load_config, merge_hash, plan_hash, train_hash
+
     cfg, _, _ = trained
     other = cfg.model_copy(deep=True)
     other.scene.background = "black"

@@ -1,4 +1,5 @@
 """Planner on constructed scenes with known answers, and on the demo scene."""
+
 import numpy as np
 import pytest
 
@@ -11,7 +12,8 @@ from planner.visibility import CameraSet
 
 def look_at(c, target, up=(0, 0, 1.0)):
     c, target, up = map(np.asarray, (c, target, up))
-    f = target - c; f = f / np.linalg.norm(f)
+    f = target - c
+    f = f / np.linalg.norm(f)
     r = np.cross(f, up)
     if np.linalg.norm(r) < 1e-6:
         r = np.cross(f, [0, 1.0, 0])
@@ -23,8 +25,13 @@ def look_at(c, target, up=(0, 0, 1.0)):
 
 def camset(poses, f=100.0, w=160, h=120):
     K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
-    return CameraSet(np.stack([K] * len(poses)), np.stack([p[0] for p in poses]), np.stack([p[1] for p in poses]),
-                     np.full(len(poses), w), np.full(len(poses), h))
+    return CameraSet(
+        np.stack([K] * len(poses)),
+        np.stack([p[0] for p in poses]),
+        np.stack([p[1] for p in poses]),
+        np.full(len(poses), w),
+        np.full(len(poses), h),
+    )
 
 
 def ground(x0, x1, y0, y1, step=0.5, z=0.0):
@@ -41,15 +48,15 @@ def run_assign(poses, xyz, cells):
     return assign(camset(poses), xyz, level, LV, lab, len(cells))
 
 
-CELLS = [((None, None), (0.0, None)), ((0.0, None), (None, None))]   # x < 0 | x >= 0
+CELLS = [((None, None), (0.0, None)), ((0.0, None), (None, None))]  # x < 0 | x >= 0
 
 
 def test_oblique_camera_outside_cell_is_assigned():
     xyz = ground(-10, 10, -5, 5)
-    poses = [look_at([-25, 0, 8], [5, 0, 0])]          # centre in cell 0, looks into cell 1
+    poses = [look_at([-25, 0, 8], [5, 0, 0])]  # centre in cell 0, looks into cell 1
     assigned, train = run_assign(poses, xyz, CELLS)
     assert assigned[0, 1] and assigned[0, 0]
-    assert train[1][xyz[:, 0] < 0].any()                # expansion pulls in cell-0 anchors for cell 1
+    assert train[1][xyz[:, 0] < 0].any()  # expansion pulls in cell-0 anchors for cell 1
 
 
 def test_camera_looking_away_is_not_assigned():
@@ -62,7 +69,7 @@ def test_camera_looking_away_is_not_assigned():
 def test_wall_of_nearer_anchors_blocks_the_view():
     cell1 = ground(2, 10, -5, 5)
     ys, zs = np.meshgrid(np.arange(-40, 40, 0.25), np.arange(-30, 40, 0.25))
-    wall = np.stack([np.full(ys.size, -3.0), ys.ravel(), zs.ravel()], -1)   # tall wall inside cell 0
+    wall = np.stack([np.full(ys.size, -3.0), ys.ravel(), zs.ravel()], -1)  # tall wall inside cell 0
     xyz = np.concatenate([cell1, wall])
     poses = [look_at([-25, 0, 8], [5, 0, 0])]
     assigned, _ = run_assign(poses, xyz, CELLS)
@@ -78,11 +85,11 @@ def test_equal_camera_cells_and_unique_core_membership():
     cells, label = split_cells(xy, 4, 2)
     counts = np.bincount(label, minlength=8)
     assert counts.max() - counts.min() <= 1 and counts.sum() == 103
-    inside = np.stack([cell_of(xy[i:i + 1], cells)[0] == label[i] for i in range(len(xy))])
-    assert inside.all()                                 # every camera centre lies in its own cell
+    inside = np.stack([cell_of(xy[i : i + 1], cells)[0] == label[i] for i in range(len(xy))])
+    assert inside.all()  # every camera centre lies in its own cell
     pts = rng.uniform(-500, 500, (5000, 2))
     lab = cell_of(pts, cells)
-    assert (lab >= 0).all()                             # outer cells are open: the plane is covered
+    assert (lab >= 0).all()  # outer cells are open: the plane is covered
 
 
 def test_degenerate_layouts():
@@ -91,7 +98,7 @@ def test_degenerate_layouts():
     line = np.stack([np.linspace(0, 100, 20), np.zeros(20)], -1)
     cells, label = split_cells(line, 2, 2)
     assert len(cells) == 4 and np.bincount(label).min() == 5
-    assert all(c[0][1] is None and c[1][1] is None for c in cells)   # reduced to a 4x1 row
+    assert all(c[0][1] is None and c[1][1] is None for c in cells)  # reduced to a 4x1 row
 
 
 def test_up_axis_of_tilted_scene():
@@ -100,7 +107,8 @@ def test_up_axis_of_tilted_scene():
     boxes = rng.uniform(-25, 25, (200, 2))
     roofs = np.concatenate([np.c_[b + rng.uniform(-2, 2, (20, 2)), np.full(20, rng.uniform(3, 15))] for b in boxes])
     pts = np.concatenate([pts, roofs])
-    axis = np.array([0.3, 0.8, 0]); axis /= np.linalg.norm(axis)
+    axis = np.array([0.3, 0.8, 0])
+    axis /= np.linalg.norm(axis)
     th = np.radians(25)
     Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     R = np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
@@ -114,14 +122,17 @@ def test_up_axis_of_tilted_scene():
 
 def test_demo_plan(demo_scene_dir, tmp_path):
     import json
+
     from core.config import PartitionCfg
     from core.scene import load_scene
     from planner.plan import make_plan, write_plan
+
     s = load_scene(demo_scene_dir / "sparse" / "0", demo_scene_dir / "images")
     p1, a1, e1 = make_plan(s, PartitionCfg(cells=(2, 2)), "h")
     p2, a2, _ = make_plan(s, PartitionCfg(cells=(2, 2)), "h")
     d1, d2 = p1.model_dump(), p2.model_dump()
-    d1.pop("timings"); d2.pop("timings")
+    d1.pop("timings")
+    d2.pop("timings")
     assert d1 == d2 and all(np.array_equal(x["xyz"], y["xyz"]) for x, y in zip(a1, a2))
     info = json.loads((demo_scene_dir / "demo.json").read_text())
     assert np.degrees(np.arccos(p1.T[2, :3] @ np.array(info["up"]))) < 2
@@ -149,19 +160,22 @@ def test_assignment_matches_brute_force_zbuffer():
     cells, _ = split_cells(np.array([[x, y] for x, y in rng.uniform(-20, 20, (8, 2))]), 2, 2)
     assigned, train = run_assign(poses, xyz, cells)
     from planner.visibility import AnchorGrid, buffer_scale, visible_anchors
+
     cs = camset(poses)
-    grid = AnchorGrid(xyz, np.full(len(xyz), 0.5), G=1)     # one bucket: no culling at all
+    grid = AnchorGrid(xyz, np.full(len(xyz), 0.5), G=1)  # one bucket: no culling at all
     lab = cell_of(xyz[:, :2], cells)
-    for c, idx, z in visible_anchors(cs, grid, buffer_scale(cs, xyz, 0.5)):
-        want = np.zeros(len(cells), bool); want[np.unique(lab[idx])] = True
+    for c, idx, _z in visible_anchors(cs, grid, buffer_scale(cs, xyz, 0.5)):
+        want = np.zeros(len(cells), bool)
+        want[np.unique(lab[idx])] = True
         assert np.array_equal(want, assigned[c])
 
 
 def test_anchor_normals_of_ground_wall_and_corner():
     from planner.anchors import anchor_normals
+
     rng = np.random.default_rng(0)
     ground = np.c_[rng.uniform(0, 10, (3000, 2)), rng.normal(0, 0.01, 3000)]
     wall = np.c_[rng.uniform(0, 10, 2000), rng.normal(5, 0.01, 2000), rng.uniform(0, 5, 2000)]
     n = anchor_normals(np.array([[5, 2, 0.0], [2, 5, 2.5], [5, 5, 0.0]]), np.r_[ground, wall])
-    assert abs(n[0, 2]) > 0.99 and abs(n[1, 1]) > 0.99          # ground faces up, the wall along y
-    assert np.allclose(n[2], 0)                                  # the corner is not one plane: no prior
+    assert abs(n[0, 2]) > 0.99 and abs(n[1, 1]) > 0.99  # ground faces up, the wall along y
+    assert np.allclose(n[2], 0)  # the corner is not one plane: no prior

@@ -1,9 +1,9 @@
 """Real photos in the loop: bench/real.py's scoring, and a short run of it on the real flight."""
+
 import json
 import sys
 
 import numpy as np
-
 from conftest import BRIGHTON, ROOT
 
 sys.path.insert(0, str(ROOT))
@@ -11,9 +11,10 @@ sys.path.insert(0, str(ROOT))
 
 def test_bad_pixels_finds_holes_and_smears_where_the_photo_has_texture():
     from bench.real import bad_pixels
+
     g = np.random.default_rng(0)
     photo = np.clip(0.5 + 0.2 * g.standard_normal((60, 80, 3)), 0, 1).astype(np.float32)
-    photo[:, 60:] = 0.02                                   # a dark, flat strip (a shadow): never "bad"
+    photo[:, 60:] = 0.02  # a dark, flat strip (a shadow): never "bad"
     assert bad_pixels(photo, photo)["bad_frac"] == 0
     black = photo.copy()
     black[:, :20] = 0
@@ -24,40 +25,42 @@ def test_bad_pixels_finds_holes_and_smears_where_the_photo_has_texture():
     f = bad_pixels(smear, photo)
     assert 0.15 < f["flat_frac"] < 0.3 and f["black_frac"] == 0
     dark = photo.copy()
-    dark[:, 60:] = 0                                       # black where the photo is black: fine
+    dark[:, 60:] = 0  # black where the photo is black: fine
     assert bad_pixels(dark, photo)["bad_frac"] == 0
 
 
 def test_seen_by_training_is_what_the_other_photos_frame():
-    from core.scene import load_scene
     from bench.real import seen_by_training
+    from core.scene import load_scene
+
     s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=8)
     H, W = s.cameras[17].height, s.cameras[17].width
     no_depth = np.zeros((H, W))
-    assert seen_by_training(s, 17, [17], no_depth).all()          # a photo frames itself
-    strip = seen_by_training(s, 17, [16], no_depth)               # its neighbour on the strip
+    assert seen_by_training(s, 17, [17], no_depth).all()  # a photo frames itself
+    strip = seen_by_training(s, 17, [16], no_depth)  # its neighbour on the strip
     assert 0.3 < strip.mean() < 0.95
-    far = seen_by_training(s, 17, [0], no_depth)                  # the far end of the flight
+    far = seen_by_training(s, 17, [0], no_depth)  # the far end of the flight
     assert far.mean() < strip.mean()
 
 
 def test_pixels_are_binned_by_the_training_photos_that_see_them():
-    from core.scene import load_scene
     from bench.real import by_views, pooled_by_views, seen_by_training, views_seeing
+    from core.scene import load_scene
+
     s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=8)
     H, W = s.cameras[17].height, s.cameras[17].width
     no_depth = np.zeros((H, W))
     count = views_seeing(s, 17, [16, 17], no_depth)
     assert count.min() == 1 and np.array_equal(count == 2, seen_by_training(s, 17, [16], no_depth))
     photo = np.full((H, W, 3), 0.5)
-    render = photo + np.where(count == 1, 0.1, 0.01)[..., None]       # 20 dB and 40 dB
+    render = photo + np.where(count == 1, 0.1, 0.01)[..., None]  # 20 dB and 40 dB
     b = by_views(render, photo, count)
     assert b["0"] == [0.0, None] and b["3"][0] == 0 and b["4+"][0] == 0
     assert abs(b["1"][0] + b["2"][0] - 1) < 1e-9 and 0 < b["2"][0] < 1
     p = pooled_by_views([b, b])
     assert p["1"]["psnr"] == 20.0 and p["2"]["psnr"] == 40.0 and p["0"]["psnr"] is None
     assert p["2"]["frac"] == round(b["2"][0], 3)
-    half = by_views(photo + 0.1, photo, count)                         # a worse view pools in
+    half = by_views(photo + 0.1, photo, count)  # a worse view pools in
     assert 20 < pooled_by_views([b, half])["2"]["psnr"] < 40
 
 
@@ -65,10 +68,11 @@ def test_textured_pixels_are_the_photos_texture():
     """`textured`: the pixels whose 7x7 luma deviation passes 0.05 — a noisy half, not a flat one
     nor a smooth ramp; what splits `by_views` into the forest and the rest."""
     from bench.real import textured
+
     rng = np.random.default_rng(0)
     photo = np.zeros((60, 80, 3), np.float32)
-    photo[:, :40] = rng.uniform(0.2, 0.8, (60, 40, 1))                 # grey noise: textured
-    photo[:, 40:] = np.linspace(0.2, 0.8, 40)[None, :, None]           # a ramp: smooth
+    photo[:, :40] = rng.uniform(0.2, 0.8, (60, 40, 1))  # grey noise: textured
+    photo[:, 40:] = np.linspace(0.2, 0.8, 40)[None, :, None]  # a ramp: smooth
     t = textured(photo)
     assert t[:, :36].all() and not t[:, 44:].any()
 
@@ -77,6 +81,7 @@ def test_exposure_matching_takes_out_a_gain_and_only_a_gain():
     """A render that is the photo at 0.8 / 0.9 / 1.1 exposure: matched on the left half, the right
     half scores as the photo itself; a render with the wrong texture gains (almost) nothing."""
     from bench.real import exposure_matched
+
     g = np.random.default_rng(1)
     photo = np.clip(0.4 + 0.15 * g.standard_normal((40, 60, 3)), 0.05, 0.9).astype(np.float32)
     dim = photo * np.array([0.8, 0.9, 1.1], np.float32)
@@ -92,7 +97,9 @@ def test_a_displaced_texture_scores_as_displaced_not_as_missing():
     """bench/real_diagnose.py's best-shift PSNR: a texture moved by 2 pixels scores like the photo
     once shifts are allowed; a different texture does not."""
     import cv2
+
     from bench.real_diagnose import best_shift_psnr, psnr_where
+
     g = np.random.default_rng(2)
     photo = cv2.GaussianBlur(g.random((80, 96, 3)).astype(np.float32), (0, 0), 1.0)
     moved = np.roll(photo, 2, 1)
@@ -109,6 +116,7 @@ def test_blend_ceiling_matches_a_direct_least_squares_fit_per_window():
     no part there; the blend is never worse than one photo with a gain, and recovers an exact
     mix; scored on held-out pixels it is worse than on the ones it was fitted to."""
     from bench.real_ceiling import blend_error
+
     g = np.random.default_rng(3)
     H, W, win = 24, 28, 7
     warps = [g.random((H, W, 3)).astype(np.float32) for _ in range(3)]
@@ -121,12 +129,14 @@ def test_blend_ceiling_matches_a_direct_least_squares_fit_per_window():
     assert np.array_equal(err, same) and (err <= single + 1e-5).all()
     r = win // 2
     for (y, x), photos in (((10, 5), [0, 1]), ((12, 20), [0, 1, 2])):
-        sl = np.s_[y - r:y + r + 1, x - r:x + r + 1]
+        sl = np.s_[y - r : y + r + 1, x - r : x + r + 1]
         X = np.stack([warps[i][sl].ravel() for i in photos], 1).astype(np.float64)
         t = gt[sl].ravel().astype(np.float64)
         w = np.linalg.lstsq(X, t, rcond=None)[0]
         assert abs(err[y, x] - ((X @ w - t) ** 2).mean()) < 1e-5
-        one = min(((X[:, [i]] @ np.linalg.lstsq(X[:, [i]], t, rcond=None)[0] - t) ** 2).mean() for i in range(len(photos)))
+        one = min(
+            ((X[:, [i]] @ np.linalg.lstsq(X[:, [i]], t, rcond=None)[0] - t) ** 2).mean() for i in range(len(photos))
+        )
         assert abs(single[y, x] - one) < 1e-5
     exact = blend_error(warps, valid, 0.4 * warps[0] + 0.6 * warps[1], win, [ones])[0][0, 0]
     assert exact.max() < 1e-6
@@ -139,24 +149,39 @@ def test_blend_ceiling_matches_a_direct_least_squares_fit_per_window():
 def test_real_benchmark_short_run(tmp_path):
     """The benchmark end to end on the real flight at 200x112, 40 iterations: a JSON line per
     test view and a summary, the picture with one row per test view."""
-    import cv2
     import io
     from contextlib import redirect_stdout
+
+    import cv2
+
     from bench.real import main
+
     buf = io.StringIO()
     with redirect_stdout(buf):
-        summary = main(["--iterations", "40", "--smaller", "2", "--tag", "t", "--out", str(tmp_path / "runs"),
-                        "--results", str(tmp_path / "results")])
+        summary = main(
+            [
+                "--iterations",
+                "40",
+                "--smaller",
+                "2",
+                "--tag",
+                "t",
+                "--out",
+                str(tmp_path / "runs"),
+                "--results",
+                str(tmp_path / "results"),
+            ]
+        )
     lines = [json.loads(x) for x in buf.getvalue().splitlines() if x.startswith("{")]
     views = [x for x in lines if x["case"] == "brighton_test_view"]
-    assert [v["view"] for v in views] == ["DJI_0018.JPG", "DJI_0024.JPG", "DJI_0030.JPG"]   # index % 6 == 0
+    assert [v["view"] for v in views] == ["DJI_0018.JPG", "DJI_0024.JPG", "DJI_0030.JPG"]  # index % 6 == 0
     for v in views:
         assert 5 < v["psnr"] < 40 and 0 <= v["black_frac"] <= 1 and 0 <= v["unseen_frac"] < 0.5
-        e = v["exposure"]          # the property itself: test_exposure_matching_takes_out_a_gain_and_only_a_gain
+        e = v["exposure"]  # the property itself: test_exposure_matching_takes_out_a_gain_and_only_a_gain
         assert len(e["gain"]) == 3 and all(g > 0 for g in e["gain"]) and 5 < e["psnr_right"] < 60
         assert abs(sum(b["frac"] for b in v["by_views"].values()) - 1) < 0.01
         assert abs(v["by_views"]["0"]["frac"] - v["unseen_frac"]) < 0.001
-        for b, whole in v["by_views"].items():       # textured and smooth pixels split each bin
+        for b, whole in v["by_views"].items():  # textured and smooth pixels split each bin
             parts = [v[f"by_views_{p}"][b] for p in ("textured", "smooth")]
             assert abs(sum(x["frac"] for x in parts) - whole["frac"]) < 0.002
             if whole["psnr"] is not None and all(x["frac"] > 0.01 for x in parts):
@@ -164,8 +189,16 @@ def test_real_benchmark_short_run(tmp_path):
                 assert abs(-10 * np.log10(mse) - whole["psnr"]) < 0.05
     assert lines[-1] == summary and summary["train_psnr"] > 5 and set(summary["train_s"]) == {"0", "1"}
     pooled = summary["test_by_views"]
-    assert abs(sum(summary["test_by_views_textured"][b]["frac"] + summary["test_by_views_smooth"][b]["frac"]
-                   for b in pooled) - 1) < 0.01
+    assert (
+        abs(
+            sum(
+                summary["test_by_views_textured"][b]["frac"] + summary["test_by_views_smooth"][b]["frac"]
+                for b in pooled
+            )
+            - 1
+        )
+        < 0.01
+    )
     assert abs(pooled["0"]["frac"] - np.mean([v["unseen_frac"] for v in views])) < 0.002
     img = cv2.imread(summary["picture"])
-    assert img.shape == (3 * 112, 4 * 200, 3)         # photo | render | marked | photos that see it
+    assert img.shape == (3 * 112, 4 * 200, 3)  # photo | render | marked | photos that see it

@@ -1,18 +1,20 @@
 """The CPU renderer against gsplat's PyTorch reference, finite differences, planar depth, edge cases."""
+
 import math
 
 import pytest
 import torch
+from render_reference import reference_composite, reference_project
 
 from worker.render import rasterize
 from worker.render.rasterize import _CompositeCPU, project
-from render_reference import reference_composite, reference_project
 
 
 def random_scene(N, seed=0, dtype=torch.float64, zlo=2.0, zhi=8.0, logscale=math.log(0.08), spread=1.0):
     g = torch.Generator().manual_seed(seed)
-    means = torch.rand(N, 3, generator=g, dtype=dtype) * torch.tensor([2.4, 1.8, zhi - zlo], dtype=dtype) \
-        - torch.tensor([1.2, 0.9, -zlo], dtype=dtype)
+    means = torch.rand(N, 3, generator=g, dtype=dtype) * torch.tensor(
+        [2.4, 1.8, zhi - zlo], dtype=dtype
+    ) - torch.tensor([1.2, 0.9, -zlo], dtype=dtype)
     means[:, :2] *= spread
     quats = torch.randn(N, 4, generator=g, dtype=dtype)
     scales = torch.exp(torch.randn(N, 3, generator=g, dtype=dtype) * 0.3 + logscale)
@@ -36,7 +38,7 @@ def test_projection_matches_gsplat():
     rr, rm2, rd, rcn = reference_project(means, quats, scales, V, K, 64, 48)
     assert torch.equal(r, rr.int())
     vis = (r > 0).all(-1)
-    assert vis.sum() > 100 and (~vis).sum() > 0            # both cases are exercised
+    assert vis.sum() > 100 and (~vis).sum() > 0  # both cases are exercised
     assert rel(m2[vis], rm2[vis]) < 1e-10 and rel(cn[vis], rcn[vis]) < 1e-10 and rel(d, rd) < 1e-12
 
 
@@ -58,7 +60,7 @@ def test_cpu_matches_reference_image_and_gradients(dtype, tol_img, tol_grad):
 
     img, a, grads = run(lambda m2, cn, o, f, r, d: _CompositeCPU.apply(m2, cn, o, f, r, d, W, H, 2))
     rimg, ra, rgrads = run(lambda m2, cn, o, f, r, d: reference_composite(m2, cn, o, f, r, d, W, H))
-    assert a.max() > 0.9 and a.min() < 0.5                 # a scene with overlap and empty pixels
+    assert a.max() > 0.9 and a.min() < 0.5  # a scene with overlap and empty pixels
     assert rel(img, rimg) < tol_img and rel(a, ra) < tol_img
     for name, g, rg in zip(["means", "quats", "scales", "opacities", "features"], grads, rgrads):
         assert rel(g, rg) < tol_grad, name
@@ -68,7 +70,8 @@ def test_early_termination_matches_reference():
     """Many opaque layers: the T <= 1e-4 stop is hit and must agree."""
     W, H = 32, 32
     N = 60
-    means = torch.zeros(N, 3, dtype=torch.float64); means[:, 2] = torch.linspace(2, 4, N)
+    means = torch.zeros(N, 3, dtype=torch.float64)
+    means[:, 2] = torch.linspace(2, 4, N)
     quats = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64).repeat(N, 1)
     scales = torch.full((N, 3), 0.6, dtype=torch.float64)
     opac = torch.full((N,), 0.95, dtype=torch.float64)
@@ -88,7 +91,7 @@ def test_finite_difference_gradients_float64():
 
     def f(m, q, s, o, c):
         out = rasterize(m, q, s, o, c, V, K, W, H, planar=True)
-        return ((out.image - tgt) ** 2).sum() + out.alpha.sum() + (out.plane_dist ** 2).sum() * 0.1
+        return ((out.image - tgt) ** 2).sum() + out.alpha.sum() + (out.plane_dist**2).sum() * 0.1
 
     leaves = [x.clone().requires_grad_(True) for x in (means, quats, scales, opac, feats)]
     assert torch.autograd.gradcheck(f, leaves, eps=1e-6, atol=1e-5, rtol=1e-4)
@@ -114,7 +117,8 @@ def test_planar_depth_of_tilted_plane():
     xy = torch.rand(3000, 2, generator=g, dtype=torch.float64) * torch.tensor([4.0, 3.4]) - torch.tensor([2.0, 1.7])
     z = 5 + 0.3 * xy[:, 0]
     means = torch.cat([xy, z[:, None]], 1)
-    n = torch.tensor([-0.3, 0.0, 1.0], dtype=torch.float64); n = n / n.norm()
+    n = torch.tensor([-0.3, 0.0, 1.0], dtype=torch.float64)
+    n = n / n.norm()
     # rotation taking z to n: about y by atan(0.3)... build quaternion from axis-angle
     ang = math.atan(0.3)
     q = torch.tensor([math.cos(-ang / 2), 0, math.sin(-ang / 2), 0], dtype=torch.float64).repeat(3000, 1)
@@ -123,19 +127,20 @@ def test_planar_depth_of_tilted_plane():
     V, K = cam(W, H, f=40.0)
     out = rasterize(means, q, scales, opac, torch.ones(3000, 1, dtype=torch.float64), V, K, W, H)
     u = (torch.arange(W, dtype=torch.float64) + 0.5 - W / 2) / 40.0
-    true = 5 / (1 - 0.3 * u)[None, :].expand(H, W)           # z = 5 + 0.3 x, x = u z
+    true = 5 / (1 - 0.3 * u)[None, :].expand(H, W)  # z = 5 + 0.3 x, x = u z
     m = out.alpha[..., 0] > 0.9
     assert m.float().mean() > 0.5
     err = (out.depth[..., 0] - true).abs()[m]
     assert err.max() < 1e-6
     nrm = out.normal / out.normal.norm(dim=-1, keepdim=True)
-    assert torch.allclose(nrm[m], -n.expand(int(m.sum()), 3), atol=1e-6)   # faces the camera
+    assert torch.allclose(nrm[m], -n.expand(int(m.sum()), 3), atol=1e-6)  # faces the camera
 
 
 def test_edge_cases():
     V, K = cam(32, 24, dtype=torch.float32)
-    empty = rasterize(torch.zeros(0, 3), torch.zeros(0, 4), torch.zeros(0, 3), torch.zeros(0), torch.zeros(0, 3),
-                      V, K, 32, 24)
+    empty = rasterize(
+        torch.zeros(0, 3), torch.zeros(0, 4), torch.zeros(0, 3), torch.zeros(0), torch.zeros(0, 3), V, K, 32, 24
+    )
     assert empty.image.shape == (24, 32, 3) and empty.alpha.abs().sum() == 0
     means, quats, scales, opac, feats = random_scene(50, dtype=torch.float32)
     behind = rasterize(means * torch.tensor([1, 1, -1.0]), quats, scales, opac, feats, V, K, 32, 24)
@@ -143,10 +148,12 @@ def test_edge_cases():
     for s in (1e-7, 1e3):
         o = rasterize(means, quats, torch.full_like(scales, s), opac, feats, V, K, 32, 24)
         assert torch.isfinite(o.image).all() and torch.isfinite(o.depth).all()
-    bad = means.clone(); bad[3, 1] = float("nan")
+    bad = means.clone()
+    bad[3, 1] = float("nan")
     with pytest.raises(ValueError, match="means"):
         rasterize(bad, quats, scales, opac, feats, V, K, 32, 24)
-    badf = feats.clone(); badf[0, 0] = float("inf")
+    badf = feats.clone()
+    badf[0, 0] = float("inf")
     with pytest.raises(ValueError, match="features"):
         rasterize(means, quats, scales, opac, badf, V, K, 32, 24)
 
@@ -164,7 +171,9 @@ def test_border_straddling_gaussians_match_reference():
 
 
 @pytest.mark.cuda
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: the gsplat backend is checked by bench/gpu_check.sh")
+@pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="no CUDA device: the gsplat backend is checked by bench/gpu_check.sh"
+)
 def test_gsplat_backend_matches_cpu():
     """Native CPU kernel and gsplat on identical inputs: colour, alpha, the planar channels,
     unbiased depth, and every input gradient incl. the 2D-mean gradient densification reads."""
@@ -177,13 +186,18 @@ def test_gsplat_backend_matches_cpu():
         leaves = [x.to(dev).clone().requires_grad_(True) for x in (means, quats, scales, opac, feats)]
         o = rasterize(*leaves, V.to(dev), K.to(dev), 128, 96, backend=backend)
         o.means2d.retain_grad()
-        loss = ((o.image * w_img.to(dev)).sum() + (o.normal * w_n.to(dev)).sum()
-                + (o.plane_dist * w_d.to(dev)).sum() + (o.depth * w_dep.to(dev)).sum() + o.alpha.sum())
+        loss = (
+            (o.image * w_img.to(dev)).sum()
+            + (o.normal * w_n.to(dev)).sum()
+            + (o.plane_dist * w_d.to(dev)).sum()
+            + (o.depth * w_dep.to(dev)).sum()
+            + o.alpha.sum()
+        )
         loss.backward()
         return o, [x.grad.cpu() for x in leaves] + [o.means2d.grad.cpu()]
 
     cpu, gc = run(torch.device("cpu"), "cpu")
-    gpu, gg = run(torch.device("cuda"), "auto")          # auto picks gsplat for CUDA tensors
+    gpu, gg = run(torch.device("cuda"), "auto")  # auto picks gsplat for CUDA tensors
     for k in ("image", "alpha", "normal", "plane_dist", "depth"):
         assert rel(getattr(gpu, k).detach().cpu(), getattr(cpu, k).detach()) < 1e-3, k
     assert torch.equal(gpu.radii.cpu(), cpu.radii)

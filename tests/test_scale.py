@@ -1,21 +1,31 @@
 """Scale: COLMAP binary models as flat arrays, the survey scene, bounded stages at small size."""
+
 import json
 
 import numpy as np
 import pytest
-
 from conftest import BRIGHTON
 
 
 def test_colmap_bin_reads_and_writes_what_pycolmap_does(tmp_path):
     import pycolmap
-    from core.colmap_bin import (qvec_to_rotmat, read_cameras, read_images, read_points3D, write_cameras,
-                                 write_images, write_points3D)
+
+    from core.colmap_bin import (
+        qvec_to_rotmat,
+        read_cameras,
+        read_images,
+        read_points3D,
+        write_cameras,
+        write_images,
+        write_points3D,
+    )
+
     d = BRIGHTON / "sparse" / "0"
     rec = pycolmap.Reconstruction(str(d))
     cams, ims, pts = read_cameras(d / "cameras.bin"), read_images(d / "images.bin"), read_points3D(d / "points3D.bin")
-    assert {c.camera_id: (c.model, c.width, c.height) for c in cams.values()} == \
-        {i: (c.model_name, c.width, c.height) for i, c in rec.cameras.items()}
+    assert {c.camera_id: (c.model, c.width, c.height) for c in cams.values()} == {
+        i: (c.model_name, c.width, c.height) for i, c in rec.cameras.items()
+    }
     assert len(ims) == rec.num_reg_images() and len(pts.ids) == rec.num_points3D()
     for im in ims:
         r = rec.images[im.image_id]
@@ -26,13 +36,15 @@ def test_colmap_bin_reads_and_writes_what_pycolmap_does(tmp_path):
         p = rec.points3D[int(pid)]
         np.testing.assert_allclose(pts.xyz[k], p.xyz)
         a, b = pts.track_offsets[k], pts.track_offsets[k + 1]
-        assert sorted(zip(pts.track_image[a:b].tolist(), pts.track_point2D[a:b].tolist())) == \
-            sorted((e.image_id, e.point2D_idx) for e in p.track.elements)
+        assert sorted(zip(pts.track_image[a:b].tolist(), pts.track_point2D[a:b].tolist())) == sorted(
+            (e.image_id, e.point2D_idx) for e in p.track.elements
+        )
     out = tmp_path / "m"
     out.mkdir()
-    write_cameras(out / "cameras.bin", list(cams.values())); write_images(out / "images.bin", ims)
+    write_cameras(out / "cameras.bin", list(cams.values()))
+    write_images(out / "images.bin", ims)
     write_points3D(out / "points3D.bin", pts)
-    r2 = pycolmap.Reconstruction(str(out))                     # read back the way COLMAP does
+    r2 = pycolmap.Reconstruction(str(out))  # read back the way COLMAP does
     assert r2.num_points3D() == rec.num_points3D() and r2.compute_num_observations() == rec.compute_num_observations()
     assert abs(r2.compute_mean_reprojection_error() - rec.compute_mean_reprojection_error()) < 1e-9
 
@@ -40,8 +52,10 @@ def test_colmap_bin_reads_and_writes_what_pycolmap_does(tmp_path):
 def test_survey_scene_is_a_real_distorted_survey(tmp_path):
     import cv2
     import pycolmap
+
     from core.scene import load_scene
     from core.survey_scene import SurveySpec, write_survey_scene
+
     spec = SurveySpec(cameras=12, width=400, height=300, render_width=80, seed=3)
     info = write_survey_scene(tmp_path / "s", spec, workers=1)
     rec = pycolmap.Reconstruction(str(tmp_path / "s" / "sparse" / "0"))
@@ -60,14 +74,15 @@ def test_survey_scene_is_a_real_distorted_survey(tmp_path):
     img = cv2.imread(str(tmp_path / "s" / "images" / ims[0].name))
     assert img.shape == (300, 400, 3) and ims[0].name.endswith(".jpg")
     s = load_scene(tmp_path / "s" / "sparse" / "0", tmp_path / "s" / "images", downscale=2)
-    assert len({id(c.undistort) for c in s.cameras}) == 1      # one undistortion for the one camera
-    again = write_survey_scene(tmp_path / "s2", spec, workers=2)   # deterministic
+    assert len({id(c.undistort) for c in s.cameras}) == 1  # one undistortion for the one camera
+    again = write_survey_scene(tmp_path / "s2", spec, workers=2)  # deterministic
     assert again["n_points"] == info["n_points"] and again["n_observations"] == info["n_observations"]
-    assert (tmp_path / "s" / "sparse" / "0" / "points3D.bin").read_bytes() == \
-        (tmp_path / "s2" / "sparse" / "0" / "points3D.bin").read_bytes()
+    assert (tmp_path / "s" / "sparse" / "0" / "points3D.bin").read_bytes() == (
+        tmp_path / "s2" / "sparse" / "0" / "points3D.bin"
+    ).read_bytes()
 
 
-FUSE_MANY = r'''
+FUSE_MANY = r"""
 import json, sys
 import numpy as np
 sys.path.insert(0, sys.argv[1])
@@ -91,7 +106,7 @@ base = peak_rss_mb()
 budget = base + float(sys.argv[3])          # the budget bounds the whole process: start from what it holds
 mesh, st = fuse_stream(frame, n, 0.25, 1.0, budget, 80.0)
 print(json.dumps({"base": base, "budget": budget, "peak": peak_rss_mb(), "triangles": len(mesh.triangles), **st}))
-'''
+"""
 
 
 def test_merge_of_many_frames_stays_within_its_budget(tmp_path):
@@ -100,35 +115,40 @@ def test_merge_of_many_frames_stays_within_its_budget(tmp_path):
     the process's own peak RSS stays near the budget, with the same surface as one untiled grid."""
     import subprocess
     import sys
+
     from conftest import ROOT
+
     script = tmp_path / "fuse_many.py"
     script.write_text(FUSE_MANY)
     runs = {}
     for budget in (100, 4000):
-        r = subprocess.run([sys.executable, str(script), str(ROOT), "196", str(budget)], capture_output=True,
-                           text=True, timeout=600)
+        r = subprocess.run(
+            [sys.executable, str(script), str(ROOT), "196", str(budget)], capture_output=True, text=True, timeout=600
+        )
         assert r.returncode == 0, r.stderr[-2000:]
         runs[budget] = json.loads(r.stdout.strip().splitlines()[-1])
     small, big = runs[100], runs[4000]
     assert small["frames"] == 196 and small["tiles"] > big["tiles"] >= 1
-    assert small["peak"] < small["budget"] + 60, small    # measured on the process, not a counter
-    assert big["peak"] > small["peak"] + 100, big         # the frames held at once would not fit
-    assert abs(small["triangles"] - big["triangles"]) < 0.02 * big["triangles"]   # same surface
+    assert small["peak"] < small["budget"] + 60, small  # measured on the process, not a counter
+    assert big["peak"] > small["peak"] + 100, big  # the frames held at once would not fit
+    assert abs(small["triangles"] - big["triangles"]) < 0.02 * big["triangles"]  # same surface
 
 
 def test_validate_checks_every_photo_in_parallel(tmp_path):
     import cv2
-    from typer.testing import CliRunner
     from conftest import write_config
+    from typer.testing import CliRunner
+
     from core.scene import SceneError, check_image, load_scene
     from core.survey_scene import SurveySpec, write_survey_scene
     from orchestrator.cli import app
+
     write_survey_scene(tmp_path / "s", SurveySpec(cameras=12, width=400, height=300, render_width=80), workers=1)
     s = load_scene(tmp_path / "s" / "sparse" / "0", tmp_path / "s" / "images", downscale=4)
     for c in s.cameras:
         check_image(c)
     bad = s.cameras[5].image_path
-    cv2.imwrite(str(bad), np.zeros((200, 400, 3), np.uint8))           # wrong size
+    cv2.imwrite(str(bad), np.zeros((200, 400, 3), np.uint8))  # wrong size
     with pytest.raises(SceneError, match="400x200"):
         check_image(s.cameras[5])
     cfg = write_config(tmp_path / "c.yaml", tmp_path / "s", tmp_path / "run")

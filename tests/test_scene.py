@@ -1,11 +1,12 @@
 """The scene model on real data (brighton_beach, undistorted) and on the demo scene."""
+
 import json
 
 import numpy as np
 import pytest
-
 from conftest import BRIGHTON
-from core.scene import ImageCache, load_scene
+
+from core.scene import load_scene
 
 
 def reprojection_errors(scene):
@@ -32,6 +33,7 @@ def test_brighton_undistorted_reprojection(folder):
 def test_brighton_undistortion_straightens_image_points():
     """Undistorted observations fit a pinhole projection better than the raw ones do."""
     import pycolmap
+
     rec = pycolmap.Reconstruction(str(BRIGHTON / "sparse" / "0"))
     s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images")
     e_und = np.median(reprojection_errors(s))
@@ -76,16 +78,17 @@ def test_image_cache_is_bounded_and_holds_uint8():
     one = s.image_u8(0)
     assert one.dtype == np.uint8 and one.nbytes == one.shape[0] * one.shape[1] * 3
     held = sum(a.nbytes for a in s.cache._d.values())
-    assert s.cache.nbytes == held <= 2 * 2 ** 20 and len(s.cache) < len(s.cameras)
+    assert s.cache.nbytes == held <= 2 * 2**20 and len(s.cache) < len(s.cameras)
     a = s.image_u8(5)
     hits = s.cache.hits
-    assert s.image_u8(5) is a and s.cache.hits == hits + 1     # a hit returns the cached array
+    assert s.image_u8(5) is a and s.cache.hits == hits + 1  # a hit returns the cached array
     f = s.image(5)
     assert f.dtype == np.float32 and np.allclose(f * 255, a, atol=1e-3)
 
 
 def test_demo_scene_colmap_exact(demo_scene_dir):
     import pycolmap
+
     rec = pycolmap.Reconstruction(str(demo_scene_dir / "sparse" / "0"))
     assert rec.compute_mean_reprojection_error() < 1e-6
     assert rec.num_points3D() > 5000 and rec.compute_mean_track_length() > 3
@@ -96,6 +99,7 @@ def test_demo_scene_colmap_exact(demo_scene_dir):
 def test_demo_gt_mesh_matches_rendered_depth(demo_scene_dir):
     """Sparse points lie on the GT mesh, and ray-cast depth of the GT mesh equals the point depths."""
     import open3d as o3d
+
     mesh = o3d.io.read_triangle_mesh(str(demo_scene_dir / "gt_mesh.ply"))
     s = load_scene(demo_scene_dir / "sparse" / "0", demo_scene_dir / "images")
     rs = o3d.t.geometry.RaycastingScene()
@@ -108,20 +112,25 @@ def test_demo_gt_mesh_matches_rendered_depth(demo_scene_dir):
     X = s.points[pidx]
     c = cam.center
     dirs = (X - c) / np.linalg.norm(X - c, axis=1, keepdims=True)
-    th = rs.cast_rays(o3d.core.Tensor(np.concatenate([np.broadcast_to(c, dirs.shape), dirs], 1).astype(np.float32)))["t_hit"].numpy()
+    th = rs.cast_rays(o3d.core.Tensor(np.concatenate([np.broadcast_to(c, dirs.shape), dirs], 1).astype(np.float32)))[
+        "t_hit"
+    ].numpy()
     assert np.abs(th - np.linalg.norm(X - c, axis=1)).max() < 1e-2
 
 
 def test_demo_scene_nuisances_and_determinism(demo_scene_dir, tmp_path):
     info = json.loads((demo_scene_dir / "demo.json").read_text())
     up = np.array(info["up"])
-    assert np.degrees(np.arccos(abs(up[2]))) > 5            # not a coordinate axis
+    assert np.degrees(np.arccos(abs(up[2]))) > 5  # not a coordinate axis
     g = np.array(info["gains"])
-    assert g.max() - g.min() > 0.1                          # exposure differs per image
-    from core.demo_scene import DemoSpec, write_demo_scene
+    assert g.max() - g.min() > 0.1  # exposure differs per image
     from conftest import TINY
+
+    from core.demo_scene import DemoSpec, write_demo_scene
+
     a, b = tmp_path / "a", tmp_path / "b"
-    write_demo_scene(a, DemoSpec(**TINY)); write_demo_scene(b, DemoSpec(**TINY))
+    write_demo_scene(a, DemoSpec(**TINY))
+    write_demo_scene(b, DemoSpec(**TINY))
     for f in sorted((a / "images").iterdir()):
         assert f.read_bytes() == (b / "images" / f.name).read_bytes()
     c = tmp_path / "c"
@@ -133,9 +142,11 @@ def test_demo_scene_nuisances_and_determinism(demo_scene_dir, tmp_path):
 def test_exif_orientation_is_ignored_as_colmap_does(tmp_path, orientation):
     """A JPEG tagged 'rotate 90' is read as stored (COLMAP's pixels), not rotated by OpenCV."""
     from PIL import Image
+
     from core.scene import Camera, SceneError, load_image
+
     rgb = np.zeros((40, 60, 3), np.uint8)
-    rgb[:, :30] = (250, 20, 20)                 # left half red, right half blue (as stored)
+    rgb[:, :30] = (250, 20, 20)  # left half red, right half blue (as stored)
     rgb[:, 30:] = (20, 20, 250)
     p = tmp_path / "tagged.jpg"
     exif = Image.Exif()

@@ -1,6 +1,7 @@
 """Watching a run and the shipped configs: plain progress lines without a terminal, `--set` and
 `--out`, the config snapshot, the rerun blueprint read back, `view` stopping its server, and a
 short run of every config in configs/ on the data it names."""
+
 import os
 import re
 import shutil
@@ -11,23 +12,31 @@ import time
 
 import pytest
 import yaml
-
 from conftest import ROOT
 
 CLI = [sys.executable, "-m", "orchestrator.cli"]
 
 
 def cli(*args, timeout=600, **kw):
-    return subprocess.run(CLI + [str(a) for a in args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=timeout, **kw)
+    return subprocess.run(CLI + [str(a) for a in args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, **kw)
 
 
 @pytest.fixture(scope="module")
 def brighton_run(tmp_path_factory):
     """configs/brighton_beach.yaml (the real flight in tests/data), 20 iterations, stdout a pipe."""
     out = tmp_path_factory.mktemp("bb") / "run"
-    r = cli("run", ROOT / "configs" / "brighton_beach.yaml", "--out", out, "--set", "train.iterations=20",
-            "--set", "train.log_every=5", "--log-every-s", "1")
+    r = cli(
+        "run",
+        ROOT / "configs" / "brighton_beach.yaml",
+        "--out",
+        out,
+        "--set",
+        "train.iterations=20",
+        "--set",
+        "train.log_every=5",
+        "--log-every-s",
+        "1",
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     return out, r
 
@@ -46,7 +55,7 @@ def test_without_a_terminal_run_prints_plain_progress_lines(brighton_run):
     assert {re.search(r"block (\d)", l).group(1) for l in done} == {"0", "1"}
     # the final lines carry every block's PSNR and Gaussian count
     assert all(re.search(r"PSNR \d+\.\d\d .*\d+ Gaussians", l) for l in done)
-    assert "\x1b[" not in r.stdout                  # no terminal control codes in a log
+    assert "\x1b[" not in r.stdout  # no terminal control codes in a log
 
 
 def test_config_snapshot_records_overrides_and_status_shows_it(brighton_run):
@@ -57,6 +66,7 @@ def test_config_snapshot_records_overrides_and_status_shows_it(brighton_run):
     s = cli("status", out, "--json")
     assert s.returncode == 0
     import json
+
     st = json.loads(s.stdout)
     assert st["config"]["train"]["iterations"] == 20 and st["config_file"].endswith("config.yaml")
     assert "iterations: 20" in cli("status", out).stdout
@@ -64,13 +74,14 @@ def test_config_snapshot_records_overrides_and_status_shows_it(brighton_run):
 
 def test_recording_carries_the_blueprint_and_one_series_per_block(brighton_run):
     from rerun.chunk import RrdReader
+
     out, _ = brighton_run
     reader = RrdReader(str(out / "run.rrd"))
     bps = reader.blueprints()
     assert bps and bps[0].application_id == "giga-orchestrate"
     bp_paths = [str(c.entity_path) for c in reader.stream(store=bps[0])]
     views = {p.split("/")[2] for p in bp_paths if p.startswith("/view/")}
-    assert len(views) >= 6                           # 3D, 2 plots, a render per block, table, log
+    assert len(views) >= 6  # 3D, 2 plots, a render per block, table, log
     rec = next(e for e in reader.recordings())
     paths = {str(c.entity_path) for c in reader.stream(store=rec)}
     for b in (0, 1):
@@ -98,8 +109,9 @@ def test_shipped_demo_config_runs_on_the_demo_scene(demo_scene_dir, tmp_path):
     os.symlink(demo_scene_dir, tmp_path / ".demo" / "scene")
     cfg = tmp_path / "configs" / "demo.yaml"
     assert cli("validate", cfg).returncode == 0
-    r = cli("run", cfg, "--set", "train.iterations=10", "--set", "partition.cells=[2,1]", "-q",
-            "--set", "merge.voxel=0.3")                # a coarse mesh: the config sets none of merge
+    r = cli(
+        "run", cfg, "--set", "train.iterations=10", "--set", "partition.cells=[2,1]", "-q", "--set", "merge.voxel=0.3"
+    )  # a coarse mesh: the config sets none of merge
     assert r.returncode == 0, r.stderr[-3000:]
     assert (tmp_path / "runs" / "demo" / "metrics.json").is_file()
 
@@ -111,6 +123,7 @@ def test_every_shipped_config_has_a_test():
 
 def _rerun_servers(rrd):
     import psutil
+
     out = []
     for p in psutil.process_iter(["cmdline"]):
         try:

@@ -1,5 +1,6 @@
 """Decoupled appearance (VastGaussian): a per-image embedding and a small conv net on a 1/downsample
 render give a per-pixel colour multiplier, I_a = phi(I, emb) * I. Only used in training."""
+
 from __future__ import annotations
 
 import math
@@ -16,9 +17,13 @@ class Appearance(nn.Module):
         self.max_log_gain = math.log(max_gain)
         self.embedding = nn.Embedding(n_images, dim)
         nn.init.zeros_(self.embedding.weight)
-        self.net = nn.Sequential(nn.Conv2d(3 + dim, hidden, 3, padding=1), nn.ReLU(True),
-                                 nn.Conv2d(hidden, hidden, 3, padding=1), nn.ReLU(True),
-                                 nn.Conv2d(hidden, 3, 3, padding=1))
+        self.net = nn.Sequential(
+            nn.Conv2d(3 + dim, hidden, 3, padding=1),
+            nn.ReLU(True),
+            nn.Conv2d(hidden, hidden, 3, padding=1),
+            nn.ReLU(True),
+            nn.Conv2d(hidden, 3, 3, padding=1),
+        )
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
         # each photo's last mean log gain per channel: what `drift` averages over the photos
@@ -56,4 +61,4 @@ class Appearance(nn.Module):
         mean = (self.mean_log_gain.sum(0) - self.mean_log_gain[index] + g) / n
         with torch.no_grad():
             self.mean_log_gain[index] = g.detach()
-        return n * (mean ** 2).sum()
+        return n * (mean**2).sum()

@@ -5,6 +5,7 @@ device (a checkpoint written on CUDA resumes on the CPU and the other way round)
 The previous checkpoint is kept beside the latest (`ckpt.prev.pt`): a latest one that is
 truncated or corrupt (a full disk, a dying node) is moved aside and training resumes from the
 previous one. A checkpoint made for another plan or training config is refused, never guessed."""
+
 from __future__ import annotations
 
 import io
@@ -31,16 +32,21 @@ class CorruptCheckpoint(CheckpointError):
 
 def save(path: Path, payload: dict) -> None:
     from .device import to_cpu
+
     buf = io.BytesIO()
     torch.save({"format": FORMAT, **to_cpu(payload)}, buf)
     write_bytes(path, buf.getbuffer(), keep_previous=PREVIOUS)
     # what the folder holds, readable without loading the checkpoint (the driver's change check)
-    write_json(Path(path).with_suffix(".json"), {k: payload.get(k) for k in ("plan_hash", "config_hash", "iteration")},
-               durable=False)
+    write_json(
+        Path(path).with_suffix(".json"),
+        {k: payload.get(k) for k in ("plan_hash", "config_hash", "iteration")},
+        durable=False,
+    )
 
 
-def load(path: Path, plan_hash: str | None = None, config_hash: str | None = None,
-         max_iteration: int | None = None) -> dict:
+def load(
+    path: Path, plan_hash: str | None = None, config_hash: str | None = None, max_iteration: int | None = None
+) -> dict:
     path = Path(path)
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
@@ -52,20 +58,30 @@ def load(path: Path, plan_hash: str | None = None, config_hash: str | None = Non
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
         raise CorruptCheckpoint(f"{path}: not a giga-orchestrate block checkpoint")
     if plan_hash is not None and ck["plan_hash"] != plan_hash:
-        raise CheckpointError(f"{path}: made for another plan (plan {ck['plan_hash']}, this run {plan_hash}); "
-                              "use --replan, --fresh or a new output folder")
+        raise CheckpointError(
+            f"{path}: made for another plan (plan {ck['plan_hash']}, this run {plan_hash}); "
+            "use --replan, --fresh or a new output folder"
+        )
     if config_hash is not None and ck["config_hash"] != config_hash:
-        raise CheckpointError(f"{path}: made with another train config ({ck['config_hash']} vs {config_hash}); "
-                              "use --replan, --fresh or a new output folder")
+        raise CheckpointError(
+            f"{path}: made with another train config ({ck['config_hash']} vs {config_hash}); "
+            "use --replan, --fresh or a new output folder"
+        )
     if max_iteration is not None and int(ck["iteration"]) > max_iteration:
-        raise CheckpointError(f"{path}: trained to iteration {int(ck['iteration'])}, more than train.iterations "
-                              f"= {max_iteration}; raise train.iterations, or use --replan / --fresh to retrain")
+        raise CheckpointError(
+            f"{path}: trained to iteration {int(ck['iteration'])}, more than train.iterations "
+            f"= {max_iteration}; raise train.iterations, or use --replan / --fresh to retrain"
+        )
     return ck
 
 
-def load_latest(folder: Path, plan_hash: str | None = None, config_hash: str | None = None,
-                max_iteration: int | None = None,
-                on_corrupt: Optional[Callable[[str, Path], None]] = None) -> Optional[dict]:
+def load_latest(
+    folder: Path,
+    plan_hash: str | None = None,
+    config_hash: str | None = None,
+    max_iteration: int | None = None,
+    on_corrupt: Optional[Callable[[str, Path], None]] = None,
+) -> Optional[dict]:
     """The newest usable checkpoint in `folder` (ckpt.pt, else ckpt.prev.pt), or None. A corrupt
     one is renamed to `<name>.corrupt-<time>` (kept for inspection) and reported to `on_corrupt`."""
     folder = Path(folder)

@@ -17,6 +17,7 @@ forest rendered black). Two seedings fill them:
 New anchors sit on their level's voxel grid (the planner's and densification's), never on top
 of an existing one, with the feature of their nearest existing anchor so they start out looking
 like their surroundings."""
+
 from __future__ import annotations
 
 import math
@@ -53,7 +54,7 @@ def pixel_rays(K: Tensor, viewmat: Tensor, u: Tensor, v: Tensor) -> tuple[Tensor
     """World-space origin [3] and z=1 ray directions [...,3] through pixel coordinates (u, v)."""
     d = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1)
     R, t = viewmat[:3, :3], viewmat[:3, 3]
-    return -R.T @ t, d @ R                      # camera centre, directions in world (R^T d)
+    return -R.T @ t, d @ R  # camera centre, directions in world (R^T d)
 
 
 def cell_rays(K: Tensor, viewmat: Tensor, cols: Tensor, rows: Tensor, cell: int) -> tuple[Tensor, Tensor]:
@@ -72,6 +73,7 @@ def level_for(z: Tensor, K: Tensor, cell: int, levels, visible_level: Tensor) ->
 def snap_new(xyz: Tensor, level: Tensor, existing_xyz: Tensor, existing_level: Tensor, levels):
     """Snap points to their level's voxel centres and drop those on an occupied voxel (or twice)."""
     from .densify import _not_in
+
     keep_xyz, keep_lev = [], []
     for l in level.unique().tolist():
         keys = torch.unique(levels.keys(xyz[level == l], l), dim=0)
@@ -120,9 +122,21 @@ def _ncc(a: Tensor, b: Tensor, dim: int = -1) -> Tensor:
 
 
 @torch.no_grad()
-def sweep_depth(z: Tensor, cols: Tensor, rows: Tensor, cell: int, ref, ref_gray: Tensor, others,
-                ratios: Tensor | None = None, samples: int = 8, window: float = 2.0, min_ncc: float = 0.6,
-                min_std: float = 0.02, ref_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
+def sweep_depth(
+    z: Tensor,
+    cols: Tensor,
+    rows: Tensor,
+    cell: int,
+    ref,
+    ref_gray: Tensor,
+    others,
+    ratios: Tensor | None = None,
+    samples: int = 8,
+    window: float = 2.0,
+    min_ncc: float = 0.6,
+    min_std: float = 0.02,
+    ref_mask: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
     """Depths [M] of the cells (cols, rows) of view `ref` moved along their rays to where the
     photo agrees best with the neighbouring photos (plane sweep, MVS-style), and which moved:
     for each depth z * ratio, a samples x samples grid over the window x cell patch centred on
@@ -135,16 +149,16 @@ def sweep_depth(z: Tensor, cols: Tensor, rows: Tensor, cell: int, ref, ref_gray:
     if len(z) == 0 or not others:
         return z, torch.zeros_like(z, dtype=torch.bool)
     ratios = torch.linspace(0.6, 1.3, 41) if ratios is None else ratios
-    ratios = torch.cat([ratios, torch.ones(1)]).to(z)            # the last one: the depth as given
+    ratios = torch.cat([ratios, torch.ones(1)]).to(z)  # the last one: the depth as given
     K, vm = ref.K.to(z), ref.viewmat.to(z)
     H, W = ref_gray.shape
-    side = min(window * cell, W - 1.0, H - 1.0)       # the patch: centred on the cell, moved inside the image
+    side = min(window * cell, W - 1.0, H - 1.0)  # the patch: centred on the cell, moved inside the image
     o = (torch.arange(samples, dtype=z.dtype, device=z.device) + 0.5) * (side / samples) - side / 2
     cu = ((cols.to(z) + 0.5) * cell).clamp(side / 2 + 0.5, W - side / 2 - 0.5)
     cv = ((rows.to(z) + 0.5) * cell).clamp(side / 2 + 0.5, H - side / 2 - 0.5)
     u = (cu[:, None, None] + o[None, None, :]).expand(-1, samples, -1).reshape(len(z), -1)
     v = (cv[:, None, None] + o[None, :, None]).expand(-1, -1, samples).reshape(len(z), -1)
-    a, _ = _sample(ref_gray.to(z), u, v)                                     # [M,S]
+    a, _ = _sample(ref_gray.to(z), u, v)  # [M,S]
     ref_ok = _unmasked(ref_mask, u, v, z)
     c, d = pixel_rays(K, vm, u, v)
     score = torch.zeros(len(ratios), len(z), dtype=z.dtype, device=z.device)
@@ -152,11 +166,12 @@ def sweep_depth(z: Tensor, cols: Tensor, rows: Tensor, cell: int, ref, ref_gray:
     for view, gray, mask in others:
         Kn, vn, gray = view.K.to(z), view.viewmat.to(z), gray.to(z)
         for i, r in enumerate(ratios):
-            X = c + (z * r)[:, None, None] * d                                  # [M,S,3]
+            X = c + (z * r)[:, None, None] * d  # [M,S,3]
             pu, pv, pz = _project(X.reshape(-1, 3), Kn, vn)
             b, inside = _sample(gray, pu.reshape(u.shape), pv.reshape(u.shape))
-            ok = (inside & _unmasked(mask, pu.reshape(u.shape), pv.reshape(u.shape), z)).all(-1) \
-                & (pz.reshape(u.shape) > 0).all(-1)
+            ok = (inside & _unmasked(mask, pu.reshape(u.shape), pv.reshape(u.shape), z)).all(-1) & (
+                pz.reshape(u.shape) > 0
+            ).all(-1)
             score[i] += torch.where(ok, _ncc(a, b), torch.zeros_like(z))
             count[i] += ok.to(z.dtype)
     # only cells that the same photos see whole at every depth tried: where a candidate's patch
@@ -169,8 +184,9 @@ def sweep_depth(z: Tensor, cols: Tensor, rows: Tensor, cell: int, ref, ref_gray:
 
 
 @torch.no_grad()
-def seed_from_projection(xyz: Tensor, level: Tensor, views, levels, level_of, cell: int = 16, masks=None,
-                         photo=None, nbrs=None):
+def seed_from_projection(
+    xyz: Tensor, level: Tensor, views, levels, level_of, cell: int = 16, masks=None, photo=None, nbrs=None
+):
     """-> (new xyz [M,3], new levels [M]) for the cells of the training `views` that no anchor
     of (xyz, level) projects into (and that their `masks`, [H,W,1] or None each, leave in).
     With `photo` (k -> the k-th view's grey image [H,W]) and `nbrs` (k -> indices of its
@@ -187,7 +203,8 @@ def seed_from_projection(xyz: Tensor, level: Tensor, views, levels, level_of, ce
         ci = (w[inside] // cell).long() * gw + (u[inside] // cell).long()
         zs = torch.zeros(gh * gw, dtype=xyz.dtype, device=xyz.device).scatter_add_(0, ci, z[inside])
         cnt = torch.zeros(gh * gw, dtype=xyz.dtype, device=xyz.device).scatter_add_(
-            0, ci, torch.ones_like(ci, dtype=xyz.dtype))
+            0, ci, torch.ones_like(ci, dtype=xyz.dtype)
+        )
         empty = (cnt == 0).reshape(gh, gw)
         if masks is not None and masks[k] is not None:
             empty &= ~_cells_masked(masks[k].to(xyz), cell)
@@ -197,9 +214,10 @@ def seed_from_projection(xyz: Tensor, level: Tensor, views, levels, level_of, ce
         rows, cols = torch.nonzero(empty, as_tuple=True)
         zz = depth[rows, cols]
         if photo is not None and nbrs is not None and nbrs[k]:
-            mk = (lambda i: None if masks is None else masks[i])
-            swept, sure = sweep_depth(zz, cols, rows, cell, v, photo(k),
-                                    [(views[j], photo(j), mk(j)) for j in nbrs[k][:2]], ref_mask=mk(k))
+            mk = lambda i: None if masks is None else masks[i]
+            swept, sure = sweep_depth(
+                zz, cols, rows, cell, v, photo(k), [(views[j], photo(j), mk(j)) for j in nbrs[k][:2]], ref_mask=mk(k)
+            )
             # the cells the sweep could not settle take the ratio of the settled ones around them
             # (anchored cells count with ratio 1): a canopy's height carries into its flat spots
             ratio, w = torch.ones(gh, gw, dtype=xyz.dtype, device=xyz.device), (~empty).to(xyz.dtype)
@@ -217,13 +235,14 @@ def seed_from_projection(xyz: Tensor, level: Tensor, views, levels, level_of, ce
 
 
 @torch.no_grad()
-def seed_from_render(model, opt, out, v, levels, level_of, cell: int = 8, min_alpha: float = 0.5,
-                     mask=None, max_new: int | None = None) -> int:
+def seed_from_render(
+    model, opt, out, v, levels, level_of, cell: int = 8, min_alpha: float = 0.5, mask=None, max_new: int | None = None
+) -> int:
     """Anchors for the cells of one rendered view (`out` of `rasterize`) whose mean alpha is below
     `min_alpha` (and that `mask` leaves in), at the depth filled in from the cells that render
     opaque; at most `max_new`, the thinnest cells first. Returns how many."""
     from .optim import replace_rows
-    H, W = v.height, v.width
+
     a = out.alpha.detach()[..., 0]
     dep = torch.where(a > 0.5, out.depth.detach()[..., 0], torch.zeros_like(a))
     ok = (dep > 0).to(a.dtype)
@@ -262,5 +281,8 @@ def nearest(q: Tensor, ref: Tensor, chunk: int = 4096) -> Tensor:
     """Index into `ref` [N,3] of the nearest point to each of `q` [M,3] (chunked cdist)."""
     if len(ref) == 0:
         return torch.zeros(len(q), dtype=torch.long, device=q.device)
-    return torch.cat([torch.cdist(q[i:i + chunk], ref).argmin(1) for i in range(0, len(q), chunk)]) \
-        if len(q) else torch.zeros(0, dtype=torch.long, device=q.device)
+    return (
+        torch.cat([torch.cdist(q[i : i + chunk], ref).argmin(1) for i in range(0, len(q), chunk)])
+        if len(q)
+        else torch.zeros(0, dtype=torch.long, device=q.device)
+    )

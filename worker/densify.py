@@ -2,6 +2,7 @@
 gradient norm of the projected centre) and per anchor (opacity); every `every` iterations new
 anchors are grown where offsets have large gradients (threshold scaled per level by fork^(0.2 l)),
 at that level's voxel grid, and anchors with low mean opacity are pruned."""
+
 from __future__ import annotations
 
 from typing import Callable
@@ -58,14 +59,23 @@ def _not_in(keys: torch.Tensor, existing: torch.Tensor) -> torch.Tensor:
     if len(existing) == 0:
         return torch.ones(len(keys), dtype=torch.bool, device=keys.device)
     _, inv = torch.unique(torch.cat([existing, keys]), dim=0, return_inverse=True)
-    return ~torch.isin(inv[len(existing):], inv[:len(existing)])
+    return ~torch.isin(inv[len(existing) :], inv[: len(existing)])
 
 
 @torch.no_grad()
-def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_threshold: float,
-                   prune_opacity: float, min_anchors: int = 16, max_anchors: int | None = None,
-                   finest: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                   min_seen: float | None = None) -> dict:
+def grow_and_prune(
+    model,
+    opt,
+    stats: DensifyStats,
+    levels,
+    every: int,
+    grad_threshold: float,
+    prune_opacity: float,
+    min_anchors: int = 16,
+    max_anchors: int | None = None,
+    finest: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    min_seen: float | None = None,
+) -> dict:
     """One densification step. Returns counts of grown and pruned anchors. With `max_anchors`,
     growth fills only the room left below it, with the candidates of largest gradient.
     `finest(points [N,3]) -> [N]` is the finest level any training camera renders at those points:
@@ -80,9 +90,9 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
     mean_grad = torch.where(ok, stats.grad / stats.denom.clamp_min(1), torch.zeros_like(stats.grad))
     lev = model.level
     sc = torch.exp(model.scaling.data)
-    pos = model.xyz[:, None] + model.offsets.data * sc[:, None, :3]          # [A,n,3]
+    pos = model.xyz[:, None] + model.offsets.data * sc[:, None, :3]  # [A,n,3]
     new_xyz, new_lev, new_feat, new_score, new_normal = [], [], [], [], []
-    existing = {l: levels.keys(model.xyz[lev == l], l) for l in range(K)}   # the planner's lattice
+    existing = {l: levels.keys(model.xyz[lev == l], l) for l in range(K)}  # the planner's lattice
     for dl, mult in ((0, 1.0), (1, 2.0)):
         thr = grad_threshold * mult * (fork ** (0.2 * lev.float()))
         cand = mean_grad > thr[:, None]
@@ -99,7 +109,8 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
             keys = levels.keys(p, l)
             uk, inv = torch.unique(keys, dim=0, return_inverse=True)
             first = torch.full((len(uk),), len(inv), dtype=torch.long, device=inv.device).scatter_reduce(
-                0, inv, torch.arange(len(inv), device=inv.device), "amin")
+                0, inv, torch.arange(len(inv), device=inv.device), "amin"
+            )
             fresh = _not_in(uk, existing[l])
             if not fresh.any():
                 continue
@@ -108,7 +119,7 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
             new_lev.append(torch.full((int(fresh.sum()),), l, dtype=torch.long, device=uk.device))
             new_feat.append(model.anchor_feat.data[a_idx[sel][first[fresh]]])
             new_score.append(mean_grad[a_idx[sel][first[fresh]], o_idx[sel][first[fresh]]])
-            new_normal.append(model.normal[a_idx[sel][first[fresh]]])          # the parent's surface
+            new_normal.append(model.normal[a_idx[sel][first[fresh]]])  # the parent's surface
     grown = 0
     if new_xyz:
         xyz, lv, ft, nr = torch.cat(new_xyz), torch.cat(new_lev), torch.cat(new_feat), torch.cat(new_normal)
@@ -122,8 +133,10 @@ def grow_and_prune(model, opt, stats: DensifyStats, levels, every: int, grad_thr
         grown = len(xyz)
     # prune: anchors seen often enough whose mean opacity stayed low
     n_total = model.num_anchors
-    seen = torch.zeros(n_total, device=stats.device); op = torch.zeros(n_total, device=stats.device)
-    seen[:A] = stats.anchor_denom; op[:A] = stats.opacity
+    seen = torch.zeros(n_total, device=stats.device)
+    op = torch.zeros(n_total, device=stats.device)
+    seen[:A] = stats.anchor_denom
+    op[:A] = stats.opacity
     low = (seen > min_seen) & (op / seen.clamp_min(1) < prune_opacity)
     if (n_total - low.sum()) < min_anchors:
         low[:] = False

@@ -4,6 +4,7 @@ Everything a block trains with (model, appearance net, optimizer state, images, 
 densification statistics, renders) lives on the device `resolve_device` returns; images are
 decoded to uint8 on the host and converted on the device, so the host-to-device copy is a
 quarter of a float32 one. Checkpoints hold CPU tensors (`to_cpu`) and load anywhere."""
+
 from __future__ import annotations
 
 import logging
@@ -11,6 +12,7 @@ from typing import Any, Optional
 
 import numpy as np
 import torch
+
 from core.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -31,9 +33,11 @@ def resolve_device(setting: str = "auto") -> torch.device:
     if torch.cuda.is_available():
         return torch.device("cuda", 0)
     if setting == "cuda":
-        raise DeviceError("train.device: 'cuda' but this process sees no CUDA GPU "
-                          f"(torch {torch.__version__}, CUDA build: {torch.version.cuda is not None}); "
-                          "use train.device: auto or cpu")
+        raise DeviceError(
+            "train.device: 'cuda' but this process sees no CUDA GPU "
+            f"(torch {torch.__version__}, CUDA build: {torch.version.cuda is not None}); "
+            "use train.device: auto or cpu"
+        )
     return torch.device("cpu")
 
 

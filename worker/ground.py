@@ -18,7 +18,7 @@ from torch import Tensor
 
 from .losses import pixel_rays
 
-MAX_RANGE = 10.0      # camera heights: past this a ground hit is far field (5.7 deg under the horizon)
+MAX_RANGE = 10.0  # camera heights: past this a ground hit is far field (5.7 deg under the horizon)
 
 
 def default_cell(longest: int) -> int:
@@ -37,7 +37,7 @@ def ground_hits(view, height: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     parameter to the plane z = height [H,W], and the hit's x, y [H,W] each."""
     dt = torch.float32
     K, R = view.K.to(dt), view.viewmat[:3, :3].to(dt)
-    d = pixel_rays(K, view.height, view.width) @ R              # camera -> aligned (R orthonormal)
+    d = pixel_rays(K, view.height, view.width) @ R  # camera -> aligned (R orthonormal)
     c = view.center.to(dt)
     dz = d[..., 2]
     lam = (height - c[2]) / torch.where(dz.abs() < 1e-9, torch.full_like(dz, -1e-9), dz)
@@ -60,8 +60,14 @@ def near_cells(xyz: Tensor, view, cell: int) -> Tensor:
     return F.max_pool2d(hit.view(1, 1, h, w), 3, stride=1, padding=1)[0, 0] > 0
 
 
-def far_field(view, height: float, anchors: Tensor | None, cell: int | None = None,
-              max_range: float = MAX_RANGE, near: Tensor | None = None) -> Tensor:
+def far_field(
+    view,
+    height: float,
+    anchors: Tensor | None,
+    cell: int | None = None,
+    max_range: float = MAX_RANGE,
+    near: Tensor | None = None,
+) -> Tensor:
     """[H,W] bool: `far_pixels` less the cells (of `cell` pixels, default `default_cell`) that
     anchors [N,3] (aligned frame) lie near; `near` = those cells (`near_cells`) if known."""
     far = far_pixels(view, height, max_range)
@@ -70,7 +76,7 @@ def far_field(view, height: float, anchors: Tensor | None, cell: int | None = No
     cell = cell or default_cell(max(view.width, view.height))
     if near is None:
         near = near_cells(anchors.to(far.device, torch.float32), view, cell)
-    near = near.to(far.device).repeat_interleave(cell, 0).repeat_interleave(cell, 1)[:view.height, :view.width]
+    near = near.to(far.device).repeat_interleave(cell, 0).repeat_interleave(cell, 1)[: view.height, : view.width]
     return far & ~near
 
 
@@ -80,4 +86,4 @@ def far_pixels(view, height: float, max_range: float = MAX_RANGE) -> Tensor:
     _, lam, x, y = ground_hits(view, height)
     c = view.center.to(torch.float32)
     reach = max_range * (c[2] - height).abs()
-    return (lam <= 0) | ((x - c[0]) ** 2 + (y - c[1]) ** 2 > reach ** 2)
+    return (lam <= 0) | ((x - c[0]) ** 2 + (y - c[1]) ** 2 > reach**2)

@@ -1,5 +1,6 @@
 """Training losses (METHOD.md sections 2 and 4). Images are [H,W,C] tensors; camera-space
 quantities follow the renderer: x right, y down, z forward, normals facing the camera."""
+
 from __future__ import annotations
 
 import math
@@ -12,7 +13,7 @@ from torch import Tensor
 
 def _gauss1d(size=11, sigma=1.5, dtype=torch.float32):
     x = torch.arange(size, dtype=dtype) - size // 2
-    g = torch.exp(-x ** 2 / (2 * sigma ** 2))
+    g = torch.exp(-(x**2) / (2 * sigma**2))
     return g / g.sum()
 
 
@@ -32,9 +33,9 @@ def ssim(a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> Tensor:
     x, y = a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None]
     f = lambda t: F.conv2d(F.conv2d(t, wx, padding=(0, 5), groups=C), wy, padding=(5, 0), groups=C)
     mx, my = f(x), f(y)
-    sxx, syy, sxy = f(x * x) - mx ** 2, f(y * y) - my ** 2, f(x * y) - mx * my
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
-    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx ** 2 + my ** 2 + c1) * (sxx + syy + c2))
+    sxx, syy, sxy = f(x * x) - mx**2, f(y * y) - my**2, f(x * y) - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sxx + syy + c2))
     return masked_mean(s[0].permute(1, 2, 0), mask)
 
 
@@ -67,7 +68,9 @@ def needle_loss(scales: Tensor, max_ratio: float) -> Tensor:
 def pixel_rays(K: Tensor, H: int, W: int) -> Tensor:
     u = (torch.arange(W, dtype=K.dtype, device=K.device) + 0.5 - K[0, 2]) / K[0, 0]
     v = (torch.arange(H, dtype=K.dtype, device=K.device) + 0.5 - K[1, 2]) / K[1, 1]
-    return torch.stack([u[None].expand(H, W), v[:, None].expand(H, W), torch.ones(H, W, dtype=K.dtype, device=K.device)], -1)
+    return torch.stack(
+        [u[None].expand(H, W), v[:, None].expand(H, W), torch.ones(H, W, dtype=K.dtype, device=K.device)], -1
+    )
 
 
 def depth_to_normal(depth: Tensor, K: Tensor) -> Tensor:
@@ -89,15 +92,16 @@ def edge_weight(gt: Tensor, mask: Optional[Tensor] = None) -> Tensor:
     g = gt.mean(-1)
     gx = F.pad((g[:, 2:] - g[:, :-2]).abs(), (1, 1, 0, 0))
     gy = F.pad((g[2:, :] - g[:-2, :]).abs(), (0, 0, 1, 1))
-    m = (gx + gy)
+    m = gx + gy
     if mask is not None:
         m = m * mask[..., 0]
     m = m / m.max().clamp_min(1e-12)
     return ((1 - m).clamp(0, 1) ** 2)[..., None]
 
 
-def local_consistency_loss(normal: Tensor, depth: Tensor, K: Tensor, gt: Tensor, alpha: Tensor,
-                           mask: Optional[Tensor] = None) -> Tensor:
+def local_consistency_loss(
+    normal: Tensor, depth: Tensor, K: Tensor, gt: Tensor, alpha: Tensor, mask: Optional[Tensor] = None
+) -> Tensor:
     """|n_rendered - n_from_depth| weighted by the edge term, over covered (and unmasked) pixels."""
     n_r = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     n_d = depth_to_normal(depth, K)
@@ -112,6 +116,7 @@ def local_consistency_loss(normal: Tensor, depth: Tensor, K: Tensor, gt: Tensor,
 def gaussian_normals(quats: Tensor, scales: Tensor) -> Tensor:
     """[N,3] unit normal of each Gaussian: the rotation's axis of its smallest scale."""
     from .render import quat_to_rotmat
+
     R = quat_to_rotmat(quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12))
     ax = scales.detach().argmin(-1)
     return R.gather(2, ax[:, None, None].expand(-1, 3, 1))[..., 0]
@@ -150,38 +155,42 @@ def _sample(img: Tensor, xy: Tensor) -> Tensor:
     """Bilinear sample of img [H,W,C] at pixel coords xy [...,2] (pixel centres at +0.5)."""
     H, W, C = img.shape
     g = torch.stack([xy[..., 0] / W * 2 - 1, xy[..., 1] / H * 2 - 1], -1)
-    out = F.grid_sample(img.permute(2, 0, 1)[None], g.reshape(1, -1, 1, 2), mode="bilinear",
-                        padding_mode="border", align_corners=False)
+    out = F.grid_sample(
+        img.permute(2, 0, 1)[None], g.reshape(1, -1, 1, 2), mode="bilinear", padding_mode="border", align_corners=False
+    )
     return out[0, :, :, 0].T.reshape(xy.shape[:-1] + (C,))
 
 
-def ncc_errors(gray_r: Tensor, gray_n: Tensor, pix: Tensor, Hm: Tensor, patch: int = 7,
-               mask_n: Optional[Tensor] = None):
+def ncc_errors(
+    gray_r: Tensor, gray_n: Tensor, pix: Tensor, Hm: Tensor, patch: int = 7, mask_n: Optional[Tensor] = None
+):
     """1 - NCC of patch x patch windows around reference pixels `pix` [P,2] (integer pixel
     indices) and their homography warps; also returns whether the warp lands inside (and,
     with the neighbour's `mask_n` [H,W,1], wholly on its unmasked pixels)."""
     h = patch // 2
     o = torch.arange(-h, h + 1, dtype=Hm.dtype, device=Hm.device)
     oy, ox = torch.meshgrid(o, o, indexing="ij")
-    offs = torch.stack([ox.reshape(-1), oy.reshape(-1)], -1)          # [S,2]
-    pts = pix[:, None, :].to(Hm.dtype) + 0.5 + offs[None]            # [P,S,2]
+    offs = torch.stack([ox.reshape(-1), oy.reshape(-1)], -1)  # [S,2]
+    pts = pix[:, None, :].to(Hm.dtype) + 0.5 + offs[None]  # [P,S,2]
     ref = _sample(gray_r[..., None], pts)[..., 0]
     ph = torch.cat([pts, torch.ones_like(pts[..., :1])], -1) @ Hm.transpose(1, 2)
     z = ph[..., 2:3]
     warped = ph[..., :2] / torch.where(z.abs() < 1e-8, torch.full_like(z, 1e-8), z)
     Hh, Ww = gray_n.shape
-    inside = ((warped[..., 0] >= 0) & (warped[..., 0] < Ww) & (warped[..., 1] >= 0) & (warped[..., 1] < Hh)
-              & (z[..., 0] > 0)).all(1)
+    inside = (
+        (warped[..., 0] >= 0) & (warped[..., 0] < Ww) & (warped[..., 1] >= 0) & (warped[..., 1] < Hh) & (z[..., 0] > 0)
+    ).all(1)
     if mask_n is not None:
         inside = inside & (_sample(mask_n, warped)[..., 0] > 0.999).all(1)
     nb = _sample(gray_n[..., None], warped)[..., 0]
     rc, nc = ref - ref.mean(1, keepdim=True), nb - nb.mean(1, keepdim=True)
-    ncc = (rc * nc).sum(1) / ((rc ** 2).sum(1) * (nc ** 2).sum(1) + 1e-8).sqrt()
+    ncc = (rc * nc).sum(1) / ((rc**2).sum(1) * (nc**2).sum(1) + 1e-8).sqrt()
     return (1 - ncc).clamp(0, 2), inside
 
 
-def reprojection_errors(depth_r: Tensor, depth_n: Tensor, pix: Tensor, K_r: Tensor, K_n: Tensor,
-                        R: Tensor, t: Tensor) -> Tensor:
+def reprojection_errors(
+    depth_r: Tensor, depth_n: Tensor, pix: Tensor, K_r: Tensor, K_n: Tensor, R: Tensor, t: Tensor
+) -> Tensor:
     """Forward-backward reprojection error (pixels) of reference pixels through both depth maps."""
     p = pix.to(K_r.dtype) + 0.5
     d = depth_r[pix[:, 1], pix[:, 0], 0]

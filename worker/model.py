@@ -4,6 +4,7 @@ Each anchor has a fixed position and LOD level, a feature, a 6-d log scale and n
 offsets. Small MLPs decode, per offset and view, opacity, scale + rotation and colour. Colour
 does not see the appearance embedding: appearance is a separate per-image multiplier
 (`appearance.py`), so evaluation and export render a clean, appearance-free model."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -23,15 +24,22 @@ class Decoded:
     scales: Tensor
     opacities: Tensor
     colors: Tensor
-    anchor_idx: Tensor     # anchor of each Gaussian
-    offset_mask: Tensor    # [A_vis, n] which offsets of the visible anchors were kept
-    anchor_vis: Tensor     # indices of anchors that passed LOD + frustum
-    opacity_all: Tensor    # [A_vis, n] raw opacities (densification statistics)
+    anchor_idx: Tensor  # anchor of each Gaussian
+    offset_mask: Tensor  # [A_vis, n] which offsets of the visible anchors were kept
+    anchor_vis: Tensor  # indices of anchors that passed LOD + frustum
+    opacity_all: Tensor  # [A_vis, n] raw opacities (densification statistics)
 
 
 class AnchorModel(nn.Module):
-    def __init__(self, xyz: Tensor, level: Tensor, voxel: Tensor, feat_dim: int = 32, n_offsets: int = 10,
-                 normal: Tensor | None = None):
+    def __init__(
+        self,
+        xyz: Tensor,
+        level: Tensor,
+        voxel: Tensor,
+        feat_dim: int = 32,
+        n_offsets: int = 10,
+        normal: Tensor | None = None,
+    ):
         super().__init__()
         A = len(xyz)
         self.n_offsets, self.feat_dim = n_offsets, feat_dim
@@ -54,8 +62,9 @@ class AnchorModel(nn.Module):
     def anchor_params(self) -> list[str]:
         return ["anchor_feat", "scaling", "offsets"]
 
-    def visible_anchors(self, cam_center: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int,
-                        level_of, pad: float = 0.15) -> Tensor:
+    def visible_anchors(
+        self, cam_center: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int, level_of, pad: float = 0.15
+    ) -> Tensor:
         """LOD mask (level <= L(d), rounded) and frustum pre-filter with a margin."""
         d = (self.xyz - cam_center).norm(dim=-1)
         keep = self.level <= level_of(d)
@@ -81,11 +90,11 @@ class AnchorModel(nn.Module):
         xyz = self.xyz[idx]
         h = self._mlp_input(idx, cam_center)
         n = self.n_offsets
-        op = torch.tanh(self.mlp_opacity(h))                     # [A,n]
+        op = torch.tanh(self.mlp_opacity(h))  # [A,n]
         mask = op > 0
         cov = self.mlp_cov(h).reshape(-1, n, 7)
         col = torch.sigmoid(self.mlp_color(h)).reshape(-1, n, 3)
-        sc = torch.exp(self.scaling[idx])                         # [A,6]
+        sc = torch.exp(self.scaling[idx])  # [A,6]
         means = xyz[:, None] + self.offsets[idx] * sc[:, None, :3]
         scales = sc[:, None, 3:] * torch.sigmoid(cov[..., :3])
         quats = cov[..., 3:]
@@ -97,12 +106,16 @@ class AnchorModel(nn.Module):
     def extend(self, xyz: Tensor, level: Tensor, feat: Tensor, voxel: Tensor, normal: Tensor | None = None) -> dict:
         """Append anchors; returns the new rows of each anchor parameter (for the optimizer)."""
         A = len(xyz)
-        new = {"anchor_feat": feat.clone(), "scaling": torch.log(voxel)[:, None].repeat(1, 6),
-               "offsets": torch.zeros(A, self.n_offsets, 3, device=self.xyz.device)}
+        new = {
+            "anchor_feat": feat.clone(),
+            "scaling": torch.log(voxel)[:, None].repeat(1, 6),
+            "offsets": torch.zeros(A, self.n_offsets, 3, device=self.xyz.device),
+        }
         self.xyz = torch.cat([self.xyz, xyz.to(self.xyz)])
         self.level = torch.cat([self.level, level.to(self.level)])
-        self.normal = torch.cat([self.normal, torch.zeros_like(xyz).to(self.normal) if normal is None
-                                 else normal.to(self.normal)])
+        self.normal = torch.cat(
+            [self.normal, torch.zeros_like(xyz).to(self.normal) if normal is None else normal.to(self.normal)]
+        )
         return new
 
     @torch.no_grad()
@@ -113,7 +126,7 @@ class AnchorModel(nn.Module):
     @classmethod
     def from_state(cls, state: dict, feat_dim: int, n_offsets: int) -> "AnchorModel":
         state = dict(state)
-        state.setdefault("normal", torch.zeros(len(state["xyz"]), 3))     # models from before the prior
+        state.setdefault("normal", torch.zeros(len(state["xyz"]), 3))  # models from before the prior
         m = cls(state["xyz"], state["level"], torch.ones(len(state["xyz"])), feat_dim, n_offsets)
         m.load_state_dict(state)
         return m

@@ -1,14 +1,21 @@
 """Adam with named parameter groups, exponential learning-rate schedules (Octree-GS defaults),
 and row-wise growing / pruning of anchor parameters together with their Adam moments."""
+
 from __future__ import annotations
 
 import torch
 from torch import nn
 
 # name -> (start lr, end lr); end None = constant
-LR = {"anchor_feat": (0.0075, None), "scaling": (0.007, None), "offsets": (0.01, 1e-4),
-      "mlp_opacity": (0.002, 2e-5), "mlp_cov": (0.004, 4e-5), "mlp_color": (0.008, 5e-5),
-      "appearance": (0.002, 2e-4)}
+LR = {
+    "anchor_feat": (0.0075, None),
+    "scaling": (0.007, None),
+    "offsets": (0.01, 1e-4),
+    "mlp_opacity": (0.002, 2e-5),
+    "mlp_cov": (0.004, 4e-5),
+    "mlp_color": (0.008, 5e-5),
+    "appearance": (0.002, 2e-4),
+}
 
 
 def make_optimizer(model, appearance) -> torch.optim.Adam:

@@ -1,5 +1,6 @@
 """The camera's tone response on the training device: `core.exposure.Response.at_exposure` for
 tensors, differentiable in the render (the photo loss reaches the scene through it)."""
+
 from __future__ import annotations
 
 import math
@@ -33,12 +34,13 @@ class Tone:
             return img
         lg = math.log(gain)
         lv = torch.log(img.clamp_min(1e-4))
-        return torch.exp(torch.stack([interp(interp(lv[..., c], self.x, self.u[c]) + lg, self.u[c], self.x)
-                                      for c in range(3)], -1))
+        return torch.exp(
+            torch.stack([interp(interp(lv[..., c], self.x, self.u[c]) + lg, self.u[c], self.x) for c in range(3)], -1)
+        )
 
 
 def expose(img: Tensor, gain: float, tone: "Tone | None") -> Tensor:
     """A render [..., 3] at a photo's exposure `gain`: through `tone`, or multiplied (None)."""
-    if gain == 1.0 or img.shape[-1] == 0:       # a geometry-only render has no colour
+    if gain == 1.0 or img.shape[-1] == 0:  # a geometry-only render has no colour
         return img
     return img * gain if tone is None else tone.at_exposure(img, gain)

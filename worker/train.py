@@ -7,6 +7,7 @@ present: same seed and thread count give the same parameters as an uninterrupted
 `BlockTrainer` splits a run into small steps (set up or resume, one iteration, log, checkpoint,
 evaluate), nerfstudio-style. Everything lives on one device (`worker.device`); the loop reads
 nothing back to the host except at log points."""
+
 from __future__ import annotations
 
 import logging
@@ -27,9 +28,20 @@ from .coverage import seed_from_projection, seed_from_render
 from .densify import DensifyStats, grow_and_prune
 from .device import describe, image_to, mask_to, resolve_device
 from .ground import default_cell, far_field, far_pixels, ground_height, near_cells
-from .losses import (flatten_loss, local_consistency_loss, masked_mean, ncc_errors, needle_loss,
-                     normal_prior_loss, plane_homography, psnr, relative_pose, reprojection_errors, ssim,
-                     weighted_geo)
+from .losses import (
+    flatten_loss,
+    local_consistency_loss,
+    masked_mean,
+    ncc_errors,
+    needle_loss,
+    normal_prior_loss,
+    plane_homography,
+    psnr,
+    relative_pose,
+    reprojection_errors,
+    ssim,
+    weighted_geo,
+)
 from .model import AnchorModel
 from .optim import make_optimizer, set_lr
 from .render import rasterize
@@ -40,18 +52,23 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class View:
-    index: int            # scene camera index
+    index: int  # scene camera index
     viewmat: torch.Tensor
     K: torch.Tensor
     center: torch.Tensor
     width: int
     height: int
-    gain: float = 1.0     # the photo's exposure over the survey's (`Scene.gain`): renders are moved by it
-    tone: Optional[Tone] = None     # through the camera's response (`Plan.tone`); None: multiplied
+    gain: float = 1.0  # the photo's exposure over the survey's (`Scene.gain`): renders are moved by it
+    tone: Optional[Tone] = None  # through the camera's response (`Plan.tone`); None: multiplied
 
     def to(self, device) -> "View":
-        return replace(self, viewmat=self.viewmat.to(device), K=self.K.to(device), center=self.center.to(device),
-                       tone=None if self.tone is None else self.tone.to(device))
+        return replace(
+            self,
+            viewmat=self.viewmat.to(device),
+            K=self.K.to(device),
+            center=self.center.to(device),
+            tone=None if self.tone is None else self.tone.to(device),
+        )
 
 
 def aligned_views(scene, T: np.ndarray, indices, device=None, response=None) -> list[View]:
@@ -59,14 +76,21 @@ def aligned_views(scene, T: np.ndarray, indices, device=None, response=None) -> 
     camera's `response` (`core.exposure.Response`; None: one factor). `plan_views` takes both
     from a plan."""
     Ti = np.linalg.inv(T)
-    tone = None if response is None else Tone(response, device)     # one copy, shared by the views
+    tone = None if response is None else Tone(response, device)  # one copy, shared by the views
     out = []
     for i in indices:
         c = scene.cameras[i]
         vm = c.viewmat @ Ti
-        v = View(i, torch.tensor(vm, dtype=torch.float32), torch.tensor(c.K, dtype=torch.float32),
-                 torch.tensor((T @ np.append(c.center, 1))[:3], dtype=torch.float32), c.width, c.height,
-                 scene.gain(i), tone)
+        v = View(
+            i,
+            torch.tensor(vm, dtype=torch.float32),
+            torch.tensor(c.K, dtype=torch.float32),
+            torch.tensor((T @ np.append(c.center, 1))[:3], dtype=torch.float32),
+            c.width,
+            c.height,
+            scene.gain(i),
+            tone,
+        )
         out.append(v if device is None else v.to(device))
     return out
 
@@ -94,9 +118,11 @@ def neighbours(views: list[View], max_angle: float = 30.0, k: int = 8) -> list[l
 
 def level_fn(levels):
     """`planner.anchors.Levels.level_for` on tensors: the level a camera at distance d renders."""
+
     def f(d: torch.Tensor) -> torch.Tensor:
         x = torch.round(torch.log2(levels.d_max / d.clamp_min(1e-9)) / math.log2(levels.fork))
         return x.clamp(0, levels.K - 1).long()
+
     return f
 
 
@@ -109,8 +135,16 @@ def drop_weights(n: int, rate: float, gen: torch.Generator) -> torch.Tensor:
     return keep.float() / (1.0 - rate)
 
 
-def render_view(model, v: View, level_of, appearance=None, slot=None, colour: bool = True,
-                drop: Optional[Callable[[int], torch.Tensor]] = None, **kw):
+def render_view(
+    model,
+    v: View,
+    level_of,
+    appearance=None,
+    slot=None,
+    colour: bool = True,
+    drop: Optional[Callable[[int], torch.Tensor]] = None,
+    **kw,
+):
     """Decode the anchors `v` sees at its level and rasterize them. `colour=False` renders only
     the geometry (alpha, normal, plane distance, depth): 4 channels instead of 7, the same values.
     `drop(n)` gives opacity factors for the n decoded Gaussians (training only, `drop_weights`);
@@ -119,8 +153,18 @@ def render_view(model, v: View, level_of, appearance=None, slot=None, colour: bo
     dec = model.decode(idx, v.center)
     if drop is not None:
         dec = replace(dec, opacities=dec.opacities * drop(len(dec.opacities)).to(dec.opacities))
-    out = rasterize(dec.means, dec.quats, dec.scales, dec.opacities, dec.colors if colour else dec.colors[:, :0],
-                    v.viewmat, v.K, v.width, v.height, **kw)
+    out = rasterize(
+        dec.means,
+        dec.quats,
+        dec.scales,
+        dec.opacities,
+        dec.colors if colour else dec.colors[:, :0],
+        v.viewmat,
+        v.K,
+        v.width,
+        v.height,
+        **kw,
+    )
     return dec, at_exposure(out, v)
 
 
@@ -139,7 +183,7 @@ def multiview_loss(model, ref: View, nbr: View, out_r, level_of, gt_r, gt_n, cfg
     """NCC of plane-warped 7x7 patches + forward-backward reprojection error (PGSR), sampled at
     the reference view's covered (and unmasked) pixels. Returns the weighted loss and its terms
     as tensors (no host read-back)."""
-    _, out_n = render_view(model, nbr, level_of, colour=False)       # only its depth is used
+    _, out_n = render_view(model, nbr, level_of, colour=False)  # only its depth is used
     valid = (out_r.alpha[..., 0] > 0.5) & (out_r.depth[..., 0] > 0)
     if mask_r is not None:
         valid &= mask_r[..., 0] > 0
@@ -147,7 +191,7 @@ def multiview_loss(model, ref: View, nbr: View, out_r, level_of, gt_r, gt_n, cfg
     if len(ys) < 16:
         zero = out_r.image.sum() * 0
         return zero, {}
-    pick = torch.randperm(len(ys), generator=gen)[:cfg.multiview_pixels].to(ys.device)
+    pick = torch.randperm(len(ys), generator=gen)[: cfg.multiview_pixels].to(ys.device)
     pix = torch.stack([xs[pick], ys[pick]], -1)
     R, t = relative_pose(ref.viewmat, nbr.viewmat)
     err = reprojection_errors(out_r.depth, out_n.depth, pix, ref.K, nbr.K, R, t)
@@ -173,10 +217,19 @@ class BlockTrainer:
     """One block's training run. State is the model, appearance, optimizer, densification
     statistics, the iteration and the RNGs; all of it goes into the checkpoint."""
 
-    def __init__(self, plan_dir: Path, block_id: int, scene, cfg, out_dir: Path,
-                 progress: Optional[Callable[[dict], None]] = None, device: Optional[torch.device] = None):
+    def __init__(
+        self,
+        plan_dir: Path,
+        block_id: int,
+        scene,
+        cfg,
+        out_dir: Path,
+        progress: Optional[Callable[[dict], None]] = None,
+        device: Optional[torch.device] = None,
+    ):
         from core.config import train_hash
         from planner.plan import Plan
+
         self.plan_dir, self.out_dir = Path(plan_dir), Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.plan = Plan.model_validate_json((self.plan_dir / "plan.json").read_text())
@@ -205,13 +258,13 @@ class BlockTrainer:
         # each photo is drawn once a pass: a window renders it densify_every / photos times
         self.min_seen = self.tc.densify_every * min(0.4, self.tc.densify_min_views / max(1, len(self.views)))
         self._view_at = {v.index: v for v in self.views}
-        self._has_far: dict[int, bool] = {}        # per training view: any far pixel?
+        self._has_far: dict[int, bool] = {}  # per training view: any far pixel?
         self._near: dict[int, torch.Tensor] = {}
         self._ground: Optional[float] = None
         self._planned: Optional[torch.Tensor] = None
         self.preview = (plan_views(scene, self.plan, self.test_idx[:1], self.device) or self.views[:1])[0]
         self.level_of = level_fn(self.levels)
-        self.d_ref = math.sqrt(self.levels.d_min * self.levels.d_max)   # normalises the flatten loss
+        self.d_ref = math.sqrt(self.levels.d_min * self.levels.d_max)  # normalises the flatten loss
         self.path = self.out_dir / "ckpt.pt"
         seed = cfg.seed * 1000 + block_id
         self.gen = torch.Generator().manual_seed(seed)
@@ -245,7 +298,7 @@ class BlockTrainer:
             if self.app is not None:
                 self.app.load_state_dict(ck["appearance"])
             self.opt = make_optimizer(self.model, self.app)
-            self.opt.load_state_dict(ck["optimizer"])        # moves the moments to the params' device
+            self.opt.load_state_dict(ck["optimizer"])  # moves the moments to the params' device
             self.stats = DensifyStats.from_state(ck["stats"]).to(dev)
             self.start = int(ck["iteration"])
             torch.set_rng_state(ck["rng"]["torch"])
@@ -266,10 +319,16 @@ class BlockTrainer:
             if tc.coverage:
                 sweep = tc.coverage_sweep and len(self.views) > 1
                 extra, extra_lev = seed_from_projection(
-                    xyz, lev, self.views, self.levels, self.level_of, self.cover_cell,
+                    xyz,
+                    lev,
+                    self.views,
+                    self.levels,
+                    self.level_of,
+                    self.cover_cell,
                     [self.mask(v.index) for v in self.views],
                     photo=(lambda k: _gray(self.image(self.views[k].index))) if sweep else None,
-                    nbrs=self.nbrs if sweep else None)
+                    nbrs=self.nbrs if sweep else None,
+                )
                 xyz, lev = torch.cat([xyz, extra.cpu()]), torch.cat([lev, extra_lev.cpu()])
                 normal = torch.cat([normal, torch.zeros(len(extra), 3)])
             voxel = torch.from_numpy(self.levels.voxel(lev.numpy())).float()
@@ -286,8 +345,10 @@ class BlockTrainer:
         itself composites over a random colour."""
         if not hasattr(self, "_background"):
             from core.scene import background_colour
-            c = background_colour(self.cfg.scene.background, self.scene, [v.index for v in self.views],
-                                  response=self.plan.tone())
+
+            c = background_colour(
+                self.cfg.scene.background, self.scene, [v.index for v in self.views], response=self.plan.tone()
+            )
             self._background = None if c is None else torch.from_numpy(c).to(self.device)
         return self._background
 
@@ -313,12 +374,13 @@ class BlockTrainer:
         v = self._view_at[index]
         if self._ground is None:
             from planner.align import apply
+
             self._ground = ground_height(apply(np.asarray(self.plan.T), self.scene.points))
         if index not in self._has_far:
             self._has_far[index] = bool(far_pixels(v, self._ground).any())
             if not self._has_far[index]:
                 return None
-            if self._planned is None:                    # the planned anchors: the same after a resume
+            if self._planned is None:  # the planned anchors: the same after a resume
                 with np.load(self.plan_dir / self.block.anchor_file) as z:
                     self._planned = torch.from_numpy(z["xyz"]).float().to(self.device)
             self._near[index] = near_cells(self._planned, v, self.cover_cell)
@@ -386,8 +448,9 @@ class BlockTrainer:
         if it >= self.mv_from and (tc.lambda_ncc > 0 or tc.lambda_geo > 0) and nb and it % tc.multiview_every == 0:
             j = nb[int(torch.randint(len(nb), (1,), generator=self.gen))]
             nv = self.views[j]
-            lm, mt = multiview_loss(self.model, v, nv, out, self.level_of, gt, self.image(nv.index), tc, self.gen,
-                                    m, self.mask(nv.index))
+            lm, mt = multiview_loss(
+                self.model, v, nv, out, self.level_of, gt, self.image(nv.index), tc, self.gen, m, self.mask(nv.index)
+            )
             loss = loss + lm
             terms.update(mt)
         loss.backward()
@@ -398,15 +461,37 @@ class BlockTrainer:
         self.opt.step()
         self.opt.zero_grad(set_to_none=True)
         if self.d_from < it < self.d_until and it % tc.densify_every == 0:
-            grow_and_prune(self.model, self.opt, self.stats, self.levels, tc.densify_every,
-                           tc.grad_threshold, tc.prune_opacity, max_anchors=self.max_anchors,
-                           finest=self.finest_level, min_seen=self.min_seen)
+            grow_and_prune(
+                self.model,
+                self.opt,
+                self.stats,
+                self.levels,
+                tc.densify_every,
+                tc.grad_threshold,
+                tc.prune_opacity,
+                max_anchors=self.max_anchors,
+                finest=self.finest_level,
+                min_seen=self.min_seen,
+            )
             # holes left after the first half of densification get no more seeds: by then what
             # stays thin is semi-transparent canopy that growth and pruning shape, and seeding it
             # again only adds anchors (and render time)
-            if tc.coverage and tc.coverage_renders and it < (self.d_from + self.d_until) // 2 and seed_from_render(
-                    self.model, self.opt, out, v, self.levels, self.level_of, max(4, self.cover_cell // 2),
-                    mask=m, max_new=max(64, self.model.num_anchors // 20)):
+            if (
+                tc.coverage
+                and tc.coverage_renders
+                and it < (self.d_from + self.d_until) // 2
+                and seed_from_render(
+                    self.model,
+                    self.opt,
+                    out,
+                    v,
+                    self.levels,
+                    self.level_of,
+                    max(4, self.cover_cell // 2),
+                    mask=m,
+                    max_new=max(64, self.model.num_anchors // 20),
+                )
+            ):
                 self.stats.reset(self.model.num_anchors)
         terms["loss"] = loss.detach()
         self._last = (img.detach(), gt, m, len(dec.means))
@@ -419,26 +504,53 @@ class BlockTrainer:
         if self.progress:
             img, gt, m, n_gauss = self._last
             vals = {k: float(v) for k, v in terms.items()}
-            self.progress({"event": "progress", "iteration": done, "total": self.total, **vals,
-                           "psnr": psnr(img, gt, m), "gaussians": int(n_gauss), "anchors": self.model.num_anchors,
-                           "it_per_s": (done - last_log[0]) / max(now - last_log[1], 1e-9)})
+            self.progress(
+                {
+                    "event": "progress",
+                    "iteration": done,
+                    "total": self.total,
+                    **vals,
+                    "psnr": psnr(img, gt, m),
+                    "gaussians": int(n_gauss),
+                    "anchors": self.model.num_anchors,
+                    "it_per_s": (done - last_log[0]) / max(now - last_log[1], 1e-9),
+                }
+            )
         return done, now
 
     def save_checkpoint(self, it: int, previews: bool = True):
-        ckpt.save(self.path, {"plan_hash": self.phash, "config_hash": self.chash, "block_id": self.block_id,
-                              "iteration": it, "model": self.model.state_dict(),
-                              "appearance": self.app.state_dict() if self.app else {},
-                              "optimizer": self.opt.state_dict(), "stats": self.stats.state(),
-                              "rng": _rng_state(self.gen), "order": torch.tensor(self.order, dtype=torch.long),
-                              "levels": self.plan.levels.model_dump(), "alignment": self.plan.alignment})
+        ckpt.save(
+            self.path,
+            {
+                "plan_hash": self.phash,
+                "config_hash": self.chash,
+                "block_id": self.block_id,
+                "iteration": it,
+                "model": self.model.state_dict(),
+                "appearance": self.app.state_dict() if self.app else {},
+                "optimizer": self.opt.state_dict(),
+                "stats": self.stats.state(),
+                "rng": _rng_state(self.gen),
+                "order": torch.tensor(self.order, dtype=torch.long),
+                "levels": self.plan.levels.model_dump(),
+                "alignment": self.plan.alignment,
+            },
+        )
         if self.progress:
             self.progress({"event": "checkpoint", "iteration": it, "path": str(self.path)})
         if self.progress and previews:
             with torch.no_grad():
                 _, o = render_view(self.model, self.preview, self.level_of, background=self.background)
             n = o.normal / o.normal.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-            self.progress({"event": "render", "iteration": it, "color": o.image.cpu().numpy(),
-                           "depth": o.depth[..., 0].cpu().numpy(), "normal": n.cpu().numpy()})
+            self.progress(
+                {
+                    "event": "render",
+                    "iteration": it,
+                    "color": o.image.cpu().numpy(),
+                    "depth": o.depth[..., 0].cpu().numpy(),
+                    "normal": n.cpu().numpy(),
+                }
+            )
 
     # -- the run -------------------------------------------------------------------------------
     def train(self, stop_at: Optional[int] = None, should_stop: Optional[Callable[[], bool]] = None) -> dict:
@@ -461,23 +573,44 @@ class BlockTrainer:
             if done % tc.checkpoint_every == 0 and done < total:
                 self.save_checkpoint(done)
         self.save_checkpoint(total)
-        ev = evaluate_views(self.model, plan_views(self.scene, self.plan, self.test_idx, self.device),
-                            self.level_of, self.scene, self.background)
-        result = {"block_id": self.block_id, "iterations": total, "resumed_from": self.resumed_from,
-                  "train_seconds": time.perf_counter() - t0, "anchors": self.model.num_anchors,
-                  "gaussians": int(self._last[3]) if hasattr(self, "_last") else None,
-                  "train_cameras": len(self.views), "test_views": ev["views"], "test_psnr": ev["psnr"],
-                  "core_test_psnr": (float(np.mean(ev["psnr_per_view"][:self.n_core_test]))
-                                     if self.n_core_test else None),
-                  "device": describe(self.device),
-                  "plan_hash": self.phash, "config_hash": self.chash, "checkpoint": str(self.path)}
+        ev = evaluate_views(
+            self.model,
+            plan_views(self.scene, self.plan, self.test_idx, self.device),
+            self.level_of,
+            self.scene,
+            self.background,
+        )
+        result = {
+            "block_id": self.block_id,
+            "iterations": total,
+            "resumed_from": self.resumed_from,
+            "train_seconds": time.perf_counter() - t0,
+            "anchors": self.model.num_anchors,
+            "gaussians": int(self._last[3]) if hasattr(self, "_last") else None,
+            "train_cameras": len(self.views),
+            "test_views": ev["views"],
+            "test_psnr": ev["psnr"],
+            "core_test_psnr": (float(np.mean(ev["psnr_per_view"][: self.n_core_test])) if self.n_core_test else None),
+            "device": describe(self.device),
+            "plan_hash": self.phash,
+            "config_hash": self.chash,
+            "checkpoint": str(self.path),
+        }
         write_json(self.out_dir / "result.json", result)
         return result
 
 
-def train_block(plan_dir: Path, block_id: int, scene, cfg, out_dir: Path,
-                progress: Optional[Callable[[dict], None]] = None, stop_at: Optional[int] = None,
-                device: Optional[torch.device] = None, should_stop: Optional[Callable[[], bool]] = None) -> dict:
+def train_block(
+    plan_dir: Path,
+    block_id: int,
+    scene,
+    cfg,
+    out_dir: Path,
+    progress: Optional[Callable[[dict], None]] = None,
+    stop_at: Optional[int] = None,
+    device: Optional[torch.device] = None,
+    should_stop: Optional[Callable[[], bool]] = None,
+) -> dict:
     """Train (or resume) one block. Returns the result dict also written to out_dir/result.json
     (or {"stopped_at", "interrupted"} when `should_stop` asked it to stop)."""
     return BlockTrainer(plan_dir, block_id, scene, cfg, out_dir, progress, device).train(stop_at, should_stop)
@@ -490,8 +623,11 @@ def evaluate_views(model, views, level_of, scene, background: Optional[torch.Ten
         _, out = render_view(model, v, level_of, background=background)
         dev = out.image.device
         ps.append(psnr(out.image, image_to(scene.image_u8(v.index), dev), mask_to(scene.mask_u8(v.index), dev)))
-    return {"views": [scene.cameras[v.index].name for v in views], "psnr": float(np.mean(ps)) if ps else None,
-            "psnr_per_view": ps}
+    return {
+        "views": [scene.cameras[v.index].name for v in views],
+        "psnr": float(np.mean(ps)) if ps else None,
+        "psnr_per_view": ps,
+    }
 
 
 def load_block_model(out_dir: Path, cfg, device=None) -> tuple[AnchorModel, dict]:

@@ -2,6 +2,7 @@
 
 Plain C++ with OpenMP and a C ABI: no torch headers, so it compiles in seconds with the
 system g++ on a fresh machine and needs no CUDA. `python -m worker.render.native` prebuilds it."""
+
 from __future__ import annotations
 
 import ctypes
@@ -41,8 +42,9 @@ def build() -> Path:
         try:
             r = subprocess.run(cmd, capture_output=True, text=True)
         except FileNotFoundError:
-            raise RuntimeError(f"no C++ compiler '{cxx}' found: install g++ (apt-get install g++) "
-                               "to build the CPU rasterizer") from None
+            raise RuntimeError(
+                f"no C++ compiler '{cxx}' found: install g++ (apt-get install g++) to build the CPU rasterizer"
+            ) from None
         if r.returncode != 0:
             raise RuntimeError(f"building {SRC} failed:\n{r.stderr}")
         os.replace(tmp, so)
@@ -58,8 +60,28 @@ def lib() -> ctypes.CDLL:
             getattr(L, f"giga_bin_{suf}").argtypes = [I64, P, P, P, I32, I32, I32, P, P, I64, I32]
             getattr(L, f"giga_bin_{suf}").restype = I64
             getattr(L, f"giga_fwd_{suf}").argtypes = [I64, I32, P, P, P, P, I32, I32, I32, P, P, P, P, P, I32]
-            getattr(L, f"giga_bwd_{suf}").argtypes = [I64, I32, P, P, P, P, I32, I32, I32, P, P, P, P, P, P,
-                                                      P, P, P, P, I32]
+            getattr(L, f"giga_bwd_{suf}").argtypes = [
+                I64,
+                I32,
+                P,
+                P,
+                P,
+                P,
+                I32,
+                I32,
+                I32,
+                P,
+                P,
+                P,
+                P,
+                P,
+                P,
+                P,
+                P,
+                P,
+                P,
+                I32,
+            ]
         _lib = L
     return _lib
 

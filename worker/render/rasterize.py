@@ -5,6 +5,7 @@ kernel (`csrc/rasterize.cpp`) or in gsplat on CUDA. Besides colour it renders, w
 blending weights, the camera-space normal N and plane distance D of PGSR, and the unbiased
 depth D / -(N . r) with r = K^-1 (u, v, 1) (METHOD.md section 2). N and D are not divided by
 alpha; their ratio does not need it."""
+
 from __future__ import annotations
 
 import logging
@@ -22,13 +23,13 @@ _announced: set[str] = set()
 
 @dataclass
 class RenderOutput:
-    image: Tensor        # [H,W,C] blended features
-    alpha: Tensor        # [H,W,1]
-    normal: Tensor       # [H,W,3] camera-space normal (alpha-weighted, not normalised)
-    plane_dist: Tensor   # [H,W,1] D
-    depth: Tensor        # [H,W,1] unbiased planar depth (0 where undefined)
-    means2d: Tensor      # [N,2] projected centres; .retain_grad() gives densification statistics
-    radii: Tensor        # [N,2] int pixel radii, 0 = not visible
+    image: Tensor  # [H,W,C] blended features
+    alpha: Tensor  # [H,W,1]
+    normal: Tensor  # [H,W,3] camera-space normal (alpha-weighted, not normalised)
+    plane_dist: Tensor  # [H,W,1] D
+    depth: Tensor  # [H,W,1] unbiased planar depth (0 where undefined)
+    means2d: Tensor  # [N,2] projected centres; .retain_grad() gives densification statistics
+    radii: Tensor  # [N,2] int pixel radii, 0 = not visible
     gaussian_normals: Tensor  # [N,3] camera-space normals facing the camera
 
     @property
@@ -40,10 +41,20 @@ def quat_to_rotmat(q: Tensor) -> Tensor:
     """(w, x, y, z) quaternions [N,4] -> rotation matrices [N,3,3]; normalises first."""
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(q.shape[:-1] + (3, 3))
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        -1,
+    ).reshape(q.shape[:-1] + (3, 3))
 
 
 def project(means, quats, scales, viewmat, K, width, height, eps2d=EPS2D, near=0.01, far=1e10):
@@ -54,8 +65,8 @@ def project(means, quats, scales, viewmat, K, width, height, eps2d=EPS2D, near=0
     Rq = quat_to_rotmat(quats)
     # R @ X for a batch of 3x3 X as one matrix product (batched 3x3 matmuls are slow on the CPU)
     rot = lambda X: (X.transpose(1, 2).reshape(-1, 3) @ R.T).reshape(N, 3, 3).transpose(1, 2)
-    Rc = rot(Rq)                                  # Gaussian axes in camera space
-    Mc = Rc * scales[:, None, :]                  # camera-space covariance = Mc Mc^T
+    Rc = rot(Rq)  # Gaussian axes in camera space
+    Mc = Rc * scales[:, None, :]  # camera-space covariance = Mc Mc^T
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     tx, ty, tz = pc.unbind(-1)
     tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
@@ -65,22 +76,31 @@ def project(means, quats, scales, viewmat, K, width, height, eps2d=EPS2D, near=0
     txc = tzs * torch.clamp(tx / tzs, min=-lim_xn, max=lim_xp)
     tyc = tzs * torch.clamp(ty / tzs, min=-lim_yn, max=lim_yp)
     # rows of J @ Mc with the perspective Jacobian J = [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]]
-    r0 = (fx / tzs)[:, None] * Mc[:, 0] - (fx * txc / tzs ** 2)[:, None] * Mc[:, 2]
-    r1 = (fy / tzs)[:, None] * Mc[:, 1] - (fy * tyc / tzs ** 2)[:, None] * Mc[:, 2]
+    r0 = (fx / tzs)[:, None] * Mc[:, 0] - (fx * txc / tzs**2)[:, None] * Mc[:, 2]
+    r1 = (fy / tzs)[:, None] * Mc[:, 1] - (fy * tyc / tzs**2)[:, None] * Mc[:, 2]
     c00 = (r0 * r0).sum(-1) + eps2d
     c01 = (r0 * r1).sum(-1)
     c11 = (r1 * r1).sum(-1) + eps2d
     cov2 = torch.stack([c00, c01, c01, c11], -1).reshape(N, 2, 2)
-    det = (cov2[:, 0, 0] * cov2[:, 1, 1] - cov2[:, 0, 1] * cov2[:, 1, 0])
+    det = cov2[:, 0, 0] * cov2[:, 1, 1] - cov2[:, 0, 1] * cov2[:, 1, 0]
     detc = det.clamp(min=1e-10)
     conics = torch.stack([cov2[:, 1, 1] / detc, -(cov2[:, 0, 1] + cov2[:, 1, 0]) / 2 / detc, cov2[:, 0, 0] / detc], -1)
     means2d = torch.stack([fx * tx / tzs + cx, fy * ty / tzs + cy], -1)
     with torch.no_grad():
-        rad = torch.stack([torch.ceil(3.33 * torch.sqrt(cov2[:, 0, 0].clamp_min(0))),
-                           torch.ceil(3.33 * torch.sqrt(cov2[:, 1, 1].clamp_min(0)))], -1)
+        rad = torch.stack(
+            [
+                torch.ceil(3.33 * torch.sqrt(cov2[:, 0, 0].clamp_min(0))),
+                torch.ceil(3.33 * torch.sqrt(cov2[:, 1, 1].clamp_min(0))),
+            ],
+            -1,
+        )
         valid = (det > 0) & (tz > near) & (tz < far)
-        inside = ((means2d[:, 0] + rad[:, 0] > 0) & (means2d[:, 0] - rad[:, 0] < width)
-                  & (means2d[:, 1] + rad[:, 1] > 0) & (means2d[:, 1] - rad[:, 1] < height))
+        inside = (
+            (means2d[:, 0] + rad[:, 0] > 0)
+            & (means2d[:, 0] - rad[:, 0] < width)
+            & (means2d[:, 1] + rad[:, 1] > 0)
+            & (means2d[:, 1] - rad[:, 1] < height)
+        )
         rad[~(valid & inside)] = 0
         radii = rad.to(torch.int32)
     return means2d, conics, tz, radii, pc, Rc
@@ -92,6 +112,7 @@ class _CompositeCPU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colors, radii, depths, width, height, nthreads):
         from . import native
+
         L = native.lib()
         dt = means2d.dtype
         suf = {torch.float32: "f32", torch.float64: "f64"}[dt]
@@ -107,8 +128,23 @@ class _CompositeCPU(torch.autograd.Function):
         img = torch.empty(height, width, C, dtype=dt)
         alpha = torch.empty(height, width, dtype=dt)
         last = torch.empty(height, width, dtype=torch.int64)
-        getattr(L, f"giga_fwd_{suf}")(N, C, p(m), p(cn), p(op), p(col), width, height, TILE, p(offsets), p(ids),
-                                      p(img), p(alpha), p(last), nthreads)
+        getattr(L, f"giga_fwd_{suf}")(
+            N,
+            C,
+            p(m),
+            p(cn),
+            p(op),
+            p(col),
+            width,
+            height,
+            TILE,
+            p(offsets),
+            p(ids),
+            p(img),
+            p(alpha),
+            p(last),
+            nthreads,
+        )
         ctx.save_for_backward(m, cn, op, col, offsets, ids, alpha, last)
         ctx.dims = (width, height, nthreads, suf)
         return img, alpha
@@ -116,6 +152,7 @@ class _CompositeCPU(torch.autograd.Function):
     @staticmethod
     def backward(ctx, v_img, v_alpha):
         from . import native
+
         L = native.lib()
         m, cn, op, col, offsets, ids, alpha, last = ctx.saved_tensors
         width, height, nthreads, suf = ctx.dims
@@ -126,19 +163,40 @@ class _CompositeCPU(torch.autograd.Function):
         vm, vcn = torch.empty(N, 2, dtype=dt), torch.empty(N, 3, dtype=dt)
         vo, vcol = torch.empty(N, dtype=dt), torch.empty(N, C, dtype=dt)
         p = lambda x: x.data_ptr()
-        getattr(L, f"giga_bwd_{suf}")(N, C, p(m), p(cn), p(op), p(col), width, height, TILE, p(offsets), p(ids),
-                                      p(alpha), p(last), p(v_img), p(v_alpha), p(vm), p(vcn), p(vo), p(vcol),
-                                      nthreads)
+        getattr(L, f"giga_bwd_{suf}")(
+            N,
+            C,
+            p(m),
+            p(cn),
+            p(op),
+            p(col),
+            width,
+            height,
+            TILE,
+            p(offsets),
+            p(ids),
+            p(alpha),
+            p(last),
+            p(v_img),
+            p(v_alpha),
+            p(vm),
+            p(vcn),
+            p(vo),
+            p(vcol),
+            nthreads,
+        )
         return vm, vcn, vo, vcol, None, None, None, None, None
 
 
 def _composite_gsplat(means2d, conics, opacities, colors, radii, depths, width, height):
     from gsplat.cuda._wrapper import isect_offset_encode, isect_tiles, rasterize_to_pixels
+
     tw, th = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
     _, isect_ids, flatten_ids = isect_tiles(means2d[None], radii[None], depths[None], TILE, tw, th)
     offsets = isect_offset_encode(isect_ids, 1, tw, th)
-    img, alpha = rasterize_to_pixels(means2d[None], conics[None], colors[None], opacities[None],
-                                     width, height, TILE, offsets, flatten_ids)
+    img, alpha = rasterize_to_pixels(
+        means2d[None], conics[None], colors[None], opacities[None], width, height, TILE, offsets, flatten_ids
+    )
     return img[0], alpha[0, ..., 0]
 
 
@@ -148,9 +206,12 @@ def select_backend(backend: str, device: torch.device) -> str:
         if device.type == "cuda":
             try:
                 import gsplat  # noqa: F401
+
                 backend = "gsplat"
             except ImportError:
-                raise RuntimeError("tensors are on CUDA but gsplat is not installed: pip install 'giga-orchestrate[cuda]'")
+                raise RuntimeError(
+                    "tensors are on CUDA but gsplat is not installed: pip install 'giga-orchestrate[cuda]'"
+                ) from None
     if backend not in ("cpu", "gsplat"):
         raise ValueError(f"unknown renderer backend {backend!r} (auto, cpu, gsplat)")
     if backend not in _announced:
@@ -166,19 +227,33 @@ def _check_finite(**tensors):
             raise ValueError(f"rasterize: {name} has {bad} NaN/Inf value(s)")
 
 
-def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, features: Tensor,
-              viewmat: Tensor, K: Tensor, width: int, height: int, *, backend: str = "auto",
-              background: Optional[Tensor] = None, near: float = 0.01, far: float = 1e10,
-              planar: bool = True, threads: Optional[int] = None) -> RenderOutput:
+def rasterize(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    features: Tensor,
+    viewmat: Tensor,
+    K: Tensor,
+    width: int,
+    height: int,
+    *,
+    backend: str = "auto",
+    background: Optional[Tensor] = None,
+    near: float = 0.01,
+    far: float = 1e10,
+    planar: bool = True,
+    threads: Optional[int] = None,
+) -> RenderOutput:
     """Render N Gaussians (means [N,3], quats [N,4] wxyz, scales [N,3], opacities [N],
     features [N,C]) with a world-to-camera `viewmat` [4,4] and intrinsics `K` [3,3]."""
-    _check_finite(means=means, quats=quats, scales=scales, opacities=opacities, features=features,
-                  viewmat=viewmat, K=K)
+    _check_finite(means=means, quats=quats, scales=scales, opacities=opacities, features=features, viewmat=viewmat, K=K)
     N, C = features.shape
     dev, dt = means.device, means.dtype
     be = select_backend(backend, dev)
-    means2d, conics, depths, radii, pc, Rc = project(means, quats, scales, viewmat, K, width, height,
-                                                     near=near, far=far)
+    means2d, conics, depths, radii, pc, Rc = project(
+        means, quats, scales, viewmat, K, width, height, near=near, far=far
+    )
     if planar:
         idx = scales.detach().argmin(-1)
         n = Rc.gather(2, idx[:, None, None].expand(N, 3, 1))[..., 0]
@@ -202,11 +277,17 @@ def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, f
     if background is not None:
         color = color + background * (1 - alpha)
     if planar:
-        Nmap, Dmap = img[..., C:C + 3], img[..., C + 3:C + 4]
+        Nmap, Dmap = img[..., C : C + 3], img[..., C + 3 : C + 4]
         u = (torch.arange(width, dtype=dt, device=dev) + 0.5 - K[0, 2]) / K[0, 0]
         v = (torch.arange(height, dtype=dt, device=dev) + 0.5 - K[1, 2]) / K[1, 1]
-        r = torch.stack([u[None, :].expand(height, width), v[:, None].expand(height, width),
-                         torch.ones(height, width, dtype=dt, device=dev)], -1)
+        r = torch.stack(
+            [
+                u[None, :].expand(height, width),
+                v[:, None].expand(height, width),
+                torch.ones(height, width, dtype=dt, device=dev),
+            ],
+            -1,
+        )
         denom = -(Nmap * r).sum(-1, keepdim=True)
         ok = denom > 1e-6
         depth = torch.where(ok, Dmap / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(Dmap))

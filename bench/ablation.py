@@ -4,9 +4,9 @@ folder. One JSON line per variant: test PSNR / SSIM of the model and of the expo
 depth and normal error of the test renders against the ground-truth mesh (all pixels, and wall
 pixels), mesh F-score at tau overall / walls / roofs + ground, Gaussians, wall time.
 
-    .venv/bin/python bench/ablation.py                      # every variant (about 10 min each)
-    .venv/bin/python bench/ablation.py --only full no_local --out /tmp/abl
-    .venv/bin/python bench/ablation.py --only full --set train.lambda_local=0.05 --tag local005
+    .venv/bin/python -m bench.ablation                      # every variant (about 10 min each)
+    .venv/bin/python -m bench.ablation --only full no_local --out /tmp/abl
+    .venv/bin/python -m bench.ablation --only full --set train.lambda_local=0.05 --tag local005
 
 Finished variants are reused from their run folders (delete one to train it again)."""
 
@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
 VARIANTS = {
     "full": [],

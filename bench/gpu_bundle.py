@@ -1,7 +1,7 @@
 """A self-contained bundle for a GPU machine that has PyTorch, nvcc, ninja, numpy and OpenCV but
 none of our other packages and no internet (bench/gpu_check.sh).
 
-    python bench/gpu_bundle.py pack          # on the CPU machine: writes bench/gpu_bundle/ (git-ignored)
+    python -m bench.gpu_bundle pack          # on the CPU machine: writes bench/gpu_bundle/ (git-ignored)
 
 `pack` makes the demo scene (Open3D, pycolmap: CPU machine only), plans it as configs/demo.yaml
 does, and stores the scene model as plain arrays (scene.npz) next to its images, so that the GPU
@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 BUNDLE = ROOT / "bench" / "gpu_bundle"
 WHEELS = [
     "gsplat==1.5.3",

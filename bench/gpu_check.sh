@@ -5,7 +5,7 @@
 # Prepare on the CPU machine (writes the git-ignored bench/gpu_bundle/: the demo scene as plain
 # arrays + images, its plan, and the wheels; the exact `pip download` command is in the header of
 # bench/gpu_bundle.py):
-#     .venv/bin/python bench/gpu_bundle.py pack
+#     .venv/bin/python -m bench.gpu_bundle pack
 # Run on the GPU machine with bench/gpu_bundle carried along:
 #     bash bench/gpu_check.sh            # prints one JSON line per measurement
 #
@@ -18,7 +18,7 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 B=bench/gpu_bundle
 DEPS=${GIGA_DEPS:-/tmp/giga-deps}
-[ -d "$B/wheels" ] || { echo "no $B/wheels: run '.venv/bin/python bench/gpu_bundle.py pack' on the CPU machine and carry $B" >&2; exit 2; }
+[ -d "$B/wheels" ] || { echo "no $B/wheels: run '.venv/bin/python -m bench.gpu_bundle pack' on the CPU machine and carry $B" >&2; exit 2; }
 python - <<'PY'
 import json, torch
 print(json.dumps({"bench": "gpu_env", "torch": torch.__version__, "cuda": torch.version.cuda,
@@ -35,8 +35,8 @@ t0=$(date +%s)
 timeout 330 python -c "from gsplat.cuda._backend import _C; assert _C is not None" 2>&1 | tail -3
 echo "{\"bench\": \"gsplat_compile\", \"rc\": $?, \"seconds\": $(( $(date +%s) - t0 )), \"arch\": \"$TORCH_CUDA_ARCH_LIST\"}"
 timeout 120 python -m pytest -q -p no:cacheprovider tests/test_render.py 2>&1 | tail -4
-timeout 120 python bench/gpu_train.py roundtrip
-timeout 200 python bench/gpu_train.py demo --device cuda --iterations 2000
-timeout 60 python bench/gpu_train.py demo --device cuda --iterations 200
-timeout 120 python bench/gpu_train.py demo --device cpu --threads 2 --iterations 200
-timeout 120 python bench/gpu_train.py synthetic --device cuda --width 1152 --height 864 --gaussians 1000000 --iterations 60
+timeout 120 python -m bench.gpu_train roundtrip
+timeout 200 python -m bench.gpu_train demo --device cuda --iterations 2000
+timeout 60 python -m bench.gpu_train demo --device cuda --iterations 200
+timeout 120 python -m bench.gpu_train demo --device cpu --threads 2 --iterations 200
+timeout 120 python -m bench.gpu_train synthetic --device cuda --width 1152 --height 864 --gaussians 1000000 --iterations 60

@@ -1,7 +1,7 @@
 """Training speed on one device, one JSON line per case (bench/gpu_check.sh runs it on CUDA).
 
-    python bench/gpu_train.py demo --device cuda --iterations 2000     # a demo block (bench/gpu_bundle.py pack)
-    python bench/gpu_train.py synthetic --device cuda --width 1152 --height 864 --gaussians 1000000
+    python -m bench.gpu_train demo --device cuda --iterations 2000     # a demo block (bench/gpu_bundle.py pack)
+    python -m bench.gpu_train synthetic --device cuda --width 1152 --height 864 --gaussians 1000000
 
 `demo` trains block 0 of the packed demo plan from scratch and prints iterations/s, peak GPU
 memory and its test PSNR. `synthetic` times full training iterations (every loss on, the
@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -24,7 +23,6 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
 
 def _sync(dev):

@@ -3,13 +3,11 @@ per rule and cell, the fraction of core anchors seen by >= 3 assigned cameras, c
 and time. One JSON line per rule."""
 
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from core.config import PartitionCfg  # noqa: E402
 from core.demo_scene import DemoSpec, write_demo_scene  # noqa: E402
 from core.scene import load_scene  # noqa: E402

@@ -12,7 +12,6 @@ import numpy as np
 
 
 def case(n_cams: int, n_anchors: int):
-    sys.path.insert(0, ".")
     from planner.anchors import Levels
     from planner.cells import cell_of, split_cells
     from planner.plan import assign
@@ -77,4 +76,4 @@ if __name__ == "__main__":
         case(int(sys.argv[1]), int(sys.argv[2]))
     else:
         for n, a in ((500, 250000), (1000, 500000), (2000, 1000000)):
-            subprocess.run([sys.executable, __file__, str(n), str(a)], check=True)
+            subprocess.run([sys.executable, "-m", "bench.plan_scale", str(n), str(a)], check=True)

@@ -6,16 +6,12 @@ import json
 import math
 import resource
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from render_reference import reference_composite_tiled, reference_project  # noqa: E402
-
-from worker.render.rasterize import _CompositeCPU, project  # noqa: E402
+from worker.render.rasterize import _CompositeCPU, project
+from worker.render.reference import reference_composite_tiled, reference_project
 
 W, H, F = 320, 240, 300.0
 

@@ -3,9 +3,9 @@ N full-size distorted photos, each stage in its own process, with wall time and 
 every process read from the processes themselves (the kernel's VmHWM / wait4's ru_maxrss; block
 actors report theirs, with their image cache hit rate).
 
-    .venv/bin/python bench/scale.py 2000            # makes bench/.scale/2000 on first use
-    .venv/bin/python bench/scale.py 250 --iterations 200
-    .venv/bin/python bench/scale.py 2000 --resume   # after a stop: blocks go on from their checkpoints
+    .venv/bin/python -m bench.scale 2000            # makes bench/.scale/2000 on first use
+    .venv/bin/python -m bench.scale 250 --iterations 200
+    .venv/bin/python -m bench.scale 2000 --resume   # after a stop: blocks go on from their checkpoints
 
 Prints one JSON line per stage and a table with the issue's targets next to the figures."""
 
@@ -40,13 +40,13 @@ def _peak_from(out: str) -> float:
 
 
 LOAD = (
-    "import sys, time; sys.path.insert(0, {root!r}); t = time.perf_counter();"
+    "import sys, time; t = time.perf_counter();"
     "from core.config import load_config; from core.scene import scene_from_config; from core.memory import peak_rss_mb;"
     "s = scene_from_config(load_config({cfg!r})); print('LOAD_S', time.perf_counter() - t);"
     "print('PEAK_RSS_MB', peak_rss_mb()); print('SIZES', len(s.cameras), len(s.points), len(s.track_cams))"
 )
 WRAP = (
-    "import runpy, sys; sys.argv = {argv!r}; sys.path.insert(0, {root!r});\n"
+    "import runpy, sys; sys.argv = {argv!r};\n"
     "from core.memory import peak_rss_mb\n"
     "try:\n    runpy.run_module('orchestrator.cli', run_name='__main__')\n"
     "except SystemExit as e:\n    code = e.code\nelse:\n    code = 0\n"

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 VOXEL, BUDGET = 0.03, 1500
 
 
@@ -90,4 +89,4 @@ if __name__ == "__main__":
         mode(sys.argv[1]) if sys.argv[1] != "compare" else compare()
     else:
         for m in ("tiled", "single", "compare"):
-            subprocess.run([sys.executable, __file__, m], check=True)
+            subprocess.run([sys.executable, "-m", "bench.tsdf_budget", m], check=True)

@@ -191,7 +191,6 @@ def response_from_tracks(scene, exclude=(), max_photos: int = 96, window: int = 
     point's 5x5-pixel mean colour in each photo, the held-out photos (`exclude`) left out. Over
     `max_photos` photos, runs of `window` consecutive ones (in name order: neighbours in a
     flight) spread evenly over the survey, so the cost stays one pass over ~100 photos."""
-    import cv2
 
     n = len(scene.cameras)
     held = set(exclude)
@@ -202,8 +201,31 @@ def response_from_tracks(scene, exclude=(), max_photos: int = 96, window: int = 
     gains = np.array([scene.gain(i) for i in range(n)])
     if not keep or np.all(gains[keep] == gains[keep[0]]) or scene.track_cams is None or not len(scene.track_cams):
         return None
+    got = track_colours(scene, keep)
+    if got is None:
+        return None
+    cols, pts, cams = got
+    starts = np.flatnonzero(np.r_[True, pts[1:] != pts[:-1]])
+    ends = np.r_[starts[1:], len(pts)]
+    ia, ib = [], []
+    for s, e in zip(starts, ends):  # every pair within a track
+        if e - s > 1:
+            u, v = np.triu_indices(e - s, 1)
+            ia.append(s + u)
+            ib.append(s + v)
+    if not ia:
+        return None
+    ia, ib = np.concatenate(ia), np.concatenate(ib)
+    return fit_response(cols[ia], cols[ib], np.log(gains[cams[ia]] / gains[cams[ib]]))
+
+
+def track_colours(scene, photos) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Every SfM observation by `photos`: its 5x5-pixel mean colour [n, 3], point and photo,
+    sorted by point (a track's observations side by side); None when they observe nothing."""
+    import cv2
+
     pid = np.repeat(np.arange(len(scene.points)), np.diff(scene.track_offsets))
-    obs = np.nonzero(np.isin(scene.track_cams, keep))[0]
+    obs = np.nonzero(np.isin(scene.track_cams, list(photos)))[0]
     obs = obs[np.argsort(scene.track_cams[obs], kind="stable")]  # grouped by photo, one pass
     cut = np.flatnonzero(np.diff(scene.track_cams[obs])) + 1
     cols, pts, cams = [], [], []
@@ -219,19 +241,37 @@ def response_from_tracks(scene, exclude=(), max_photos: int = 96, window: int = 
         return None
     cols, pts, cams = np.concatenate(cols), np.concatenate(pts), np.concatenate(cams)
     order = np.argsort(pts, kind="stable")
-    cols, pts, cams = cols[order], pts[order], cams[order]
+    return cols[order], pts[order], cams[order]
+
+
+def through(r: Response):
+    """A response's move of a value from one photo's exposure (`gi`) to another's (`gt`)."""
+    return lambda c, gi, gt: r.at_exposure(r.to_median(c, gi), gt)
+
+
+def response_errors(scene, held_out, moves: dict, min_log_ratio: float = 0.1) -> dict:
+    """How well ways of moving a value to another exposure predict the held-out photos:
+    {name: [n] |log| errors} over each (held-out, training) observation pair of an SfM point
+    exposed at least `min_log_ratio` apart, `moves[name](value, gain_from, gain_to)` (e.g.
+    `through(response)`, or `c * gt / gi`) against the held-out photo's value in 0.02-0.97."""
+    held = set(held_out)
+    errs: dict = {k: [] for k in moves}
+    got = track_colours(scene, range(len(scene.cameras)))
+    if got is None:
+        return {k: np.zeros(0) for k in moves}
+    cols, pts, cams = got
     starts = np.flatnonzero(np.r_[True, pts[1:] != pts[:-1]])
-    ends = np.r_[starts[1:], len(pts)]
-    ia, ib = [], []
-    for s, e in zip(starts, ends):  # every pair within a track
-        if e - s > 1:
-            u, v = np.triu_indices(e - s, 1)
-            ia.append(s + u)
-            ib.append(s + v)
-    if not ia:
-        return None
-    ia, ib = np.concatenate(ia), np.concatenate(ib)
-    return fit_response(cols[ia], cols[ib], np.log(gains[cams[ia]] / gains[cams[ib]]))
+    for s, e in zip(starts, np.r_[starts[1:], len(pts)]):
+        obs = {int(i): v for i, v in zip(cams[s:e], cols[s:e])}
+        for t in held & set(obs):
+            for i in set(obs) - held:
+                gt, gi = scene.gain(t), scene.gain(i)
+                if abs(np.log(gt / gi)) < min_log_ratio or not ((obs[t] > 0.02) & (obs[t] < 0.97)).all():
+                    continue
+                c = np.clip(obs[i], 0.02, 0.97)
+                for k, move in moves.items():
+                    errs[k].append(np.abs(np.log(move(c, gi, gt) / obs[t])))
+    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in errs.items()}
 
 
 def at_median(img: np.ndarray, gain: float, response: Optional[Response] = None) -> np.ndarray:

@@ -1,11 +1,9 @@
 import os
-import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(Path(__file__).parent))
 os.environ.setdefault("RAY_AUTH_MODE", "token")
 BRIGHTON = ROOT / "tests" / "data" / "brighton_beach"  # 800x450 copy of the real flight (README there)
 

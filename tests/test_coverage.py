@@ -1,6 +1,5 @@
 """Coverage seeding: anchors where the sparse model leaves pixels unexplained."""
 
-
 import numpy as np
 import torch
 

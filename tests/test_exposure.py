@@ -278,10 +278,9 @@ def test_render_side_response_matches_the_reference_and_has_true_gradients():
 def test_brighton_response_from_the_training_tracks_predicts_the_held_out_photos_better():
     """On the real flight: the response fitted on the training photos' tracks predicts how a
     held-out photo's values differ from a training photo's at the same SfM point better than one
-    factor per photo (median error in log value; `bench/real_response.py`), and compresses the
+    factor per photo (median error in log value, `core.exposure.response_errors`), and compresses the
     highlights, also from a subsample of the photos."""
-    from bench.real_response import pair_errors, through
-    from core.exposure import response_from_tracks
+    from core.exposure import response_errors, response_from_tracks, through
     from core.scene import load_scene
 
     s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=2)
@@ -291,6 +290,6 @@ def test_brighton_response_from_the_training_tracks_predicts_the_held_out_photos
     assert r.slope.mean(0)[-3] < 0.8 < r.slope.mean(0)[2]
     few = response_from_tracks(s, test, max_photos=8, window=4)  # two runs of 4 photos
     assert 1000 < few.pairs < r.pairs / 2 and few.slope.mean(0)[-3] < 0.8 < few.slope.mean(0)[2]
-    e = pair_errors(s, test, {"linear": lambda c, gi, gt: c * gt / gi, "curve": through(r)})
+    e = response_errors(s, test, {"linear": lambda c, gi, gt: c * gt / gi, "curve": through(r)})
     assert len(e["linear"]) > 1500
     assert np.median(e["curve"]) < 0.8 * np.median(e["linear"])  # 0.044 against 0.080

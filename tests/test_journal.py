@@ -15,7 +15,6 @@ from orchestrator.journal import Journal, journal_files, read_events, read_file
 def test_killed_writer_loses_at_most_the_last_event(tmp_path):
     code = textwrap.dedent(f"""
         import os, sys
-        sys.path.insert(0, {str(os.getcwd())!r})
         from orchestrator.journal import Journal
         j = Journal.open_new({str(tmp_path)!r})
         for i in range(200):

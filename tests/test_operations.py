@@ -138,7 +138,6 @@ def test_change_that_redoes_work_is_refused_then_replan(done_run, tmp_path):
 
 LOCKER = r"""
 import sys, time
-sys.path.insert(0, sys.argv[2])
 from core.lock import RunLock
 with RunLock(sys.argv[1], "run"):
     print("locked", flush=True)

@@ -189,7 +189,6 @@ import json, sys, threading, time
 from pathlib import Path
 import ray
 from ray.cluster_utils import Cluster
-sys.path.insert(0, sys.argv[3])
 from orchestrator.run import run
 cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0})
 n1 = cluster.add_node(num_cpus=1)

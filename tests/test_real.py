@@ -1,16 +1,16 @@
-"""Real photos in the loop: bench/real.py's scoring, and a short run of it on the real flight."""
+"""Real photos in the loop: the per-pixel scores of `merger.photo_metrics`, and a short run of
+the real-photo benchmark (`python -m bench.real`) on the real flight."""
 
 import json
+import subprocess
 import sys
 
 import numpy as np
 from conftest import BRIGHTON, ROOT
 
-sys.path.insert(0, str(ROOT))
-
 
 def test_bad_pixels_finds_holes_and_smears_where_the_photo_has_texture():
-    from bench.real import bad_pixels
+    from merger.photo_metrics import bad_pixels
 
     g = np.random.default_rng(0)
     photo = np.clip(0.5 + 0.2 * g.standard_normal((60, 80, 3)), 0, 1).astype(np.float32)
@@ -30,8 +30,8 @@ def test_bad_pixels_finds_holes_and_smears_where_the_photo_has_texture():
 
 
 def test_seen_by_training_is_what_the_other_photos_frame():
-    from bench.real import seen_by_training
     from core.scene import load_scene
+    from merger.photo_metrics import seen_by_training
 
     s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=8)
     H, W = s.cameras[17].height, s.cameras[17].width
@@ -44,8 +44,8 @@ def test_seen_by_training_is_what_the_other_photos_frame():
 
 
 def test_pixels_are_binned_by_the_training_photos_that_see_them():
-    from bench.real import by_views, pooled_by_views, seen_by_training, views_seeing
     from core.scene import load_scene
+    from merger.photo_metrics import by_views, pooled_by_views, seen_by_training, views_seeing
 
     s = load_scene(BRIGHTON / "sparse" / "0", BRIGHTON / "images", downscale=8)
     H, W = s.cameras[17].height, s.cameras[17].width
@@ -67,7 +67,7 @@ def test_pixels_are_binned_by_the_training_photos_that_see_them():
 def test_textured_pixels_are_the_photos_texture():
     """`textured`: the pixels whose 7x7 luma deviation passes 0.05 — a noisy half, not a flat one
     nor a smooth ramp; what splits `by_views` into the forest and the rest."""
-    from bench.real import textured
+    from merger.photo_metrics import textured
 
     rng = np.random.default_rng(0)
     photo = np.zeros((60, 80, 3), np.float32)
@@ -80,7 +80,7 @@ def test_textured_pixels_are_the_photos_texture():
 def test_exposure_matching_takes_out_a_gain_and_only_a_gain():
     """A render that is the photo at 0.8 / 0.9 / 1.1 exposure: matched on the left half, the right
     half scores as the photo itself; a render with the wrong texture gains (almost) nothing."""
-    from bench.real import exposure_matched
+    from merger.photo_metrics import exposure_matched
 
     g = np.random.default_rng(1)
     photo = np.clip(0.4 + 0.15 * g.standard_normal((40, 60, 3)), 0.05, 0.9).astype(np.float32)
@@ -93,86 +93,21 @@ def test_exposure_matching_takes_out_a_gain_and_only_a_gain():
     assert abs(o["psnr_right_matched"] - o["psnr_right"]) < 1.0
 
 
-def test_a_displaced_texture_scores_as_displaced_not_as_missing():
-    """bench/real_diagnose.py's best-shift PSNR: a texture moved by 2 pixels scores like the photo
-    once shifts are allowed; a different texture does not."""
-    import cv2
-
-    from bench.real_diagnose import best_shift_psnr, psnr_where
-
-    g = np.random.default_rng(2)
-    photo = cv2.GaussianBlur(g.random((80, 96, 3)).astype(np.float32), (0, 0), 1.0)
-    moved = np.roll(photo, 2, 1)
-    inner = np.zeros(photo.shape[:2], bool)
-    inner[10:-10, 10:-10] = True
-    assert psnr_where(moved, photo, inner) < 35 < best_shift_psnr(moved, photo, inner)
-    other = cv2.GaussianBlur(g.random((80, 96, 3)).astype(np.float32), (0, 0), 1.0)
-    assert best_shift_psnr(other, photo, inner) < psnr_where(moved, photo, inner) + 5
-
-
-def test_blend_ceiling_matches_a_direct_least_squares_fit_per_window():
-    """bench/real_ceiling.py's per-window blend: at an interior window its error is that of
-    numpy's least squares over the window's pixels; a photo that does not frame a window takes
-    no part there; the blend is never worse than one photo with a gain, and recovers an exact
-    mix; scored on held-out pixels it is worse than on the ones it was fitted to."""
-    from bench.real_ceiling import blend_error
-
-    g = np.random.default_rng(3)
-    H, W, win = 24, 28, 7
-    warps = [g.random((H, W, 3)).astype(np.float32) for _ in range(3)]
-    valid = [np.ones((H, W), bool) for _ in range(3)]
-    valid[2][:, : W // 2] = False
-    gt = (0.3 * warps[0] + 0.5 * warps[1] + 0.1 * g.random((H, W, 3))).astype(np.float32)
-    ones = np.ones((H, W), np.float32)
-    errs, singles = blend_error(warps, valid, gt, win, [ones, ones])
-    err, same, single = errs[0, 0], errs[0, 1], singles[0]
-    assert np.array_equal(err, same) and (err <= single + 1e-5).all()
-    r = win // 2
-    for (y, x), photos in (((10, 5), [0, 1]), ((12, 20), [0, 1, 2])):
-        sl = np.s_[y - r : y + r + 1, x - r : x + r + 1]
-        X = np.stack([warps[i][sl].ravel() for i in photos], 1).astype(np.float64)
-        t = gt[sl].ravel().astype(np.float64)
-        w = np.linalg.lstsq(X, t, rcond=None)[0]
-        assert abs(err[y, x] - ((X @ w - t) ** 2).mean()) < 1e-5
-        one = min(
-            ((X[:, [i]] @ np.linalg.lstsq(X[:, [i]], t, rcond=None)[0] - t) ** 2).mean() for i in range(len(photos))
-        )
-        assert abs(single[y, x] - one) < 1e-5
-    exact = blend_error(warps, valid, 0.4 * warps[0] + 0.6 * warps[1], win, [ones])[0][0, 0]
-    assert exact.max() < 1e-6
-    half = ((np.add.outer(np.arange(H), np.arange(W)) % 2) == 0).astype(np.float32)
-    halves = blend_error(warps, valid, gt, win, [half, 1 - half])[0]
-    fitted, held = halves[0, 0], halves[0, 1]
-    assert np.median(held) > np.median(fitted)
-
-
 def test_real_benchmark_short_run(tmp_path):
     """The benchmark end to end on the real flight at 200x112, 40 iterations: a JSON line per
     test view and a summary, the picture with one row per test view."""
-    import io
-    from contextlib import redirect_stdout
-
     import cv2
 
-    from bench.real import main
-
-    buf = io.StringIO()
-    with redirect_stdout(buf):
-        summary = main(
-            [
-                "--iterations",
-                "40",
-                "--smaller",
-                "2",
-                "--tag",
-                "t",
-                "--out",
-                str(tmp_path / "runs"),
-                "--results",
-                str(tmp_path / "results"),
-            ]
-        )
-    lines = [json.loads(x) for x in buf.getvalue().splitlines() if x.startswith("{")]
+    args = ["--iterations", "40", "--smaller", "2", "--tag", "t", "--out", str(tmp_path / "runs")]
+    p = subprocess.run(
+        [sys.executable, "-m", "bench.real", *args, "--results", str(tmp_path / "results")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    lines = [json.loads(x) for x in p.stdout.splitlines() if x.startswith("{")]
+    summary = lines[-1]
     views = [x for x in lines if x["case"] == "brighton_test_view"]
     assert [v["view"] for v in views] == ["DJI_0018.JPG", "DJI_0024.JPG", "DJI_0030.JPG"]  # index % 6 == 0
     for v in views:

@@ -4,10 +4,10 @@ import math
 
 import pytest
 import torch
-from render_reference import reference_composite, reference_project
 
 from worker.render import rasterize
 from worker.render.rasterize import _CompositeCPU, project
+from worker.render.reference import reference_composite, reference_project
 
 
 def random_scene(N, seed=0, dtype=torch.float64, zlo=2.0, zhi=8.0, logscale=math.log(0.08), spread=1.0):

@@ -85,7 +85,6 @@ def test_survey_scene_is_a_real_distorted_survey(tmp_path):
 FUSE_MANY = r"""
 import json, sys
 import numpy as np
-sys.path.insert(0, sys.argv[1])
 import open3d as o3d
 from core.memory import peak_rss_mb, reset_peak
 from merger.tsdf import Frame, fuse_stream, raycast_depth

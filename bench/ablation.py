@@ -45,7 +45,7 @@ def geometry(run: Path) -> dict:
     from merger.merge import load_merged
     from merger.tsdf import raycast_depth
     from planner.plan import load_plan
-    from worker.train import plan_views
+    from worker.views import plan_views
 
     cfg = load_config(run / "config.yaml")
     scene, plan = scene_from_config(cfg, check_images=False), load_plan(run)

@@ -133,7 +133,7 @@ def render_all(cfg, scene, plan, run: Path, indices):
     import torch
 
     from merger.merge import load_merged
-    from worker.train import plan_views
+    from worker.views import plan_views
 
     merged = load_merged(run / "merged" / "model.pt", cfg)
     out = {}
@@ -155,7 +155,7 @@ def appearance_gains(cfg, scene, plan, run: Path) -> dict | None:
     import torch
 
     from worker.appearance import Appearance
-    from worker.train import level_fn, load_block_model, plan_views, render_view
+    from worker.views import level_fn, load_block_model, plan_views, render_view
 
     if not cfg.train.appearance_dim:
         return None

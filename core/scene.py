@@ -161,6 +161,11 @@ class Scene:
             )
         return float(self._gains[i])
 
+    def training_indices(self, sc) -> list[int]:
+        """The images trained on: every registered image that `held_out(sc)` leaves in."""
+        test = set(self.held_out(sc))
+        return [i for i in range(len(self.cameras)) if i not in test]
+
     def held_out(self, sc) -> list[int]:
         """The held-out images of the config's scene section `sc` (a `core.config.SceneCfg`):
         `test_images` by name where given, else every `test_every`-th (`test_indices`). A name the
@@ -420,111 +425,69 @@ def _read_model(folder: Path):
         ) from None
 
 
-def load_scene(
-    colmap: str | Path,
-    images: str | Path,
-    downscale: int = 1,
-    distorted: str = "undistort",
-    cache_mb: int = 512,
-    check_images: bool = True,
-    tracks: bool = True,
-    masks: str | Path | None = None,
-) -> Scene:
-    """Read a COLMAP model (binary or text) into the scene model. Vectorised: the cost is a
-    pass over the files, not a Python call per observation (5M observations load in seconds).
-    `tracks=False` (block actors: they train from the plan's anchors) keeps the points but not
-    the observations, whose memory grows with the survey. `masks`: a folder of per-image masks
-    (`find_mask`); an image without one counts every pixel, as in COLMAP."""
-    from .colmap_bin import qvec_to_rotmat
-
-    colmap, images = Path(colmap), Path(images)
-    bcams, bims, bpts = _read_model(colmap)
-    if not images.is_dir():
-        raise SceneError(f"{images}: image folder not found")
-    if masks is not None and not Path(masks).is_dir():
-        raise SceneError(f"{masks}: mask folder (scene.masks) not found")
+def _registered(bims, colmap: Path, images: Path) -> list:
+    """The registered images (a finite, non-zero rotation) in name order; a name must stay
+    inside the image folder (no ../, no /abs)."""
     reg = [im for im in bims if np.all(np.isfinite(im.qvec)) and np.linalg.norm(im.qvec) > 0]
     if len(reg) == 0:
         raise SceneError(f"{colmap}: the model has no registered images")
     reg.sort(key=lambda im: im.name)
     root = images.resolve()
-    for im in reg:  # a model's image name must stay inside the image folder (no ../, no /abs)
+    for im in reg:
         p = Path(im.name)
         if p.is_absolute() or ".." in p.parts or not (root / p).resolve().is_relative_to(root):
             raise SceneError(
                 f"{colmap}: image {im.image_id} is named {im.name!r}, which points outside "
                 f"scene.images ({images}); names must be paths inside that folder"
             )
-    undist: dict[int, tuple] = {}
-    cams: list[Camera] = []
-    models = []
-    missing = []
-    for im in reg:
-        if im.camera_id not in bcams:
-            raise SceneError(f"{colmap}: image {im.name} uses camera {im.camera_id}, which the model lacks")
-        c = bcams[im.camera_id]
-        model = c.model
-        if c.camera_id not in undist:  # one undistortion (and its maps) per camera
-            fx, fy, cx, cy, dist = _colmap_to_opencv(model, np.asarray(c.params, float))
-            K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-            if dist is not None and np.any(dist != 0):
-                if distorted == "reject":
-                    raise SceneError(
-                        f"{colmap}: camera {c.camera_id} is {model} with distortion "
-                        f"{dist.tolist()}; scene.distorted is 'reject'"
-                    )
-                import cv2
+    return reg
 
-                Kn, _ = cv2.getOptimalNewCameraMatrix(K, dist, (c.width, c.height), 0.0, (c.width, c.height))
-                undist[c.camera_id] = (Undistortion(K, dist, Kn, (c.width, c.height)), Kn)
-            else:
-                undist[c.camera_id] = (None, K)
-        ud, K = undist[c.camera_id]
-        # a downscale that does not divide the size rounds it, and the intrinsics follow the
-        # actual ratio per axis (as the 3DGS tools do)
-        w, h = max(1, round(c.width / downscale)), max(1, round(c.height / downscale))
-        Ks = K.copy()
-        Ks[0] *= w / c.width
-        Ks[1] *= h / c.height
-        path = images / im.name
-        if check_images and not path.is_file():
-            missing.append(str(path))
-        cams.append(
-            Camera(
-                im.name,
-                Ks,
-                qvec_to_rotmat(im.qvec),
-                np.asarray(im.tvec, float),
-                w,
-                h,
-                path,
-                ud,
-                downscale,
-                (c.width, c.height),
-                find_mask(Path(masks), im.name) if masks else None,
-            )
-        )
-        models.append(model)
-    if missing:
-        more = f" (and {len(missing) - 5} more)" if len(missing) > 5 else ""
+
+def _undistortion(c, distorted: str, colmap: Path) -> tuple[Optional[Undistortion], np.ndarray]:
+    """A COLMAP camera's undistortion to pinhole (None without distortion) and its pinhole K."""
+    fx, fy, cx, cy, dist = _colmap_to_opencv(c.model, np.asarray(c.params, float))
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    if dist is None or not np.any(dist != 0):
+        return None, K
+    if distorted == "reject":
         raise SceneError(
-            f"{images}: {len(missing)} image(s) named in {colmap} are missing: {', '.join(missing[:5])}{more}"
+            f"{colmap}: camera {c.camera_id} is {c.model} with distortion {dist.tolist()}; scene.distorted is 'reject'"
         )
-    if not tracks:
-        n_el = np.diff(bpts.track_offsets)
-        scene = Scene(
-            cams,
-            bpts.xyz[n_el > 0].astype(float),
-            bpts.rgb[n_el > 0].astype(np.uint8),
-            np.zeros(1, np.int64),
-            np.zeros(0, np.int64),
-            np.zeros((0, 2)),
-            models,
-            ImageCache(cache_mb),
-        )
-        scene._num_images = len(bims)
-        return scene
-    # observations: (image id, keypoint index) -> camera index and keypoint position, by lookup
+    import cv2
+
+    Kn, _ = cv2.getOptimalNewCameraMatrix(K, dist, (c.width, c.height), 0.0, (c.width, c.height))
+    return Undistortion(K, dist, Kn, (c.width, c.height)), Kn
+
+
+def _camera(im, c, ud, K: np.ndarray, downscale: int, images: Path, masks) -> Camera:
+    """One registered image as a pinhole camera at the training size. A downscale that does not
+    divide the size rounds it, and the intrinsics follow the actual ratio per axis (as the 3DGS
+    tools do)."""
+    from .colmap_bin import qvec_to_rotmat
+
+    w, h = max(1, round(c.width / downscale)), max(1, round(c.height / downscale))
+    Ks = K.copy()
+    Ks[0] *= w / c.width
+    Ks[1] *= h / c.height
+    return Camera(
+        im.name,
+        Ks,
+        qvec_to_rotmat(im.qvec),
+        np.asarray(im.tvec, float),
+        w,
+        h,
+        images / im.name,
+        ud,
+        downscale,
+        (c.width, c.height),
+        find_mask(Path(masks), im.name) if masks else None,
+    )
+
+
+def _tracks(reg, bpts, undist: dict, cams: list[Camera]):
+    """The observations of the points some registered image sees: (kept points, offsets, camera
+    index and keypoint position per observation, in the pinhole, downscaled images), by lookup
+    of (image id, keypoint index), one undistortion call per camera model."""
     ids = np.array([im.image_id for im in reg], np.int64)
     max_id = int(max(ids.max(), bpts.track_image.max() if len(bpts.track_image) else 0))
     cam_of = np.full(max_id + 1, -1, np.int64)
@@ -546,7 +509,6 @@ def load_scene(
     order = np.argsort(owner, kind="stable")  # elements grouped by point (already are)
     tc, kp = tc[order], kp[order]
     txy = all_xy[kp_off[tc] + kp].astype(float)
-    # observations into the pinhole, downscaled images: one undistortion call per camera model
     cam_ids = np.array([im.camera_id for im in reg])
     for cid, (ud, _) in undist.items():
         sel = cam_ids[tc] == cid
@@ -556,9 +518,58 @@ def load_scene(
             txy[sel] = ud.points(txy[sel])
         c0 = cams[int(np.nonzero(cam_ids == cid)[0][0])]
         txy[sel] *= np.array([c0.width, c0.height]) / np.array(c0.source_size)
-    scene = Scene(
-        cams, bpts.xyz[keep].astype(float), bpts.rgb[keep].astype(np.uint8), offs, tc, txy, models, ImageCache(cache_mb)
-    )
+    return keep, offs, tc, txy
+
+
+def load_scene(
+    colmap: str | Path,
+    images: str | Path,
+    downscale: int = 1,
+    distorted: str = "undistort",
+    cache_mb: int = 512,
+    check_images: bool = True,
+    tracks: bool = True,
+    masks: str | Path | None = None,
+) -> Scene:
+    """Read a COLMAP model (binary or text) into the scene model. Vectorised: the cost is a
+    pass over the files, not a Python call per observation (5M observations load in seconds).
+    `tracks=False` (block actors: they train from the plan's anchors) keeps the points but not
+    the observations, whose memory grows with the survey. `masks`: a folder of per-image masks
+    (`find_mask`); an image without one counts every pixel, as in COLMAP."""
+    colmap, images = Path(colmap), Path(images)
+    bcams, bims, bpts = _read_model(colmap)
+    if not images.is_dir():
+        raise SceneError(f"{images}: image folder not found")
+    if masks is not None and not Path(masks).is_dir():
+        raise SceneError(f"{masks}: mask folder (scene.masks) not found")
+    reg = _registered(bims, colmap, images)
+    undist: dict[int, tuple] = {}
+    cams: list[Camera] = []
+    for im in reg:
+        if im.camera_id not in bcams:
+            raise SceneError(f"{colmap}: image {im.name} uses camera {im.camera_id}, which the model lacks")
+        c = bcams[im.camera_id]
+        if c.camera_id not in undist:  # one undistortion (and its maps) per camera
+            undist[c.camera_id] = _undistortion(c, distorted, colmap)
+        cams.append(_camera(im, c, *undist[c.camera_id], downscale, images, masks))
+    models = [bcams[im.camera_id].model for im in reg]
+    missing = [str(c.image_path) for c in cams if check_images and not c.image_path.is_file()]
+    if missing:
+        more = f" (and {len(missing) - 5} more)" if len(missing) > 5 else ""
+        raise SceneError(
+            f"{images}: {len(missing)} image(s) named in {colmap} are missing: {', '.join(missing[:5])}{more}"
+        )
+    if not tracks:
+        seen = np.diff(bpts.track_offsets) > 0
+        xyz, rgb = bpts.xyz[seen].astype(float), bpts.rgb[seen].astype(np.uint8)
+        scene = Scene(
+            cams, xyz, rgb, np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), models, ImageCache(cache_mb)
+        )
+        scene._num_images = len(bims)
+        return scene
+    keep, offs, tc, txy = _tracks(reg, bpts, undist, cams)
+    xyz, rgb = bpts.xyz[keep].astype(float), bpts.rgb[keep].astype(np.uint8)
+    scene = Scene(cams, xyz, rgb, offs, tc, txy, models, ImageCache(cache_mb))
     scene._num_images = len(bims)
     if len(scene.points) == 0:
         raise SceneError(f"{colmap}: the model has no 3D points")

@@ -66,7 +66,7 @@ class Backdrop:
         )
 
     def image(self, view) -> torch.Tensor:
-        """[H, W, 3] backdrop seen by `view` (worker.train.View, aligned frame), on its device."""
+        """[H, W, 3] backdrop seen by `view` (worker.views.View, aligned frame), on its device."""
         dev = view.K.device
         dt = torch.float32
         d, lam, x, y = ground_hits(view, self.height)
@@ -135,7 +135,7 @@ def build_sky_map(
     import cv2
 
     from worker.ground import default_cell
-    from worker.train import aligned_views
+    from worker.views import aligned_views
 
     ne, na = int(round((90 - SKY_LOW) / SKY_BIN)), int(round(360 / SKY_BIN))
     S, N = np.zeros((ne, na, 3)), np.zeros((ne, na))

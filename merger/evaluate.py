@@ -4,10 +4,16 @@ and for roofs + ground apart, and a seam metric."""
 
 from __future__ import annotations
 
+import errno
+from pathlib import Path
+
 import numpy as np
 import torch
 
+from planner.align import apply
+from worker.device import image_to, mask_to
 from worker.losses import psnr, ssim
+from worker.views import level_fn, load_block_model, plan_views, render_view
 
 
 def sample_mesh(mesh, n: int, seed: int = 0, faces: bool = False):
@@ -169,3 +175,123 @@ def geometry_errors(out, gt_depth: np.ndarray, gt_normal: np.ndarray) -> dict:
         "normal_deg": float(np.median(ang)),
         "coverage": float(m.mean()),
     }
+
+
+def write_render(dst: Path, image: torch.Tensor) -> None:
+    """A render [H, W, 3] in [0, 1] as an 8-bit PNG (folders made as needed)."""
+    import cv2
+
+    img = (image.clamp(0, 1).cpu().numpy()[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(dst), img):
+        raise OSError(errno.EIO, "OpenCV could not write the render (disk full or not writable?)", str(dst))
+
+
+def test_view_metrics(merged, scene, views, dev, renders: Path) -> dict:
+    """{image name: PSNR / SSIM} of the merged model's render of each held-out view against its
+    photo (masked pixels left out), each render written under `renders` at the image's own
+    relative path (sub/a.jpg -> sub/a.png: two images with one file name keep one render each)."""
+    per = {}
+    for v in views:
+        out = merged.render(v)
+        name = scene.cameras[v.index].name
+        per[name] = image_metrics(
+            out.image, image_to(scene.image_u8(v.index), dev), mask_to(scene.mask_u8(v.index), dev)
+        )
+        write_render(renders / Path(name).with_suffix(".png"), out.image)
+    return per
+
+
+def ply_metrics(path: Path, scene, indices, dev, response=None) -> dict:
+    """Test views of the exported PLY through a plain 3DGS render (world frame, SH colour, no
+    decoder): what a splat viewer shows with its background set to the one the file names,
+    scored like the model (at each photo's exposure: the file holds the survey's)."""
+    from worker.tone import Tone, expose
+
+    from .export import render_splats
+    from .ply import read_ply
+
+    g = read_ply(path)
+    tone = None if response is None else Tone(response, dev)
+    out = {}
+    for i in indices:
+        c = scene.cameras[i]
+        img = expose(
+            render_splats(g, c.viewmat, c.K, c.width, c.height, dev, g["background"]).image, scene.gain(i), tone
+        )
+        out[c.name] = image_metrics(img, image_to(scene.image_u8(i), dev), mask_to(scene.mask_u8(i), dev))
+    return out
+
+
+def mean_of(per: dict, key: str) -> float:
+    return float(np.mean([x[key] for x in per.values()]))
+
+
+def seam_metrics(per: dict, views, plan) -> dict:
+    """Test PSNR of the views near a cell border (within 15 % of a cell's width) and of the rest:
+    a seam between blocks shows as border views scoring lower."""
+    bd = border_distance(np.stack([v.center[:2].cpu().numpy() for v in views]), plan)
+    widths = [
+        abs(b.bounds.max[0] - b.bounds.min[0])
+        for b in plan.blocks
+        if b.bounds.max[0] is not None and b.bounds.min[0] is not None
+    ]
+    cell = np.median(widths or [np.inf])
+    near = bd < max(0.15 * cell, 1e-9) if np.isfinite(cell) else bd < np.percentile(bd, 30)
+    ps = np.array([x["psnr"] for x in per.values()])
+    return {
+        "border_psnr": float(ps[near].mean()) if near.any() else None,
+        "interior_psnr": float(ps[~near].mean()) if (~near).any() else None,
+        "border_views": int(near.sum()),
+    }
+
+
+def block_own_metrics(run_dir: Path, cfg, plan, scene, views, merged, per: dict, dev) -> dict:
+    """The same test views rendered by the block that owns them (its core camera), before the
+    prune: what the merge costs (`merged_minus_block_psnr`); {} when no block has one."""
+    own = []
+    for b in plan.blocks:
+        vs = [v for v in views if scene.cameras[v.index].name in set(b.core_cameras)]
+        if not vs or not (run_dir / "blocks" / str(b.id) / "ckpt.pt").is_file():
+            continue
+        bm, _ = load_block_model(run_dir / "blocks" / str(b.id), cfg, dev)
+        with torch.no_grad():
+            for v in vs:
+                _, o = render_view(bm, v, level_fn(plan.lv()), background=merged.background_for(v))
+                m = image_metrics(o.image, image_to(scene.image_u8(v.index), dev), mask_to(scene.mask_u8(v.index), dev))
+                own.append((scene.cameras[v.index].name, m["psnr"]))
+    if not own:
+        return {}
+    return {
+        "block_own_psnr": float(np.mean([p for _, p in own])),
+        "merged_minus_block_psnr": float(np.mean([per[n]["psnr"] - p for n, p in own])),
+    }
+
+
+def survey_box(plan, scene) -> tuple[np.ndarray, np.ndarray]:
+    """The survey area in the aligned frame: the 1-99 % box of the SfM points cut to the ground
+    box of the camera centres (the edges are seen only at grazing angles), unbounded in height."""
+    pts = apply(plan.T, scene.points)
+    cc = apply(plan.T, np.stack([c.center for c in scene.cameras]))
+    lo = np.maximum(np.quantile(pts, 0.01, 0), cc.min(0))
+    hi = np.minimum(np.quantile(pts, 0.99, 0), cc.max(0))
+    lo[2], hi[2] = -np.inf, np.inf
+    return lo, hi
+
+
+def gt_mesh_metrics(gt_path: Path, mesh_path: Path, plan, scene) -> dict:
+    """`mesh_metrics` of the mesh against the ground truth, in the aligned frame, inside the
+    survey area, over the ground truth some camera sees."""
+    import open3d as o3d
+
+    from .mesh import camera_tuples
+
+    gt = o3d.io.read_triangle_mesh(str(gt_path))
+    if len(gt.triangles) == 0:
+        raise ValueError(f"{gt_path}: ground-truth mesh has no triangles")
+    mesh = o3d.io.read_triangle_mesh(str(mesh_path))
+    gt.transform(plan.T)
+    mesh.transform(plan.T)
+    lo, hi = survey_box(plan, scene)
+    cams = camera_tuples(plan_views(scene, plan, range(len(scene.cameras))))
+    return mesh_metrics(mesh, gt, lo, hi, cams=cams)

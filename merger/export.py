@@ -16,6 +16,7 @@ Directions are fitted in the world frame of the PLY, where a viewer evaluates th
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
@@ -137,7 +138,7 @@ def export_merged(
     merged, cams: list[Camera], T: np.ndarray, sh_degree: int = 3, lod: Lod = "auto", crop=None, ridge: float = 1.0
 ) -> dict:
     """All blocks' splats, in the model's frame (merger.ply.to_world puts them in the world's)."""
-    from worker.train import level_fn
+    from worker.views import level_fn
 
     R_world = torch.as_tensor(np.linalg.inv(T)[:3, :3], dtype=torch.float32, device=merged.device)
     parts = [
@@ -175,3 +176,17 @@ def render_splats(g: dict, viewmat: np.ndarray, K: np.ndarray, width: int, heigh
         planar=False,
         background=None if background is None else t(background),
     )
+
+
+def write_splats(
+    path: Path, merged, scene, cfg, plan, sh_degree: int, lod: str, crop=None, durable: bool = False
+) -> int:
+    """The merged model as a standard 3DGS PLY in the input's world frame: SH fitted over the
+    training cameras, the levels of detail they render; `crop` on the plan's ground plane."""
+    from worker.views import plan_views
+
+    from .ply import to_world, write_ply
+
+    cams = cameras_of(plan_views(scene, plan, scene.training_indices(cfg.scene), merged.device))
+    splats = export_merged(merged, cams, plan.T, sh_degree, lod, crop)
+    return write_ply(path, {**to_world(splats, plan.T), "background": merged.background}, durable=durable)

@@ -17,7 +17,7 @@ from worker.checkpoint import CheckpointError
 from worker.checkpoint import load as load_ckpt
 from worker.model import AnchorModel
 from worker.render import rasterize
-from worker.train import at_exposure, level_fn
+from worker.views import at_exposure, level_fn
 
 from .backdrop import Backdrop
 
@@ -117,6 +117,29 @@ def merge_blocks(run_dir: Path, cfg, plan) -> Merged:
         m = AnchorModel.from_state(ck["model"], cfg.train.feat_dim, cfg.train.n_offsets)
         blocks.append((b.id, prune_to_cell(m, b.bounds)))
     return Merged(blocks, plan.T, plan.lv())
+
+
+def stitch(run_dir: Path, cfg, plan, scene) -> Merged:
+    """`merge_blocks` with what is seen behind the model: the background colour of
+    `scene.background`, and with `ground` the backdrop built from the training photos."""
+    from core.scene import background_colour
+
+    merged = merge_blocks(run_dir, cfg, plan)
+    train = scene.training_indices(cfg.scene)
+    merged.background = background_colour(cfg.scene.background, scene, train, response=plan.tone())
+    if cfg.scene.background == "ground":
+        from .backdrop import build_backdrop
+
+        merged.backdrop = build_backdrop(
+            scene,
+            plan.T,
+            train,
+            merged.background,
+            cell=cfg.train.coverage_cell,
+            anchors=torch.cat([m.xyz.detach().cpu() for _, m in merged.blocks]),
+            response=plan.tone(),
+        )
+    return merged
 
 
 def save_merged(path: Path, merged: Merged, plan) -> None:

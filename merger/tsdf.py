@@ -210,6 +210,47 @@ def fuse(
     return fuse_stream(lambda i: frames[i], len(frames), voxel, trunc, budget_mb, depth_max, progress, min_weight)
 
 
+class _FrameCache:
+    """Frames kept from the first pass if all of them fit a quarter of the budget (a small scene
+    is rendered once); otherwise none is, and each tile renders the frames it needs."""
+
+    def __init__(self, make: Callable[[int], Frame], budget_mb: float):
+        self.make, self.kept = make, {}
+        self.room: float | None = budget_mb * 2**20 / 4
+
+    def __call__(self, i: int) -> Frame:
+        if i in self.kept:
+            return self.kept[i]
+        f = self.make(i)
+        size = f.depth.nbytes + f.color.nbytes
+        if self.room is not None and size <= self.room:
+            self.kept[i] = f
+            self.room -= size
+        elif self.room is not None:
+            self.kept.clear()
+            self.room = None
+        return f
+
+
+def _surface_extent(frame, n: int, bs: float, progress) -> tuple[np.ndarray, np.ndarray]:
+    """The first pass: each frame's ground box [n, 4] (NaN where it has no depth) and the voxel
+    blocks (of side `bs`) the surface touches."""
+    keys = np.zeros((0, 3), np.int64)
+    boxes = np.full((n, 4), np.nan)
+    pending = []
+    for i in range(n):
+        p = _points(frame(i), step=2)
+        if len(p):
+            boxes[i] = [*p[:, :2].min(0), *p[:, :2].max(0)]
+            pending.append(np.unique(np.floor(p / bs).astype(np.int64), axis=0))
+        if len(pending) >= 32 or (i == n - 1 and pending):
+            keys = np.unique(np.concatenate([keys] + pending), axis=0)
+            pending = []
+        if progress:
+            progress(i + 1, n, "meshing: surface extent")
+    return boxes, keys
+
+
 def fuse_stream(
     frame: Callable[[int], Frame],
     n: int,
@@ -226,38 +267,8 @@ def fuse_stream(
     frames); each tile then re-makes just the frames whose box reaches it. `budget_mb` bounds the
     whole process: a tile's grid gets what the process does not already use."""
     bs = voxel * BLOCK_RES
-    keys = np.zeros((0, 3), np.int64)
-    boxes = np.full((n, 4), np.nan)
-    # frames are kept from the first pass if all of them fit a quarter of the budget (a small
-    # scene is rendered once); otherwise none is, and each tile renders the frames it needs
-    kept: dict[int, Frame] = {}
-    room = [budget_mb * 2**20 / 4]
-    make = frame
-
-    def frame(i: int) -> Frame:
-        if i in kept:
-            return kept[i]
-        f = make(i)
-        size = f.depth.nbytes + f.color.nbytes
-        if room[0] is not None and size <= room[0]:
-            kept[i] = f
-            room[0] -= size
-        elif room[0] is not None:
-            kept.clear()
-            room[0] = None
-        return f
-
-    pending = []
-    for i in range(n):
-        p = _points(frame(i), step=2)
-        if len(p):
-            boxes[i] = [*p[:, :2].min(0), *p[:, :2].max(0)]
-            pending.append(np.unique(np.floor(p / bs).astype(np.int64), axis=0))
-        if len(pending) >= 32 or (i == n - 1 and pending):
-            keys = np.unique(np.concatenate([keys] + pending), axis=0)
-            pending = []
-        if progress:
-            progress(i + 1, n, "meshing: surface extent")
+    frames = _FrameCache(frame, budget_mb)
+    boxes, keys = _surface_extent(frames, n, bs, progress)
     if len(keys) == 0:
         raise ValueError("TSDF fusion: no depth samples in any frame")
     grid_mb = max(16.0, (budget_mb - _rss_mb()) * 0.6)
@@ -271,17 +282,9 @@ def fuse_stream(
             & (boxes[:, 1] <= b[1] + margin)
             & (boxes[:, 3] >= a[1] - margin)
         )[0]
-        renders += len([i for i in near if int(i) not in kept])
-        part, used = fuse_tile(
-            (frame(int(i)) for i in near),
-            a,
-            b,
-            voxel,
-            trunc,
-            max(1024, min(max_blocks, int(need * 1.5) + 1024)),
-            depth_max,
-            min_weight,
-        )
+        renders += len([i for i in near if int(i) not in frames.kept])
+        blocks = max(1024, min(max_blocks, int(need * 1.5) + 1024))
+        part, _ = fuse_tile((frames(int(i)) for i in near), a, b, voxel, trunc, blocks, depth_max, min_weight)
         if part is not None and len(part[1]):
             parts.append(part)
         if progress:
@@ -289,15 +292,8 @@ def fuse_stream(
     mesh = weld(parts, voxel)
     if len(mesh.triangles) == 0:
         log.warning("TSDF fusion produced no surface (too little opaque depth: train longer?)")
-    return mesh, {
-        "tiles": len(tiles),
-        "max_blocks_per_tile": max_blocks,
-        "voxel": voxel,
-        "trunc": trunc,
-        "grid_budget_mb": grid_mb,
-        "frames": n,
-        "frame_renders": n + renders,
-    }
+    stats = {"tiles": len(tiles), "max_blocks_per_tile": max_blocks, "voxel": voxel, "trunc": trunc}
+    return mesh, {**stats, "grid_budget_mb": grid_mb, "frames": n, "frame_renders": n + renders}
 
 
 def raycast_depth(rs, K: np.ndarray, viewmat: np.ndarray, width: int, height: int):

@@ -553,8 +553,9 @@ def export(
     (SuperSplat, gsplat, the 3DGS viewer), in the COLMAP model's world frame. Colour is fitted
     as spherical harmonics over the directions the training cameras see each splat from; `run`
     writes merged/gaussians.ply the same way (merge.sh_degree, merge.lod)."""
+    from merger.export import write_splats
     from merger.merge import MergedModelError, load_merged
-    from orchestrator.stages import driver_device, write_splats
+    from orchestrator.stages import driver_device
     from planner.plan import load_plan
 
     if lod not in ("auto", "finest"):

@@ -9,6 +9,7 @@ import json
 import logging
 import os
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -303,18 +304,74 @@ def run(
         return _run_locked(cfg, scene, config_path, run_dir, rerun_url, quiet, overrides, log_every_s, replan)
 
 
-def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overrides, log_every_s, replan) -> dict:
-    from core.config import save_config
+class StageClock:
+    """One place for what every stage of a run records: its wall time, the driver's peak RSS
+    over it (read from the process, VmHWM), and the journal's stage_started / stage_done."""
 
-    from .dashboard import Dashboard, finalize
-    from .progress import LiveTable
-    from .signals import Interrupted, retake_signals
+    def __init__(self, journal: Journal):
+        self.journal = journal
+        self.seconds: dict = {}
+        self.peak_mb: dict = {"setup": _stage_peak()}
+        self._t0: dict = {}
 
-    changes, removed, moved = prepare_run_dir(cfg, scene, run_dir, replan)
-    snapshot = save_config(cfg, run_dir / "config.yaml")
-    if rerun_url:
-        os.environ["GIGA_RERUN_URL"] = rerun_url
-    journal = Journal.open_new(run_dir)
+    @contextmanager
+    def stage(self, name: str):
+        """Times the block inside; yields a dict whose items go into its stage_done event. A stage
+        that raises is not done: no stage_done."""
+        done: dict = {}
+        self._t0[name] = time.time()
+        self.journal.log("stage_started", stage=name)
+        yield done
+        self.close(name)
+        self.journal.log("stage_done", stage=name, seconds=self.seconds[name], peak_rss_mb=self.peak_mb[name], **done)
+
+    def close(self, name: str) -> None:
+        """Stop the clock of a running stage now (a stage that reports its own time before it ends)."""
+        if name not in self.seconds:
+            self.seconds[name] = time.time() - self._t0[name]
+            self.peak_mb[name] = _stage_peak()
+
+
+class RunView:
+    """What the operator sees while blocks train: the rerun dashboard (cells and cameras coloured
+    by their block's state, the block table) and the terminal's live table, from progress files."""
+
+    def __init__(self, dash, plan, scene, run_dir: Path, quiet: bool, log_every_s: float):
+        from planner.align import apply
+        from worker.views import plan_views
+
+        from .progress import LiveTable
+
+        self.dash, self.plan, self.run_dir = dash, plan, run_dir
+        pts = apply(plan.T, scene.points)
+        self.zr = (np.quantile(pts, 0.01, 0), np.quantile(pts, 0.99, 0))
+        self.names = [c.name for c in scene.cameras]
+        dash.scene(pts, scene.colors, plan_views(scene, plan, range(len(scene.cameras))), self.names)
+        dash.blueprint(plan)
+        self.centers = apply(plan.T, np.stack([c.center for c in scene.cameras]))
+        self.table = LiveTable(plan, run_dir, disabled=quiet, log_every_s=log_every_s)
+        self.last = 0.0
+        self.states: dict = {}
+
+    def update(self, force: bool = False) -> None:
+        if not force and time.time() - self.last < 2:
+            return
+        self.last = time.time()
+        prog = read_progress(self.run_dir, self.plan)
+        states = {k: v["state"] for k, v in prog.items()}
+        if states != self.states:
+            self.dash.text("; ".join(f"block {k}: {v}" for k, v in sorted(states.items())))
+            self.states = states
+        self.show(states)
+        self.dash.status(self.plan, prog)
+        self.table.update(prog)
+
+    def show(self, states: dict) -> None:
+        self.dash.cells(self.plan, states, self.zr)
+        self.dash.camera_states(self.plan, self.centers, self.names, states)
+
+
+def _journal_start(journal: Journal, config_path, overrides, snapshot, run_dir: Path, changes, removed, moved):
     journal.log(
         "run_started",
         stage="run",
@@ -328,15 +385,43 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
         superseded=str(moved) if moved else None,
         temp_files_removed=len(removed),
     )
+
+
+def _train_stage(cfg, snapshot, plan, run_dir: Path, journal: Journal, view: RunView) -> dict:
+    """Train the blocks with the view following; a failed block fails the run, naming it."""
+    with view.table:
+        results = train_blocks(cfg, snapshot, plan, run_dir, journal, on_update=view.update)
+        view.update(force=True)
+    failed = {k: v for k, v in results.items() if isinstance(v, str)}
+    view.show({b.id: ("failed" if b.id in failed else "done") for b in plan.blocks})
+    if failed:
+        journal.log("run_failed", stage="train", failed=failed)
+        raise RunFailed(
+            "; ".join(f"block {k}: {v}" for k, v in sorted(failed.items()))
+            + f"\nrerun the same command to resume ({run_dir})"
+        )
+    return results
+
+
+def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overrides, log_every_s, replan) -> dict:
+    from core.config import save_config
+
+    from .dashboard import Dashboard, finalize
+    from .signals import Interrupted, retake_signals
+
+    changes, removed, moved = prepare_run_dir(cfg, scene, run_dir, replan)
+    snapshot = save_config(cfg, run_dir / "config.yaml")
+    if rerun_url:
+        os.environ["GIGA_RERUN_URL"] = rerun_url
+    journal = Journal.open_new(run_dir)
+    _journal_start(journal, config_path, overrides, snapshot, run_dir, changes, removed, moved)
     if changes.continue_blocks:
+        blocks = ", ".join(map(str, sorted(changes.continue_blocks)))
         log.warning(
-            "train.iterations raised to %d: blocks %s continue from their checkpoints",
-            cfg.train.iterations,
-            ", ".join(map(str, sorted(changes.continue_blocks))),
+            "train.iterations raised to %d: blocks %s continue from their checkpoints", cfg.train.iterations, blocks
         )
     dash = Dashboard(run_dir, "driver", rerun_url)
-    t: dict = {}
-    mem: dict = {"setup": _stage_peak()}
+    clock = StageClock(journal)
     try:
         # the cluster first: a run that cannot be placed (train.device: cuda, no GPU) fails
         # before any planning or training
@@ -344,85 +429,29 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
         retake_signals()
         pl, _ = placement_for(cfg, cfg.partition.cells[0] * cfg.partition.cells[1], journal)
         journal.log("placement", stage="run", placement=pl.describe())
-        t0 = time.time()
-        journal.log("stage_started", stage="plan")
-        plan = stage_plan(cfg, scene, run_dir, quiet=quiet)
-        t["plan"] = time.time() - t0
-        mem["plan"] = _stage_peak()
-        journal.log("stage_done", stage="plan", seconds=t["plan"], blocks=len(plan.blocks), peak_rss_mb=mem["plan"])
-        from planner.align import apply
-        from worker.train import plan_views
-
-        pts = apply(plan.T, scene.points)
-        zr = (np.quantile(pts, 0.01, 0), np.quantile(pts, 0.99, 0))
-        dash.scene(
-            pts, scene.colors, plan_views(scene, plan, range(len(scene.cameras))), [c.name for c in scene.cameras]
-        )
-        dash.blueprint(plan)
-        cam_names = [c.name for c in scene.cameras]
-        cam_centers = apply(plan.T, np.stack([c.center for c in scene.cameras]))
-        table = LiveTable(plan, run_dir, disabled=quiet, log_every_s=log_every_s)
-        last = [0.0]
-        last_states: dict = {}
-
-        def update():
-            if time.time() - last[0] < 2:
-                return
-            last[0] = time.time()
-            prog = read_progress(run_dir, plan)
-            states = {k: v["state"] for k, v in prog.items()}
-            if states != last_states:
-                dash.text("; ".join(f"block {k}: {v}" for k, v in sorted(states.items())))
-                last_states.clear()
-                last_states.update(states)
-            dash.cells(plan, states, zr)
-            dash.camera_states(plan, cam_centers, cam_names, states)
-            dash.status(plan, prog)
-            table.update(prog)
-
-        t0 = time.time()
-        journal.log("stage_started", stage="train")
-        with table:
-            results = train_blocks(cfg, snapshot, plan, run_dir, journal, on_update=update)
-            last[0] = 0
-            update()
-        t["train"] = time.time() - t0
-        failed = {k: v for k, v in results.items() if isinstance(v, str)}
-        final = {b.id: ("failed" if b.id in failed else "done") for b in plan.blocks}
-        dash.cells(plan, final, zr)
-        dash.camera_states(plan, cam_centers, cam_names, final)
-        if failed:
-            journal.log("run_failed", stage="train", failed=failed)
-            raise RunFailed(
-                "; ".join(f"block {k}: {v}" for k, v in sorted(failed.items()))
-                + f"\nrerun the same command to resume ({run_dir})"
-            )
-        mem["train"] = _stage_peak()
-        journal.log("stage_done", stage="train", seconds=t["train"], peak_rss_mb=mem["train"])
-        t0 = time.time()
-        journal.log("stage_started", stage="merge")
-        stage_merge(cfg, scene, plan, run_dir, quiet=quiet)
-        t["merge"] = time.time() - t0
-        mem["merge"] = _stage_peak()
-        journal.log("stage_done", stage="merge", seconds=t["merge"], peak_rss_mb=mem["merge"])
+        with clock.stage("plan") as done:
+            plan = stage_plan(cfg, scene, run_dir, quiet=quiet)
+            done["blocks"] = len(plan.blocks)
+        view = RunView(dash, plan, scene, run_dir, quiet, log_every_s)
+        with clock.stage("train"):
+            results = _train_stage(cfg, snapshot, plan, run_dir, journal, view)
+        with clock.stage("merge"):
+            stage_merge(cfg, scene, plan, run_dir, quiet=quiet)
         _log_outputs(dash, run_dir)
-        t0 = time.time()
-        journal.log("stage_started", stage="eval")
-        metrics = stage_eval(cfg, scene, plan, run_dir, quiet=quiet)
-        t["eval"] = time.time() - t0
-        mem["eval"] = _stage_peak()
-        metrics["stage_seconds"] = t
-        metrics["driver_peak_rss_mb"] = mem  # per stage, read from the process (VmHWM)
-        metrics["actors"] = {
-            str(k): {f: v.get(f) for f in ("pid", "peak_rss_mb", "cache", "train_seconds")}
-            for k, v in results.items()
-            if isinstance(v, dict)
-        }
-        from core.atomic import write_json
 
-        write_json(run_dir / "metrics.json", metrics)
-        journal.log("stage_done", stage="eval", seconds=t["eval"], psnr=metrics.get("psnr"))
-        journal.log("run_done", stage="run", seconds=sum(t.values()))
+        def run_figures() -> dict:
+            clock.close("eval")
+            actors = {
+                str(k): {f: v.get(f) for f in ("pid", "peak_rss_mb", "cache", "train_seconds")}
+                for k, v in results.items()
+                if isinstance(v, dict)
+            }
+            return {"stage_seconds": clock.seconds, "driver_peak_rss_mb": clock.peak_mb, "actors": actors}
+
+        with clock.stage("eval") as done:
+            metrics = stage_eval(cfg, scene, plan, run_dir, quiet=quiet, extra=run_figures)
+            done["psnr"] = metrics.get("psnr")
+        journal.log("run_done", stage="run", seconds=sum(clock.seconds.values()))
         return {"run_dir": str(run_dir), "metrics": metrics}
     except Interrupted as e:
         journal.log("interrupted", stage="run", signal=str(e), pid=os.getpid())

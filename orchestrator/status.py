@@ -10,111 +10,121 @@ import numpy as np
 
 from .journal import read_events
 
+BLOCK_FIELDS = ("iteration", "total", "psnr", "host", "device", "started", "finished", "error", "resumed_from")
 
-def summarize(run_dir: Path) -> dict:
-    ev = read_events(run_dir)
+
+def _block_event(s: dict, k: str, e: dict) -> None:
+    """One journal event of a block folded into its row."""
+    if k in ("started", "retried"):
+        s.update(
+            state="running",
+            attempts=s["attempts"] + 1,
+            host=e.get("host"),
+            device=e.get("device"),
+            resumed_from=e.get("resumed_from"),
+        )
+        s["started"] = s["started"] or e["time"]
+    elif k == "progress":
+        s.update(iteration=e.get("iteration"), total=e.get("total"), psnr=e.get("psnr"))
+        if s["state"] == "queued":
+            s["state"] = "running"
+        s.setdefault("_beats", []).append(e["time"])
+    elif k == "done":
+        s.update(state="done", finished=e["time"], psnr=e.get("test_psnr", s["psnr"]), error=None)
+    elif k == "failed":
+        s.update(state="failed", error=e.get("error"))
+    elif k == "interrupted":
+        s.update(state="interrupted", iteration=e.get("iteration", s["iteration"]))
+    elif k == "queued":
+        s["state"] = "queued"
+    elif k == "resumed":
+        s["resumed_from"] = e.get("iteration")
+    elif k == "skipped":
+        s.update(state="done")
+    s["last_seen"] = e["time"]
+
+
+STAGE_STATES = {
+    "stage_started": "running",
+    "run_started": "running",
+    "run_failed": "failed",
+    "interrupted": "interrupted",
+}
+
+
+def _stage_event(stages: dict, st: str, k: str, e: dict) -> None:
+    """One journal event of a stage (no block) folded into its row."""
+    g = stages.setdefault(st, {"stage": st, "state": "pending", "seconds": None})
+    if k in ("stage_done", "run_done"):
+        g.update(state="done", seconds=e.get("seconds"))
+    elif k in STAGE_STATES:
+        g["state"] = STAGE_STATES[k]
+
+
+def _fold(ev: list) -> tuple[dict, dict]:
     blocks: dict = {}
     stages: dict = {}
     for e in ev:
         b, k = e.get("block"), e["event"]
-        if b is not None:
-            s = blocks.setdefault(
-                int(b),
-                {
-                    "block": int(b),
-                    "state": "queued",
-                    "attempts": 0,
-                    "iteration": None,
-                    "total": None,
-                    "psnr": None,
-                    "host": None,
-                    "device": None,
-                    "started": None,
-                    "finished": None,
-                    "error": None,
-                    "resumed_from": None,
-                },
-            )
-            if k in ("started", "retried"):
-                s.update(
-                    state="running",
-                    attempts=s["attempts"] + 1,
-                    host=e.get("host"),
-                    device=e.get("device"),
-                    resumed_from=e.get("resumed_from"),
-                )
-                s["started"] = s["started"] or e["time"]
-            elif k == "progress":
-                s.update(iteration=e.get("iteration"), total=e.get("total"), psnr=e.get("psnr"))
-                if s["state"] == "queued":
-                    s["state"] = "running"
-            elif k == "done":
-                s.update(state="done", finished=e["time"], psnr=e.get("test_psnr", s["psnr"]), error=None)
-            elif k == "failed":
-                s.update(state="failed", error=e.get("error"))
-            elif k == "interrupted":
-                s.update(state="interrupted", iteration=e.get("iteration", s["iteration"]))
-            elif k == "queued":
-                s["state"] = "queued"
-            elif k == "resumed":
-                s["resumed_from"] = e.get("iteration")
-            elif k == "skipped":
-                s.update(state="done")
-        st = e.get("stage")
         if k == "run_started":  # a new run: the stages of the previous one are history
             for g in stages.values():
                 g.update(state="pending", seconds=None)
-        if st and b is None:
-            g = stages.setdefault(st, {"stage": st, "state": "pending", "seconds": None})
-            if k in ("stage_started", "run_started"):
-                g["state"] = "running"
-            elif k in ("stage_done", "run_done"):
-                g.update(state="done", seconds=e.get("seconds"))
-            elif k == "run_failed":
-                g["state"] = "failed"
-            elif k == "interrupted":
-                g["state"] = "interrupted"
         if b is not None:
-            s = blocks[int(b)]
-            s["last_seen"] = e["time"]
-            if k == "progress":
-                s.setdefault("_beats", []).append(e["time"])
+            row = {"block": int(b), "state": "queued", "attempts": 0, **dict.fromkeys(BLOCK_FIELDS)}
+            _block_event(blocks.setdefault(int(b), row), k, e)
+        elif e.get("stage"):
+            _stage_event(stages, e["stage"], k, e)
+    return blocks, stages
+
+
+def _mark_stale(blocks: dict) -> None:
+    """Seconds per block, and `stale` for a running one with no heartbeat for a few log
+    intervals (a killed node, a driver gone without a word)."""
     now = time.time()
     for s in blocks.values():
         if s["started"] and s["finished"]:
             s["seconds"] = s["finished"] - s["started"]
         beats = s.pop("_beats", [])
         gaps = np.diff(beats) if len(beats) > 1 else []
-        # stale: no heartbeat for a few log intervals (a killed node, a driver gone without a word)
         s["stale_after_s"] = max(5 * float(np.median(gaps)), 120.0) if len(gaps) else 900.0
         s["heartbeat_age_s"] = now - s["last_seen"] if s.get("last_seen") else None
         if s["state"] == "running" and s["heartbeat_age_s"] is not None and s["heartbeat_age_s"] > s["stale_after_s"]:
             s["state"] = "stale"
-    from core.lock import read_lock
+
+
+def _holder(run_dir: Path) -> dict | None:
+    """The run lock's record, with whether its process is alive (as far as this host can tell)."""
+    from core.lock import _alive, read_lock
 
     lock = read_lock(run_dir)
-    holder = None
-    if lock:
-        from core.lock import _alive
+    if not lock:
+        return None
+    live = lock.get("host") != socket.gethostname() or _alive(int(lock.get("pid", -1)))
+    return {**lock, "alive": live}
 
-        live = lock.get("host") != socket.gethostname() or _alive(int(lock.get("pid", -1)))
-        holder = {**lock, "alive": live}
+
+def _saved_config(cfg_p: Path) -> dict | None:
+    import yaml
+
+    if not cfg_p.is_file():
+        return None
+    try:
+        return yaml.safe_load(cfg_p.read_text())
+    except yaml.YAMLError:
+        return None
+
+
+def summarize(run_dir: Path) -> dict:
+    """Blocks and stages of a run from its journals, the lock's holder and the saved config."""
+    ev = read_events(run_dir)
+    blocks, stages = _fold(ev)
+    _mark_stale(blocks)
+    holder = _holder(run_dir)
     live = bool(holder and holder["alive"])
-    for g in stages.values():  # "running" with no live operator: it was cut off
+    for g in list(stages.values()) + list(blocks.values()):  # "running" with no live operator: cut off
         if g["state"] == "running" and not live:
             g["state"] = "stopped"
-    for s in blocks.values():
-        if s["state"] == "running" and not live:
-            s["state"] = "stopped"
     cfg_p = Path(run_dir) / "config.yaml"
-    config = None
-    if cfg_p.is_file():
-        import yaml
-
-        try:
-            config = yaml.safe_load(cfg_p.read_text())
-        except yaml.YAMLError:
-            config = None
     return {
         "run_dir": str(run_dir),
         "events": len(ev),
@@ -122,7 +132,7 @@ def summarize(run_dir: Path) -> dict:
         "blocks": [blocks[k] for k in sorted(blocks)],
         "stages": list(stages.values()),
         "config_file": str(cfg_p) if cfg_p.is_file() else None,
-        "config": config,
+        "config": _saved_config(cfg_p),
     }
 
 

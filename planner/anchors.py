@@ -26,7 +26,7 @@ class Levels:
 
     def level_for(self, d: np.ndarray) -> np.ndarray:
         """L(d) = round(log_fork(d_max / d)) in [0, K-1], d the Euclidean camera distance: the one
-        rule of the planner's cell expansion and of training (`worker.train.level_fn`)."""
+        rule of the planner's cell expansion and of training (`worker.views.level_fn`)."""
         x = np.round(np.log(self.d_max / np.maximum(d, 1e-12)) / np.log(self.fork))
         return np.clip(x, 0, self.K - 1).astype(np.int64)
 

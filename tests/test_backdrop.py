@@ -39,7 +39,7 @@ def _smooth_photo(H=60, W=80):
 
 def test_backdrop_gives_back_a_photo_of_the_ground_and_continues_it_past_the_edge():
     from merger.backdrop import build_backdrop
-    from worker.train import aligned_views
+    from worker.views import aligned_views
 
     photo = _smooth_photo()
     scene = _Flat(photo)
@@ -85,14 +85,14 @@ def test_merged_model_shows_the_backdrop_and_keeps_it_on_disk(tiny_scene, tmp_pa
     from core.scene import background_colour, scene_from_config
     from merger.backdrop import build_backdrop
     from merger.merge import Merged, load_merged, save_merged
-    from orchestrator.stages import stage_plan, training_indices
+    from orchestrator.stages import stage_plan
     from worker.model import AnchorModel
-    from worker.train import plan_views
+    from worker.views import plan_views
 
     cfg = load_config(write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run"))
     scene = scene_from_config(cfg)
     plan = stage_plan(cfg, scene, cfg.output, quiet=True)
-    train = training_indices(scene, cfg)
+    train = scene.training_indices(cfg.scene)
     bg = background_colour("ground", scene, train)
     bd = build_backdrop(scene, plan.T, train, bg)
     # the training photos' own views: the backdrop is nearer their photos than the mean colour is
@@ -198,7 +198,7 @@ def test_sky_and_far_field_come_from_the_photos_by_direction():
     """An oblique photo shows sky: a held-out view turned 25 degrees sees the sky the photos saw
     in those directions (not one colour), and nadir photos make no sky map at all."""
     from merger.backdrop import build_backdrop, sky_lookup
-    from worker.train import aligned_views
+    from worker.views import aligned_views
 
     scene = _Horizon([0.0, 50.0])  # two photos, 50 degrees apart
     mean = np.mean([scene.image(i).reshape(-1, 3).mean(0) for i in range(2)], 0).astype(np.float32)

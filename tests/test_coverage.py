@@ -10,7 +10,7 @@ Levels = _Levels(K=2, v0=0.5, fork=2, d_min=8.0, d_max=12.0)  # lattice origin 0
 
 
 def nadir_view(width=160, height=120, f=100.0, height_m=10.0, x=0.0, index=0):
-    from worker.train import View
+    from worker.views import View
 
     R = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
     c = torch.tensor([x, 0.0, height_m])
@@ -82,7 +82,7 @@ def test_sweep_depth_finds_a_canopy_above_the_filled_in_ground():
 def test_projection_seeding_with_photos_puts_the_new_anchors_on_the_canopy():
     """Anchors on the ground (z = 0) on the left; both photos show a canopy at z = 2.25 (a voxel
     centre): without the photos the new anchors sit at the ground's depth, with them on the canopy."""
-    from worker.train import level_fn
+    from worker.views import level_fn
 
     torch.manual_seed(0)
     views = [nadir_view(), nadir_view(x=2.0, index=1)]
@@ -126,7 +126,7 @@ def test_projection_seeding_fills_an_empty_half_on_the_surface():
     xyz = torch.cat([xy, torch.zeros(3000, 1)], 1)
     lev = torch.zeros(3000, dtype=torch.long)
     xyz, lev = snap_new(xyz, lev, xyz[:0], lev[:0], Levels)
-    from worker.train import level_fn
+    from worker.views import level_fn
 
     new, new_lev = seed_from_projection(xyz, lev, [v], Levels, level_fn(Levels), cell=16)
     assert len(new) >= 0.9 * 5 * 8  # the right half: 5 x 8 cells of 16 px
@@ -165,7 +165,8 @@ def test_a_region_without_sfm_points_is_not_black_in_a_held_out_view(tmp_path):
     from core.scene import load_scene, scene_from_config
     from orchestrator.stages import stage_plan
     from worker.losses import psnr
-    from worker.train import level_fn, load_block_model, plan_views, render_view, train_block
+    from worker.train import train_block
+    from worker.views import level_fn, load_block_model, plan_views, render_view
 
     d = tmp_path / "s"
     shutil.copytree(BRIGHTON, d)

@@ -97,8 +97,10 @@ def test_renders_are_at_each_photos_exposure_and_the_mesh_is_coloured_at_the_sur
     from core.config import load_config
     from core.scene import scene_from_config
     from merger.merge import Merged
-    from orchestrator.stages import render_frames, stage_plan
-    from worker.train import level_fn, load_block_model, plan_views, render_view, train_block
+    from merger.mesh import render_frames
+    from orchestrator.stages import stage_plan
+    from worker.train import train_block
+    from worker.views import level_fn, load_block_model, plan_views, render_view
 
     d = tmp_path / "scene"
     shutil.copytree(tiny_scene, d)
@@ -168,7 +170,7 @@ def test_background_and_ground_backdrop_hold_the_photos_at_the_surveys_exposure(
 
     from core.scene import background_colour
     from merger.backdrop import build_backdrop
-    from worker.train import aligned_views
+    from worker.views import aligned_views
 
     class Exposed(_Flat):
         def __init__(self, photo, g):

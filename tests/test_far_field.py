@@ -105,7 +105,7 @@ def test_far_pixels_of_a_camera_looking_at_the_horizon():
     """Pixels above the horizon miss the ground; just under it they meet it past 10 camera
     heights (5.7 degrees down); steeper down they are ground."""
     from worker.ground import far_pixels
-    from worker.train import View
+    from worker.views import View
 
     H, W, f = 61, 41, 20.0
     K = torch.tensor([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])

@@ -152,7 +152,8 @@ def test_masked_pixels_stay_out_of_the_mesh(tmp_path):
     from core.config import load_config
     from core.scene import scene_from_config
     from merger.merge import merge_blocks
-    from orchestrator.stages import render_frames, stage_plan
+    from merger.mesh import render_frames
+    from orchestrator.stages import stage_plan
     from worker.train import train_block
 
     d = _masked_copy(BRIGHTON, tmp_path / "s", alter=False)

@@ -61,12 +61,11 @@ def test_exported_ply_in_a_plain_3dgs_render_scores_like_the_model(trained, tmp_
     directions from the camera centre), rendered with no decoder from the held-out views: as
     good as the model's own renders (issue 16: within 0.3 dB). `make demo` measures the same at
     a size where the levels of detail matter (README)."""
-    from merger.export import render_splats
+    from merger.export import render_splats, write_splats
     from merger.merge import merge_blocks
     from merger.ply import read_ply
-    from orchestrator.stages import write_splats
     from worker.losses import psnr
-    from worker.train import plan_views
+    from worker.views import plan_views
 
     cfg, scene, plan = trained
     merged = merge_blocks(cfg.output, cfg, plan)
@@ -257,11 +256,10 @@ def test_merged_renders_over_the_background_and_keeps_it_on_disk(trained, tmp_pa
     from before backgrounds loads as black."""
     from core.scene import background_colour
     from merger.merge import load_merged, merge_blocks, save_merged
-    from orchestrator.stages import training_indices
-    from worker.train import plan_views
+    from worker.views import plan_views
 
     cfg, scene, plan = trained
-    train = training_indices(scene, cfg)
+    train = scene.training_indices(cfg.scene)
     bg = background_colour("photos", scene, train)
     want = np.mean([scene.image(i).reshape(-1, 3).mean(0) for i in train], 0)  # same size photos
     np.testing.assert_allclose(bg, want, atol=1e-4)

@@ -11,7 +11,7 @@ from planner.anchors import Levels
 from worker.densify import DensifyStats, grow_and_prune
 from worker.model import AnchorModel
 from worker.optim import make_optimizer
-from worker.train import level_fn
+from worker.views import level_fn
 
 LV = Levels(K=3, v0=1.0, fork=2, d_min=5.0, d_max=40.0)
 
@@ -421,7 +421,7 @@ def test_a_geometry_only_render_matches_the_full_one_and_its_gradients():
     model parameter, are the same to the bit."""
     from test_coverage import nadir_view
 
-    from worker.train import render_view
+    from worker.views import render_view
 
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(1)

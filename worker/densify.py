@@ -62,6 +62,84 @@ def _not_in(keys: torch.Tensor, existing: torch.Tensor) -> torch.Tensor:
     return ~torch.isin(inv[len(existing) :], inv[: len(existing)])
 
 
+def _candidates(model, levels, mean_grad, grad_threshold: float, finest) -> list[tuple]:
+    """New anchors where offsets' mean gradients pass the threshold (at their own level and, at
+    twice the threshold, one level finer), one per fresh lattice cell of the planner's lattice:
+    [(centres, level, parent features, score, parent normal)] per level and pass."""
+    K, fork = levels.K, levels.fork
+    lev = model.level
+    sc = torch.exp(model.scaling.data)
+    pos = model.xyz[:, None] + model.offsets.data * sc[:, None, :3]  # [A,n,3]
+    found = []
+    existing = {l: levels.keys(model.xyz[lev == l], l) for l in range(K)}  # the planner's lattice
+    for dl, mult in ((0, 1.0), (1, 2.0)):
+        thr = grad_threshold * mult * (fork ** (0.2 * lev.float()))
+        cand = mean_grad > thr[:, None]
+        a_idx, o_idx = torch.nonzero(cand, as_tuple=True)
+        if len(a_idx) == 0:
+            continue
+        tl = (lev[a_idx] + dl).clamp(max=K - 1)
+        if finest is not None:
+            renders = tl <= finest(pos[a_idx, o_idx])
+            a_idx, o_idx, tl = a_idx[renders], o_idx[renders], tl[renders]
+        for l in tl.unique().tolist():
+            sel = tl == l
+            keys = levels.keys(pos[a_idx[sel], o_idx[sel]], l)
+            uk, inv = torch.unique(keys, dim=0, return_inverse=True)
+            first = torch.full((len(uk),), len(inv), dtype=torch.long, device=inv.device).scatter_reduce(
+                0, inv, torch.arange(len(inv), device=inv.device), "amin"
+            )
+            fresh = _not_in(uk, existing[l])
+            if not fresh.any():
+                continue
+            existing[l] = torch.cat([existing[l], uk[fresh]])
+            pa, po = a_idx[sel][first[fresh]], o_idx[sel][first[fresh]]
+            found.append(
+                (
+                    levels.centres(uk[fresh], l),
+                    torch.full((int(fresh.sum()),), l, dtype=torch.long, device=uk.device),
+                    model.anchor_feat.data[pa],
+                    mean_grad[pa, po],
+                    model.normal[pa],  # the parent's surface
+                )
+            )
+    return found
+
+
+def _grow(model, opt, levels, found: list[tuple], max_anchors: int | None, A: int) -> int:
+    """Add the candidates, the largest scores first when `max_anchors` leaves less room."""
+    if not found:
+        return 0
+    xyz, lv, ft, score, nr = (torch.cat(x) for x in zip(*found))
+    room = len(xyz) if max_anchors is None else max(0, max_anchors - A)
+    if room < len(xyz):
+        top = torch.argsort(score, descending=True)[:room]
+        xyz, lv, ft, nr = xyz[top], lv[top], ft[top], nr[top]
+    if not len(xyz):
+        return 0
+    rows = model.extend(xyz, lv, ft, levels.v0 / levels.fork ** lv.float(), nr)
+    replace_rows(opt, model, None, rows)
+    return len(xyz)
+
+
+def _prune(model, opt, stats: DensifyStats, A: int, min_seen: float, prune_opacity: float, min_anchors: int) -> int:
+    """Remove the anchors seen often enough whose mean opacity stayed low (never below `min_anchors`)."""
+    n_total = model.num_anchors
+    seen = torch.zeros(n_total, device=stats.device)
+    op = torch.zeros(n_total, device=stats.device)
+    seen[:A] = stats.anchor_denom
+    op[:A] = stats.opacity
+    low = (seen > min_seen) & (op / seen.clamp_min(1) < prune_opacity)
+    if (n_total - low.sum()) < min_anchors:
+        low[:] = False
+    pruned = int(low.sum())
+    if pruned:
+        keep = ~low
+        model.keep_anchors(keep)
+        replace_rows(opt, model, keep, None)
+    return pruned
+
+
 @torch.no_grad()
 def grow_and_prune(
     model,
@@ -83,67 +161,12 @@ def grow_and_prune(
     takes room under the cap), so none is grown there. An offset's gradient (an anchor's opacity)
     is trusted once it was seen in more than `min_seen` of the window's renders (default 40 % of
     them, Scaffold-GS's rule)."""
-    K, fork, v0 = levels.K, levels.fork, levels.v0
     A = model.num_anchors
     min_seen = every * 0.4 if min_seen is None else min_seen
     ok = stats.denom > min_seen
     mean_grad = torch.where(ok, stats.grad / stats.denom.clamp_min(1), torch.zeros_like(stats.grad))
-    lev = model.level
-    sc = torch.exp(model.scaling.data)
-    pos = model.xyz[:, None] + model.offsets.data * sc[:, None, :3]  # [A,n,3]
-    new_xyz, new_lev, new_feat, new_score, new_normal = [], [], [], [], []
-    existing = {l: levels.keys(model.xyz[lev == l], l) for l in range(K)}  # the planner's lattice
-    for dl, mult in ((0, 1.0), (1, 2.0)):
-        thr = grad_threshold * mult * (fork ** (0.2 * lev.float()))
-        cand = mean_grad > thr[:, None]
-        a_idx, o_idx = torch.nonzero(cand, as_tuple=True)
-        if len(a_idx) == 0:
-            continue
-        tl = (lev[a_idx] + dl).clamp(max=K - 1)
-        if finest is not None:
-            renders = tl <= finest(pos[a_idx, o_idx])
-            a_idx, o_idx, tl = a_idx[renders], o_idx[renders], tl[renders]
-        for l in tl.unique().tolist():
-            sel = tl == l
-            p = pos[a_idx[sel], o_idx[sel]]
-            keys = levels.keys(p, l)
-            uk, inv = torch.unique(keys, dim=0, return_inverse=True)
-            first = torch.full((len(uk),), len(inv), dtype=torch.long, device=inv.device).scatter_reduce(
-                0, inv, torch.arange(len(inv), device=inv.device), "amin"
-            )
-            fresh = _not_in(uk, existing[l])
-            if not fresh.any():
-                continue
-            existing[l] = torch.cat([existing[l], uk[fresh]])
-            new_xyz.append(levels.centres(uk[fresh], l))
-            new_lev.append(torch.full((int(fresh.sum()),), l, dtype=torch.long, device=uk.device))
-            new_feat.append(model.anchor_feat.data[a_idx[sel][first[fresh]]])
-            new_score.append(mean_grad[a_idx[sel][first[fresh]], o_idx[sel][first[fresh]]])
-            new_normal.append(model.normal[a_idx[sel][first[fresh]]])  # the parent's surface
-    grown = 0
-    if new_xyz:
-        xyz, lv, ft, nr = torch.cat(new_xyz), torch.cat(new_lev), torch.cat(new_feat), torch.cat(new_normal)
-        room = len(xyz) if max_anchors is None else max(0, max_anchors - A)
-        if room < len(xyz):
-            top = torch.argsort(torch.cat(new_score), descending=True)[:room]
-            xyz, lv, ft, nr = xyz[top], lv[top], ft[top], nr[top]
-    if new_xyz and len(xyz):
-        rows = model.extend(xyz, lv, ft, v0 / fork ** lv.float(), nr)
-        replace_rows(opt, model, None, rows)
-        grown = len(xyz)
-    # prune: anchors seen often enough whose mean opacity stayed low
-    n_total = model.num_anchors
-    seen = torch.zeros(n_total, device=stats.device)
-    op = torch.zeros(n_total, device=stats.device)
-    seen[:A] = stats.anchor_denom
-    op[:A] = stats.opacity
-    low = (seen > min_seen) & (op / seen.clamp_min(1) < prune_opacity)
-    if (n_total - low.sum()) < min_anchors:
-        low[:] = False
-    pruned = int(low.sum())
-    if pruned:
-        keep = ~low
-        model.keep_anchors(keep)
-        replace_rows(opt, model, keep, None)
+    found = _candidates(model, levels, mean_grad, grad_threshold, finest)
+    grown = _grow(model, opt, levels, found, max_anchors, A)
+    pruned = _prune(model, opt, stats, A, min_seen, prune_opacity, min_anchors)
     stats.reset(model.num_anchors)
     return {"grown": grown, "pruned": pruned, "anchors": model.num_anchors}

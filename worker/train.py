@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -44,86 +43,9 @@ from .losses import (
 )
 from .model import AnchorModel
 from .optim import make_optimizer, set_lr
-from .render import rasterize
-from .tone import Tone, expose
+from .views import View, level_fn, neighbours, plan_views, render_view
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class View:
-    index: int  # scene camera index
-    viewmat: torch.Tensor
-    K: torch.Tensor
-    center: torch.Tensor
-    width: int
-    height: int
-    gain: float = 1.0  # the photo's exposure over the survey's (`Scene.gain`): renders are moved by it
-    tone: Optional[Tone] = None  # through the camera's response (`Plan.tone`); None: multiplied
-
-    def to(self, device) -> "View":
-        return replace(
-            self,
-            viewmat=self.viewmat.to(device),
-            K=self.K.to(device),
-            center=self.center.to(device),
-            tone=None if self.tone is None else self.tone.to(device),
-        )
-
-
-def aligned_views(scene, T: np.ndarray, indices, device=None, response=None) -> list[View]:
-    """The cameras `indices` in the plan's frame `T`, at their photos' exposures through the
-    camera's `response` (`core.exposure.Response`; None: one factor). `plan_views` takes both
-    from a plan."""
-    Ti = np.linalg.inv(T)
-    tone = None if response is None else Tone(response, device)  # one copy, shared by the views
-    out = []
-    for i in indices:
-        c = scene.cameras[i]
-        vm = c.viewmat @ Ti
-        v = View(
-            i,
-            torch.tensor(vm, dtype=torch.float32),
-            torch.tensor(c.K, dtype=torch.float32),
-            torch.tensor((T @ np.append(c.center, 1))[:3], dtype=torch.float32),
-            c.width,
-            c.height,
-            scene.gain(i),
-            tone,
-        )
-        out.append(v if device is None else v.to(device))
-    return out
-
-
-def plan_views(scene, plan, indices, device=None) -> list[View]:
-    """`aligned_views` in `plan`'s frame, through its camera response."""
-    return aligned_views(scene, plan.T, indices, device, plan.tone())
-
-
-def neighbours(views: list[View], max_angle: float = 30.0, k: int = 8) -> list[list[int]]:
-    """PGSR's neighbour choice: viewing directions within `max_angle`, centres not coincident, nearest k."""
-    fw = torch.stack([v.viewmat[2, :3] for v in views]).cpu()
-    cc = torch.stack([v.center for v in views]).cpu()
-    d = torch.cdist(cc, cc)
-    med = d[d > 0].median() if (d > 0).any() else torch.tensor(1.0)
-    cosang = fw @ fw.T
-    out = []
-    for i in range(len(views)):
-        ok = (cosang[i] > math.cos(math.radians(max_angle))) & (d[i] > 0.01 * med) & (d[i] < 3 * med)
-        ok[i] = False
-        cand = torch.nonzero(ok)[:, 0]
-        out.append(cand[d[i, cand].argsort()[:k]].tolist())
-    return out
-
-
-def level_fn(levels):
-    """`planner.anchors.Levels.level_for` on tensors: the level a camera at distance d renders."""
-
-    def f(d: torch.Tensor) -> torch.Tensor:
-        x = torch.round(torch.log2(levels.d_max / d.clamp_min(1e-9)) / math.log2(levels.fork))
-        return x.clamp(0, levels.K - 1).long()
-
-    return f
 
 
 def drop_weights(n: int, rate: float, gen: torch.Generator) -> torch.Tensor:
@@ -133,46 +55,6 @@ def drop_weights(n: int, rate: float, gen: torch.Generator) -> torch.Tensor:
     into a texture that fits those photos only; each must then explain the pixels on its own."""
     keep = torch.rand(n, generator=gen) >= rate
     return keep.float() / (1.0 - rate)
-
-
-def render_view(
-    model,
-    v: View,
-    level_of,
-    appearance=None,
-    slot=None,
-    colour: bool = True,
-    drop: Optional[Callable[[int], torch.Tensor]] = None,
-    **kw,
-):
-    """Decode the anchors `v` sees at its level and rasterize them. `colour=False` renders only
-    the geometry (alpha, normal, plane distance, depth): 4 channels instead of 7, the same values.
-    `drop(n)` gives opacity factors for the n decoded Gaussians (training only, `drop_weights`);
-    the returned `dec` then carries the opacities that were rendered."""
-    idx = model.visible_anchors(v.center, v.viewmat, v.K, v.width, v.height, level_of)
-    dec = model.decode(idx, v.center)
-    if drop is not None:
-        dec = replace(dec, opacities=dec.opacities * drop(len(dec.opacities)).to(dec.opacities))
-    out = rasterize(
-        dec.means,
-        dec.quats,
-        dec.scales,
-        dec.opacities,
-        dec.colors if colour else dec.colors[:, :0],
-        v.viewmat,
-        v.K,
-        v.width,
-        v.height,
-        **kw,
-    )
-    return dec, at_exposure(out, v)
-
-
-def at_exposure(out, v: View):
-    """The render as the photo of `v` shows it: its colours (background included) at the
-    photo's exposure over the survey's (`core.exposure`), through the camera's response where
-    the plan has one. The scene is learned and exported at the survey's median exposure."""
-    return out if v.gain == 1.0 else replace(out, image=expose(out.image, v.gain, v.tone))
 
 
 def _gray(im: torch.Tensor) -> torch.Tensor:
@@ -414,7 +296,18 @@ class BlockTrainer:
         drop = (lambda n: drop_weights(n, rate, self.gen)) if rate > 0 else None
         dec, out = render_view(self.model, v, self.level_of, background=bg, drop=drop)
         out.means2d.retain_grad()
-        img = out.image
+        loss, terms = self._photo_loss(out.image, gt, m, slot)
+        loss = self._regularizers(loss, terms, it, dec, out, v, gt, m)
+        loss = self._multiview(loss, terms, it, slot, out, gt, m)
+        loss.backward()
+        self._densify(it, dec, out, v, m, drop)
+        terms["loss"] = loss.detach()
+        self._last = (out.image.detach(), gt, m, len(dec.means))
+        return terms
+
+    def _photo_loss(self, img, gt, m, slot: int):
+        """L1 (after the photo's appearance) + SSIM against the photo, and the appearance drift."""
+        tc = self.tc
         lg = self.app.log_gain(img, slot) if self.app is not None else None
         img_a = self.app.apply(img, lg) if lg is not None else img
         l1 = masked_mean((img_a - gt).abs(), m)
@@ -424,12 +317,18 @@ class BlockTrainer:
             # the photos' mean gain is pinned to 1: views rendered without appearance (test views,
             # the merged model, its PLY) then show the photos' average exposure in every block
             loss = loss + tc.lambda_appearance_drift * self.app.drift(lg, slot)
+        return loss, {"l1": l1.detach(), "ssim": l_ssim.detach()}
+
+    def _regularizers(self, loss, terms: dict, it: int, dec, out, v, gt, m):
+        """`loss` plus the shape terms (flatten, needle, the SfM normal prior) and the local
+        depth-normal consistency, each from its own start; their values go into `terms`."""
+        tc = self.tc
         lf = flatten_loss(dec.scales) / self.d_ref
         # the decoders are shared by all anchors: flattening from the first iteration can push
         # every anchor's opacity below zero before colours fit, so it starts late and ramps in
         ramp = min(1.0, max(0.0, (it - self.flat_from) / max(1, self.flat_from)))
         loss = loss + tc.lambda_flatten * ramp * lf
-        terms = {"l1": l1.detach(), "ssim": l_ssim.detach(), "flatten": lf.detach()}
+        terms["flatten"] = lf.detach()
         if tc.lambda_needle > 0:
             ln = needle_loss(dec.scales, tc.needle_ratio)
             loss = loss + tc.lambda_needle * ln
@@ -444,58 +343,56 @@ class BlockTrainer:
             ll = local_consistency_loss(out.normal, out.depth, v.K, gt, out.alpha, m)
             loss = loss + tc.lambda_local * ll
             terms["local"] = ll.detach()
+        return loss
+
+    def _multiview(self, loss, terms: dict, it: int, slot: int, out, gt, m):
+        """`loss` plus the multi-view terms against one random neighbour, every `multiview_every`
+        iterations from their start."""
+        tc = self.tc
         nb = self.nbrs[slot]
         if it >= self.mv_from and (tc.lambda_ncc > 0 or tc.lambda_geo > 0) and nb and it % tc.multiview_every == 0:
             j = nb[int(torch.randint(len(nb), (1,), generator=self.gen))]
-            nv = self.views[j]
+            v, nv = self.views[slot], self.views[j]
             lm, mt = multiview_loss(
                 self.model, v, nv, out, self.level_of, gt, self.image(nv.index), tc, self.gen, m, self.mask(nv.index)
             )
             loss = loss + lm
             terms.update(mt)
-        loss.backward()
+        return loss
+
+    def _densify(self, it: int, dec, out, v, m, drop) -> None:
+        """Gradient statistics, the optimiser step, and every `densify_every` iterations inside the
+        densification window: growth and pruning, then coverage seeding of the view's holes."""
+        tc = self.tc
         if out.means2d.grad is not None and self.d_from <= it < self.d_until:
             # a dropped Gaussian was not seen: it must not dilute its anchor's mean gradient
             seen = out.visible & (dec.opacities > 0) if drop is not None else out.visible
             self.stats.update(dec, out.means2d.grad, seen, v.width, v.height)
         self.opt.step()
         self.opt.zero_grad(set_to_none=True)
-        if self.d_from < it < self.d_until and it % tc.densify_every == 0:
-            grow_and_prune(
-                self.model,
-                self.opt,
-                self.stats,
-                self.levels,
-                tc.densify_every,
-                tc.grad_threshold,
-                tc.prune_opacity,
-                max_anchors=self.max_anchors,
-                finest=self.finest_level,
-                min_seen=self.min_seen,
-            )
-            # holes left after the first half of densification get no more seeds: by then what
-            # stays thin is semi-transparent canopy that growth and pruning shape, and seeding it
-            # again only adds anchors (and render time)
-            if (
-                tc.coverage
-                and tc.coverage_renders
-                and it < (self.d_from + self.d_until) // 2
-                and seed_from_render(
-                    self.model,
-                    self.opt,
-                    out,
-                    v,
-                    self.levels,
-                    self.level_of,
-                    max(4, self.cover_cell // 2),
-                    mask=m,
-                    max_new=max(64, self.model.num_anchors // 20),
-                )
-            ):
-                self.stats.reset(self.model.num_anchors)
-        terms["loss"] = loss.detach()
-        self._last = (img.detach(), gt, m, len(dec.means))
-        return terms
+        if not (self.d_from < it < self.d_until and it % tc.densify_every == 0):
+            return
+        grow_and_prune(
+            self.model,
+            self.opt,
+            self.stats,
+            self.levels,
+            tc.densify_every,
+            tc.grad_threshold,
+            tc.prune_opacity,
+            max_anchors=self.max_anchors,
+            finest=self.finest_level,
+            min_seen=self.min_seen,
+        )
+        # holes left after the first half of densification get no more seeds: by then what
+        # stays thin is semi-transparent canopy that growth and pruning shape, and seeding it
+        # again only adds anchors (and render time)
+        if not (tc.coverage and tc.coverage_renders and it < (self.d_from + self.d_until) // 2):
+            return
+        cell = max(4, self.cover_cell // 2)
+        cap = max(64, self.model.num_anchors // 20)
+        if seed_from_render(self.model, self.opt, out, v, self.levels, self.level_of, cell, mask=m, max_new=cap):
+            self.stats.reset(self.model.num_anchors)
 
     # -- callbacks -------------------------------------------------------------------------------
     def log_progress(self, done: int, terms: dict, last_log: tuple) -> tuple:
@@ -628,9 +525,3 @@ def evaluate_views(model, views, level_of, scene, background: Optional[torch.Ten
         "psnr": float(np.mean(ps)) if ps else None,
         "psnr_per_view": ps,
     }
-
-
-def load_block_model(out_dir: Path, cfg, device=None) -> tuple[AnchorModel, dict]:
-    ck = ckpt.load(Path(out_dir) / "ckpt.pt")
-    m = AnchorModel.from_state(ck["model"], cfg.train.feat_dim, cfg.train.n_offsets)
-    return (m if device is None else m.to(device)), ck

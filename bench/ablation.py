@@ -1,4 +1,4 @@
-"""Ablation (issue 16): the demo run (configs/demo.yaml: 2x2 blocks, 1,000 iterations, CPU)
+"""Ablation: the demo run (configs/demo.yaml: 2x2 blocks, 1,000 iterations, CPU)
 once in full and once with each component switched off, every run through the CLI into its own
 folder. One JSON line per variant: test PSNR / SSIM of the model and of the exported PLY, median
 depth and normal error of the test renders against the ground-truth mesh (all pixels, and wall

@@ -1,4 +1,4 @@
-"""Parallel speed-up (issue 6): the demo scene with 2 block workers against 1 on this machine.
+"""Parallel speed-up: the demo scene with 2 block workers against 1 on this machine.
 Wall-clock of the training stage from the journal, and scheduling overhead per block (time from
 submission to done that is not spent in train_block) as a fraction of block time. One JSON line
 per worker count, then the ratio. `--iterations N` shortens training (default: the demo's)."""

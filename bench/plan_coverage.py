@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
-from core.config import PartitionCfg  # noqa: E402
-from core.demo_scene import DemoSpec, write_demo_scene  # noqa: E402
-from core.scene import load_scene  # noqa: E402
-from planner.plan import camera_set, make_plan  # noqa: E402
-from planner.visibility import AnchorGrid, buffer_scale, visible_anchors  # noqa: E402
+from core.config import PartitionCfg
+from core.demo_scene import DemoSpec, write_demo_scene
+from core.scene import load_scene
+from planner.plan import camera_set, make_plan
+from planner.visibility import AnchorGrid, buffer_scale, visible_anchors
 
 
 def vast_rule(cams, xyz, anchor_cell, n_cells, core_label, ratio=0.25):

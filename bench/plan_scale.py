@@ -1,4 +1,4 @@
-"""Planner scaling (issue 3): 500 / 1,000 / 2,000 synthetic aerial cameras over up to 1,000,000
+"""Planner scaling: 500 / 1,000 / 2,000 synthetic aerial cameras over up to 1,000,000
 anchors; seconds and peak memory of cells + visibility assignment + expansion. Each case runs
 in its own process so its peak RSS is its own. One JSON line per case."""
 

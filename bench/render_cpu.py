@@ -1,4 +1,4 @@
-"""Renderer benchmark (issue 4): forward + backward of an L1 loss, native CPU kernel vs the
+"""Renderer benchmark: forward + backward of an L1 loss, native CPU kernel vs the
 pure-PyTorch reference (gsplat's projection + tiled PyTorch compositing) in the same run.
 Prints one JSON line per case."""
 

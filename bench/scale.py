@@ -1,4 +1,4 @@
-"""Scale benchmark (issue 12): validate, plan, train, merge + TSDF and eval on the survey scene of
+"""Scale benchmark: validate, plan, train, merge + TSDF and eval on the survey scene of
 N full-size distorted photos, each stage in its own process, with wall time and the peak RSS of
 every process read from the processes themselves (the kernel's VmHWM / wait4's ru_maxrss; block
 actors report theirs, with their image cache hit rate).
@@ -7,7 +7,7 @@ actors report theirs, with their image cache hit rate).
     .venv/bin/python -m bench.scale 250 --iterations 200
     .venv/bin/python -m bench.scale 2000 --resume   # after a stop: blocks go on from their checkpoints
 
-Prints one JSON line per stage and a table with the issue's targets next to the figures."""
+Prints one JSON line per stage and a table with the targets next to the figures."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Memory-bounded TSDF (issue 7): fuse exact depth frames of the demo scene's ground-truth mesh at
+"""Memory-bounded TSDF: fuse exact depth frames of the demo scene's ground-truth mesh at
 a voxel size whose single grid needs more than the budget; the tiled fusion must stay under the
 budget in peak RSS. The single grid is run too (in its own process) and the two meshes compared.
 One JSON line per mode, then one with the comparison."""

@@ -46,9 +46,13 @@ class SceneCfg(Strict):
         "or nerfstudio: <stem>.png; black = leave the pixel out of every loss "
         "and of the mesh)",
     )
-    gt_mesh: Optional[Path] = Field(None, description="optional ground-truth mesh for evaluation")
+    gt_mesh: Optional[Path] = Field(
+        None, description="optional ground-truth mesh (PLY/OBJ, the model's frame) for eval's mesh F-score"
+    )
     distorted: Literal["undistort", "reject"] = Field(
-        "undistort", description="what to do with cameras that have lens distortion"
+        "undistort",
+        description="cameras with lens distortion (SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV): undistort = "
+        "to pinhole; reject = an error naming the camera",
     )
     image_cache_mb: PosInt = Field(512, description="RAM budget for decoded images, per process")
     exposure: Literal["exif", "linear", "ignore"] = Field(
@@ -56,15 +60,14 @@ class SceneCfg(Strict):
         description="exif = each photo's exposure (time x ISO / f-number^2, from its EXIF) over the "
         "survey's median moves the renders of its view, in training and when a held-out photo is scored, "
         "through the camera's tone response fitted on the SfM tracks of the training photos (highlights move "
-        "less than shadows), so the scene is learned at one exposure (Brighton Beach: exposure times "
-        "1/546-1/279 s; see the README); linear = the exposure ratio multiplies the renders; photos without "
+        "less than shadows), so the scene is learned at one exposure; linear = the exposure ratio multiplies the renders; photos without "
         "EXIF exposure: no change; ignore = never (YAML's off / false mean the same)",
     )
     background: Union[Literal["photos", "ground", "black"], tuple[float, float, float]] = Field(
         "photos",
         description="what renders show where no Gaussian covers a pixel (held-out views, eval, "
         "previews; training composites over a random colour instead): photos = the training photos' mean "
-        "colour (Brighton Beach: test PSNR 17.2 dB black, 19.2 photos); ground = the photos projected on "
+        "colour; ground = the photos projected on "
         "the ground plane, gaps filled from around with the texture's grain mirrored in, where the merged model shows past the survey's edge "
         "(block previews and the PLY header keep the mean colour); black; or [r, g, b] in 0-1",
     )
@@ -99,14 +102,18 @@ class SceneCfg(Strict):
 
 
 class PartitionCfg(Strict):
-    cells: tuple[PosInt, PosInt] = (2, 2)
+    cells: tuple[PosInt, PosInt] = Field(
+        (2, 2), description="m x n cells on the ground plane, with equal camera counts: one block each"
+    )
     up: Optional[tuple[float, float, float]] = Field(
         None, description="override the up axis (world frame); default: found from the data"
     )
     levels: Optional[PosInt] = Field(None, description="LOD levels K; default from the scene")
     v0: Optional[PosFloat] = Field(None, description="coarsest anchor voxel size; default from the scene")
-    fork: Annotated[int, Field(ge=2)] = 2
-    base_layer: Annotated[int, Field(ge=0)] = 7
+    fork: Annotated[int, Field(ge=2)] = Field(2, description="voxel ratio between two anchor levels")
+    base_layer: Annotated[int, Field(ge=0)] = Field(
+        7, description="GigaGS's base layer: the coarsest anchor voxel is the scene extent over fork^base_layer"
+    )
     min_voxel: Optional[PosFloat] = Field(None, description="finest voxel size allowed (caps K)")
     depth_buffer: tuple[PosInt, PosInt] = Field((160, 120), description="visibility buffer size (w, h)")
 
@@ -119,15 +126,19 @@ class PartitionCfg(Strict):
 
 
 class TrainCfg(Strict):
-    iterations: PosInt = 3000
+    iterations: PosInt = Field(
+        3000, description="optimisation steps per block; raising it later continues every block from its checkpoint"
+    )
     device: Literal["auto", "cpu", "cuda"] = Field(
         "auto",
         description="auto = a GPU per block actor when the cluster has GPUs, else CPU; "
         "cuda = GPUs or a clear error before any work starts",
     )
-    feat_dim: PosInt = 32
-    n_offsets: PosInt = 10
-    appearance_dim: NonNegInt = 32
+    feat_dim: PosInt = Field(32, description="length of each anchor's feature vector, the MLP decoders' input")
+    n_offsets: PosInt = Field(10, description="Gaussians decoded per anchor (Scaffold-GS's k)")
+    appearance_dim: NonNegInt = Field(
+        32, description="length of the per-photo appearance embedding (exposure, white balance); 0 = off"
+    )
     lambda_app_ssim: float = Field(
         0.25,
         ge=0,
@@ -141,7 +152,11 @@ class TrainCfg(Strict):
         "appearance gain at 1, so that renders without appearance "
         "match their average exposure (0 = free)",
     )
-    lambda_flatten: float = 100.0
+    lambda_flatten: float = Field(
+        100.0,
+        description="weight of the flatten loss: each Gaussian's smallest scale over the scene distance, "
+        "so Gaussians become planes with a normal (PGSR)",
+    )
     lambda_needle: float = Field(
         0.5,
         ge=0,
@@ -156,8 +171,7 @@ class TrainCfg(Strict):
         description="Gaussian dropout: the fraction of the decoded "
         "Gaussians left out of each training render, ramping from 0 to this over the run "
         "(the rest are made more opaque to match), so that few photos of a place cannot "
-        "be fitted by Gaussians that only work together (Brighton Beach: +0.24 dB on "
-        "held-out views over two seeds, the demo +0.5 dB); 0 = off",
+        "be fitted by Gaussians that only work together; 0 = off",
     )
     flatten_from: float = Field(
         0.1, description="fraction of iterations where the flatten loss starts (then ramps over as long again)"
@@ -170,12 +184,16 @@ class TrainCfg(Strict):
     normal_prior_until: float = Field(0.5, gt=0, le=1, description="fraction of iterations where the prior ends")
     lambda_local: float = Field(
         0.1,
-        description="weight of the local depth-normal consistency loss (PGSR's "
-        "0.015 left the demo's walls as horizontal discs: wall normals 69 deg off)",
+        description="weight of the local depth-normal consistency loss: the normal "
+        "from the rendered depth against the rendered planar normal, weighted by the photo's edges",
     )
     local_from: float = Field(0.1, description="fraction of iterations where the local loss starts")
-    lambda_ncc: float = 0.15
-    lambda_geo: float = 0.03
+    lambda_ncc: float = Field(
+        0.15, description="weight of the multi-view photometric term: NCC of 7x7 patches warped by the plane"
+    )
+    lambda_geo: float = Field(
+        0.03, description="weight of the multi-view geometric term: forward-backward reprojection error"
+    )
     multiview_from: float = Field(0.35, description="fraction of iterations where the multi-view losses start")
     multiview_every: PosInt = Field(2, description="multi-view losses every k-th iteration")
     multiview_pixels: PosInt = Field(2048, description="reference pixels sampled for the multi-view losses")
@@ -194,7 +212,7 @@ class TrainCfg(Strict):
         False,
         description="also seed, during the first half of densification, "
         "where a training render stays transparent (more anchors, "
-        "slower: see the README)",
+        "slower training)",
     )
     coverage_cell: Optional[PosInt] = Field(
         None,
@@ -207,34 +225,38 @@ class TrainCfg(Strict):
         "masked pixels, the pixels whose ray misses the ground plane or meets it past 10 "
         "camera heights with no anchor near (clear sky, distant fields: nothing there for "
         "anchors to explain); renders show scene.background there (ground: the photos' "
-        "sky by direction). Off by default: not measured on a real oblique flight, and "
-        "no better on the demo flown low (see the README)",
+        "sky by direction). Off by default: meant for oblique flights, not nadir surveys",
     )
     random_background: bool = Field(
         True,
         description="composite training renders over a random colour so "
         "that surfaces become opaque (the photos have no holes)",
     )
-    densify_from: float = 0.05
-    densify_until: float = 0.8
-    densify_every: PosInt = 100
+    densify_from: float = Field(0.05, description="fraction of iterations where anchor growth and pruning start")
+    densify_until: float = Field(0.8, description="fraction of iterations where anchor growth and pruning end")
+    densify_every: PosInt = Field(100, description="iterations between two growth-and-prune steps")
     max_anchors: Optional[PosInt] = Field(
         None,
         description="cap on a block's anchors: growth stops there, "
         "keeping the largest gradients (default: 4 x the block's planned anchors)",
     )
-    grad_threshold: PosFloat = 0.0002
+    grad_threshold: PosFloat = Field(
+        0.0002,
+        description="mean screen-space gradient of an offset above which it grows an anchor "
+        "(twice this grows one a level finer)",
+    )
     densify_min_views: PosFloat = Field(
         1.5,
         description="an offset may grow an anchor (an anchor may be "
         "pruned) once it was rendered more often in a densification window "
         "than this many training photos are (at most Scaffold-GS's 40 % of the "
-        "window): a survey sees each place in a few photos, and at 40 % nothing "
-        "seen by fewer than 6 of Brighton's 14 block photos could ever grow",
+        "window): a survey sees each place in only a few photos",
     )
-    prune_opacity: PosFloat = 0.005
-    checkpoint_every: PosInt = 500
-    log_every: PosInt = 50
+    prune_opacity: PosFloat = Field(
+        0.005, description="an anchor whose mean decoded opacity stays below this is pruned"
+    )
+    checkpoint_every: PosInt = Field(500, description="iterations between two block checkpoints (and at the end)")
+    log_every: PosInt = Field(50, description="iterations between two progress lines (the loop's only host read-back)")
     threads: NonNegInt = Field(0, description="torch threads; 0 = the worker's CPU share")
 
 
@@ -242,15 +264,15 @@ class MergeCfg(Strict):
     voxel: Optional[PosFloat] = Field(None, description="TSDF voxel size; default from the scene")
     trunc_voxels: PosFloat = Field(
         10.0,
-        description="TSDF truncation in voxels: a wider band fuses walls that "
-        "depth renders place a few decimetres off (demo: wall recall 0.31 at 4, 0.54 at 10)",
+        description="TSDF truncation in voxels: a wider band fuses walls that depth renders place a little off",
     )
-    max_depth: Optional[PosFloat] = None
+    max_depth: Optional[PosFloat] = Field(
+        None, description="depth beyond which frames are not fused; default: 1.5 x the farthest camera distance"
+    )
     min_weight: PosFloat = Field(
         2.0,
         description="the mesh keeps surface that at least this many depth frames "
-        "saw (Open3D's default 3 dropped the survey's edges: demo F-score 0.864 at 3, "
-        "0.884 at 2, 0.889 at 1)",
+        "saw (Open3D's default 3 drops a survey's edges)",
     )
     memory_budget_mb: PosInt = Field(
         1500,
@@ -299,17 +321,19 @@ class ClusterCfg(Strict):
         description="how long to wait for `expect_gpus` (or, with train.device: cuda, for any GPU) "
         "on a joined cluster before sizing the run",
     )
-    max_retries: NonNegInt = 3
+    max_retries: NonNegInt = Field(
+        3, description="restarts of a block actor that dies (its block resumes from its checkpoint)"
+    )
 
 
 class Config(Strict):
-    scene: SceneCfg
-    partition: PartitionCfg = PartitionCfg()
-    train: TrainCfg = TrainCfg()
-    merge: MergeCfg = MergeCfg()
-    cluster: ClusterCfg = ClusterCfg()
-    output: Path = Path("runs/scene")
-    seed: int = 0
+    scene: SceneCfg = Field(description="the input: COLMAP model, images, held-out views, masks")
+    partition: PartitionCfg = Field(PartitionCfg(), description="the plan: alignment, anchor levels, cells")
+    train: TrainCfg = Field(TrainCfg(), description="training one block")
+    merge: MergeCfg = Field(MergeCfg(), description="stitching the blocks, the PLY and the TSDF mesh")
+    cluster: ClusterCfg = Field(ClusterCfg(), description="where and how many blocks train at once")
+    output: Path = Field(Path("runs/scene"), description="the run folder (relative to the YAML)")
+    seed: int = Field(0, description="random seed of the plan and of training; same seed, same result")
 
     def resolved(self, base: Path) -> "Config":
         """Return a copy with every relative path made absolute against `base` (the YAML's folder)."""

@@ -2,7 +2,7 @@
 RUN/eval/renders) and the fused mesh seen from the same camera (ray-cast, shaded by its normals),
 side by side, as a JPEG.
 
-    .venv/bin/python scripts/readme_picture.py runs/demo docs/images/demo_view.jpg [--view NAME]"""
+    .venv/bin/python scripts/readme_picture.py runs/demo docs/images/demo_view.jpg --view img_0030.png"""
 
 from __future__ import annotations
 
@@ -22,8 +22,8 @@ def mesh_view(mesh_path: Path, cam) -> np.ndarray:
     rs = o3d.t.geometry.RaycastingScene()
     rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(mesh_path))))
     z, n = raycast_depth(rs, cam.K, cam.viewmat, cam.width, cam.height)
-    light = np.array([0.3, -0.5, -0.8]) / np.linalg.norm([0.3, -0.5, -0.8])  # from above the camera
-    shade = np.clip(0.25 + 0.75 * (n @ light), 0, 1)
+    light = np.array([0.6, -0.6, -0.5]) / np.linalg.norm([0.6, -0.6, -0.5])  # low, from the upper right
+    shade = 0.35 + 0.65 * np.clip(n @ light, 0, 1)  # faces turned away stay grey, misses black
     return np.where(z[..., None] > 0, shade[..., None].repeat(3, -1), 0.0).astype(np.float32)
 
 

@@ -9,9 +9,12 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from conftest import ROOT, write_config
 
 from orchestrator.journal import read_events
+
+pytestmark = pytest.mark.slow  # end to end, on real local Ray clusters
 
 PY = sys.executable
 CLI = [PY, "-m", "orchestrator.cli"]

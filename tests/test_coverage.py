@@ -1,6 +1,7 @@
 """Coverage seeding: anchors where the sparse model leaves pixels unexplained."""
 
 import numpy as np
+import pytest
 import torch
 
 from planner.anchors import Levels as _Levels
@@ -152,6 +153,7 @@ def test_nearest_matches_brute_force():
     assert torch.equal(nearest(q, r, chunk=7), torch.cdist(q, r).argmin(1))
 
 
+@pytest.mark.slow
 def test_a_region_without_sfm_points_is_not_black_in_a_held_out_view(tmp_path):
     """The real flight with every SfM point seen in the left half of a held-out photo removed:
     trained with coverage seeding, that half of the held-out view renders (opaque, close to the

@@ -185,6 +185,7 @@ run(sys.argv[1], quiet=True)
 """
 
 
+@pytest.mark.slow
 def test_logical_gpus_one_actor_each_and_the_journal_tells_the_truth(tiny_scene, tmp_path):
     """ray.init(num_gpus=2) on a CPU machine: two GPU actors, each with the CUDA_VISIBLE_DEVICES
     Ray gave it; without CUDA in torch they train on the CPU and the journal says so."""
@@ -207,6 +208,7 @@ def test_logical_gpus_one_actor_each_and_the_journal_tells_the_truth(tiny_scene,
         assert res["device"].startswith(want)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(CUDA, reason="needs a machine without CUDA")
 def test_cuda_without_gpu_exits_2_naming_the_setting(tiny_scene, tmp_path):
     cfgp = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run", train={"device": "cuda"})

@@ -97,6 +97,7 @@ def _masked_copy(src, dst, alter: bool):
     return dst
 
 
+@pytest.mark.slow
 def test_masked_pixels_give_no_gradient(tmp_path):
     """Training steps on photos that differ only inside their masks give bit-identical models
     (every loss term: L1, SSIM, the local edge weight, NCC on reference and neighbour, starts
@@ -146,6 +147,7 @@ def test_masked_pixels_give_no_gradient(tmp_path):
     assert pa.shape != pb.shape or not torch.allclose(pa, pb)
 
 
+@pytest.mark.slow
 def test_masked_pixels_stay_out_of_the_mesh(tmp_path):
     from conftest import write_config
 

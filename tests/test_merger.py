@@ -187,6 +187,7 @@ def test_depth_pixels_coarser_than_voxels_fragment_the_fusion(tiny_scene):
     assert recall(frame_scale(fp, voxel), min_weight=3.0) < resized - 0.1
 
 
+@pytest.mark.slow
 def test_bad_block_inputs_keep_the_old_merge(trained, tmp_path):
     from merger.merge import MergeError, merge_blocks
     from orchestrator.stages import stage_merge

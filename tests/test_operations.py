@@ -19,6 +19,8 @@ from typer.testing import CliRunner
 from orchestrator.cli import app
 from orchestrator.journal import read_events
 
+pytestmark = pytest.mark.slow  # end to end, on real local Ray clusters
+
 PY = sys.executable
 CLI = [PY, "-m", "orchestrator.cli"]
 runner = CliRunner()

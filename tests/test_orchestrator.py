@@ -14,6 +14,8 @@ from conftest import ROOT, write_config
 
 from orchestrator.journal import read_events
 
+pytestmark = pytest.mark.slow  # end to end, on real local Ray clusters
+
 PY = sys.executable
 CLI = [PY, "-m", "orchestrator.cli"]
 

@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from conftest import BRIGHTON, ROOT
 
 
@@ -93,6 +94,7 @@ def test_exposure_matching_takes_out_a_gain_and_only_a_gain():
     assert abs(o["psnr_right_matched"] - o["psnr_right"]) < 1.0
 
 
+@pytest.mark.slow
 def test_real_benchmark_short_run(tmp_path):
     """The benchmark end to end on the real flight at 200x112, 40 iterations: a JSON line per
     test view and a summary, the picture with one row per test view."""

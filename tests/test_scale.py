@@ -108,6 +108,7 @@ print(json.dumps({"base": base, "budget": budget, "peak": peak_rss_mb(), "triang
 """
 
 
+@pytest.mark.slow
 def test_merge_of_many_frames_stays_within_its_budget(tmp_path):
     """196 frames (150 MB of depth and colour if held at once) fused with a budget of 100 MB over
     what the interpreter and Open3D already hold (200-260 MB, depending on the machine's wheels):

@@ -41,12 +41,14 @@ def brighton_run(tmp_path_factory):
     return out, r
 
 
+@pytest.mark.slow
 def test_shipped_brighton_config_validates_and_runs(brighton_run):
     assert cli("validate", ROOT / "configs" / "brighton_beach.yaml").returncode == 0
     out, r = brighton_run
     assert (out / "merged" / "gaussians.ply").is_file() and (out / "metrics.json").is_file()
 
 
+@pytest.mark.slow
 def test_without_a_terminal_run_prints_plain_progress_lines(brighton_run):
     _, r = brighton_run
     lines = [l for l in r.stdout.splitlines() if re.match(r"\[\s*\d+ s\] block \d", l)]
@@ -58,6 +60,7 @@ def test_without_a_terminal_run_prints_plain_progress_lines(brighton_run):
     assert "\x1b[" not in r.stdout  # no terminal control codes in a log
 
 
+@pytest.mark.slow
 def test_config_snapshot_records_overrides_and_status_shows_it(brighton_run):
     out, _ = brighton_run
     snap = yaml.safe_load((out / "config.yaml").read_text())
@@ -72,6 +75,7 @@ def test_config_snapshot_records_overrides_and_status_shows_it(brighton_run):
     assert "iterations: 20" in cli("status", out).stdout
 
 
+@pytest.mark.slow
 def test_recording_carries_the_blueprint_and_one_series_per_block(brighton_run):
     from rerun.chunk import RrdReader
 
@@ -101,6 +105,7 @@ def test_set_errors_name_the_key(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow
 def test_shipped_demo_config_runs_on_the_demo_scene(demo_scene_dir, tmp_path):
     """configs/demo.yaml names ../.demo/scene: a copy of the config beside a demo scene."""
     (tmp_path / "configs").mkdir()
@@ -134,6 +139,7 @@ def _rerun_servers(rrd):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_view_stops_its_server_on_exit(brighton_run, sig):
     out, _ = brighton_run

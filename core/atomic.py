@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import tempfile
 from contextlib import contextmanager
@@ -66,20 +67,39 @@ def write_bytes(path: str | os.PathLike, data, durable: bool = True, keep_previo
             os.close(fd)
 
 
-def sweep_temp(root: str | os.PathLike) -> list[Path]:
-    """Remove what interrupted atomic writes left under `root` (`.NAME.*.tmp` files and folders,
-    `.NAME.old` folders of a swap). Only safe while nothing else writes there (the run lock)."""
+# what this module's writes leave when cut short: `.NAME.XXXXXXXX.tmp` (tempfile's 8 random
+# characters) and `.NAME.old` of a folder swap
+_TEMP = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
+# the folders of a run that the project writes, relative to the run folder (`*`: any block id)
+RUN_FOLDERS = ("", "plan", "plan/blocks", "blocks", "blocks/*", "merged", "eval", "rerun")
+SWAPPED = ("plan", "merged", "eval")  # folders replaced whole by `atomic_dir`
+
+
+def is_temp_name(name: str) -> bool:
+    """Whether `name` is one this module makes for a write in progress."""
+    return bool(_TEMP.match(name))
+
+
+def sweep_temp(root: str | os.PathLike, folders=RUN_FOLDERS) -> list[Path]:
+    """Remove what interrupted atomic writes left in the run folder `root`: `.NAME.XXXXXXXX.tmp`
+    files and folders, and `.plan.old` / `.merged.old` / `.eval.old` of a swap, only in the
+    folders the project writes there (`folders`, never deeper). Nothing else is touched. Only
+    safe while nothing else writes there (the run lock)."""
+    root = Path(root)
     removed = []
-    for dirpath, dirnames, filenames in os.walk(root):
-        for n in list(dirnames):
-            if n.startswith(".") and (n.endswith(TMP_SUFFIX) or n.endswith(".old")):
-                shutil.rmtree(Path(dirpath) / n, ignore_errors=True)
-                removed.append(Path(dirpath) / n)
-                dirnames.remove(n)
-        for n in filenames:
-            if n.startswith(".") and n.endswith(TMP_SUFFIX):
-                (Path(dirpath) / n).unlink(missing_ok=True)
-                removed.append(Path(dirpath) / n)
+    for pattern in folders:
+        for d in sorted(root.glob(pattern)) if pattern else [root]:
+            if not d.is_dir() or d.is_symlink():
+                continue
+            for e in sorted(d.iterdir()):
+                old = d == root and e.name in {f".{n}.old" for n in SWAPPED}
+                if not (is_temp_name(e.name) or old):
+                    continue
+                if e.is_dir() and not e.is_symlink():
+                    shutil.rmtree(e, ignore_errors=True)
+                else:
+                    e.unlink(missing_ok=True)
+                removed.append(e)
     return removed
 
 

@@ -62,48 +62,83 @@ class BinPoints:
     track_point2D: np.ndarray  # [T] uint32 keypoint index in that image
 
 
-def read_cameras(path: Path) -> dict[int, BinCamera]:
-    data = Path(path).read_bytes()
-    (n,), off = struct.unpack_from("<Q", data, 0), 8
-    out = {}
-    for _ in range(n):
-        cid, mid, w, h = struct.unpack_from("<iiQQ", data, off)
-        off += 24
-        name, k = MODELS[mid]
-        params = np.frombuffer(data, "<f8", k, off).copy()
-        off += 8 * k
-        out[cid] = BinCamera(cid, name, int(w), int(h), params)
+class ColmapFormatError(ValueError):
+    """A binary model file that is not what COLMAP writes; the message names the file."""
+
+
+def _records(path: Path, data: bytes, read_one, what: str) -> list:
+    """`read_one(data, off) -> (record, next_off)` for each of the file's records; a file cut short,
+    or longer than its records (trailing bytes), is an error naming the file and the record."""
+    try:
+        (n,), off = struct.unpack_from("<Q", data, 0), 8
+    except struct.error:
+        raise ColmapFormatError(f"{path.name}: {len(data)} bytes, too short for the {what} count") from None
+    out = []
+    for i in range(n):
+        try:
+            rec, off = read_one(data, off)
+        except (struct.error, ValueError, IndexError) as e:
+            if isinstance(e, ColmapFormatError):
+                raise
+            raise ColmapFormatError(f"{path.name}: truncated in {what} {i + 1} of {n} (at byte {off})") from None
+        out.append(rec)
+    if off != len(data):
+        raise ColmapFormatError(f"{path.name}: {len(data) - off} bytes after the last of its {n} {what}s")
     return out
+
+
+def _unique(path: Path, ids, what: str) -> None:
+    u, c = np.unique(np.asarray(ids), return_counts=True)
+    if (c > 1).any():
+        raise ColmapFormatError(f"{path.name}: {what} {u[c > 1][0]} appears {c[c > 1][0]} times")
+
+
+def _camera(data: bytes, off: int):
+    cid, mid, w, h = struct.unpack_from("<iiQQ", data, off)
+    if mid not in MODELS:
+        raise ColmapFormatError(f"camera {cid}: unknown camera model id {mid} (COLMAP's are 0-{max(MODELS)})")
+    name, k = MODELS[mid]
+    if len(data) < off + 24 + 8 * k:
+        raise ValueError("short")
+    params = np.frombuffer(data, "<f8", k, off + 24).copy()
+    return BinCamera(cid, name, int(w), int(h), params), off + 24 + 8 * k
+
+
+def read_cameras(path: Path) -> dict[int, BinCamera]:
+    path = Path(path)
+    try:
+        cams = _records(path, path.read_bytes(), _camera, "camera")
+    except ColmapFormatError as e:
+        raise ColmapFormatError(str(e) if str(e).startswith(path.name) else f"{path.name}: {e}") from None
+    _unique(path, [c.camera_id for c in cams], "camera id")
+    return {c.camera_id: c for c in cams}
 
 
 _P2D = np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
 
 
+def _image(data: bytes, off: int):
+    iid, qw, qx, qy, qz, tx, ty, tz, cid = struct.unpack_from("<I7dI", data, off)
+    off += 64
+    end = data.index(b"\0", off)
+    name = data[off:end].decode("utf-8")
+    off = end + 1
+    (k,) = struct.unpack_from("<Q", data, off)
+    off += 8
+    p = np.frombuffer(data, _P2D, k, off)
+    off += 24 * k
+    xy = np.stack([p["x"], p["y"]], 1)
+    return BinImage(iid, name, cid, np.array([qw, qx, qy, qz]), np.array([tx, ty, tz]), xy, p["id"].copy()), off
+
+
 def read_images(path: Path) -> list[BinImage]:
-    data = Path(path).read_bytes()
-    (n,), off = struct.unpack_from("<Q", data, 0), 8
-    out = []
-    for _ in range(n):
-        iid, qw, qx, qy, qz, tx, ty, tz, cid = struct.unpack_from("<I7dI", data, off)
-        off += 64
-        end = data.index(b"\0", off)
-        name = data[off:end].decode("utf-8")
-        off = end + 1
-        (k,) = struct.unpack_from("<Q", data, off)
-        off += 8
-        p = np.frombuffer(data, _P2D, k, off)
-        off += 24 * k
-        out.append(
-            BinImage(
-                iid,
-                name,
-                cid,
-                np.array([qw, qx, qy, qz]),
-                np.array([tx, ty, tz]),
-                np.stack([p["x"], p["y"]], 1),
-                p["id"].copy(),
-            )
-        )
+    path = Path(path)
+    out = _records(path, path.read_bytes(), _image, "image")
+    _unique(path, [im.image_id for im in out], "image id")
+    names = sorted(im.name for im in out)
+    dup = next((a for a, b in zip(names, names[1:]) if a == b), None)
+    if dup is not None:
+        raise ColmapFormatError(f"{path.name}: image name {dup!r} appears more than once")
     return out
 
 
@@ -113,16 +148,26 @@ _PT_HEAD = np.dtype([("id", "<u8"), ("xyz", "<f8", 3), ("rgb", "u1", 3), ("err",
 def read_points3D(path: Path, chunk: int = 200_000) -> BinPoints:
     """Variable-length records: one cheap pass finds the offsets, then numpy gathers the fields."""
     data = Path(path).read_bytes()
+    if len(data) < 8:
+        raise ColmapFormatError(f"{Path(path).name}: {len(data)} bytes, too short for the point count")
     (n,) = struct.unpack_from("<Q", data, 0)
+    if 8 + 51 * n > len(data):
+        raise ColmapFormatError(f"{Path(path).name}: truncated (room for fewer than its {n} points)")
     offs = np.empty(n, np.int64)
     lens = np.empty(n, np.int64)
     unpack = struct.Struct("<Q").unpack_from
     off = 8
-    for i in range(n):  # ~0.5 us per point
-        offs[i] = off
-        (L,) = unpack(data, off + 43)
-        lens[i] = L
-        off += 51 + 8 * L
+    try:
+        for i in range(n):  # ~0.5 us per point
+            offs[i] = off
+            (L,) = unpack(data, off + 43)
+            lens[i] = L
+            off += 51 + 8 * L
+    except struct.error:
+        raise ColmapFormatError(f"{Path(path).name}: truncated in point {i + 1} of {n} (at byte {off})") from None
+    if off != len(data):
+        what = "truncated" if off > len(data) else f"{len(data) - off} bytes after the last of its {n} points"
+        raise ColmapFormatError(f"{Path(path).name}: {what}")
     buf = np.frombuffer(data, np.uint8)
     ids = np.empty(n, np.uint64)
     xyz = np.empty((n, 3))
@@ -141,6 +186,7 @@ def read_points3D(path: Path, chunk: int = 200_000) -> BinPoints:
         within = np.arange(t1 - t0) - np.repeat(track_offsets[a:b] - t0, lens[a:b])
         pos = start + 8 * within
         tr[t0:t1] = buf[pos[:, None] + np.arange(8)].copy().view("<u4")
+    _unique(Path(path), ids, "point id")
     if n and np.any(ids[1:] < ids[:-1]):  # by point id, as COLMAP and pycolmap iterate them
         order = np.argsort(ids, kind="stable")
         new_lens = lens[order]

@@ -11,17 +11,24 @@ from typing import Annotated, Literal, Optional, Union
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import Strict as StrictType
 
 from core.errors import InputError
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    """Unknown keys are errors, floats must be finite (a NaN would be saved as null and break
+    every later read), and numbers are not coerced: `true`, `'12'` or `3.0` is not an int."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
-PosInt = Annotated[int, Field(gt=0)]
-NonNegInt = Annotated[int, Field(ge=0)]
-PosFloat = Annotated[float, Field(gt=0)]
+Int = Annotated[int, StrictType()]
+Float = Annotated[float, StrictType()]  # an int is a float, a bool or a string is not
+Bool = Annotated[bool, StrictType()]
+PosInt = Annotated[int, StrictType(), Field(gt=0)]
+NonNegInt = Annotated[int, StrictType(), Field(ge=0)]
+PosFloat = Annotated[float, StrictType(), Field(gt=0)]
 
 
 class SceneCfg(Strict):
@@ -63,7 +70,7 @@ class SceneCfg(Strict):
         "less than shadows), so the scene is learned at one exposure; linear = the exposure ratio multiplies the renders; photos without "
         "EXIF exposure: no change; ignore = never (YAML's off / false mean the same)",
     )
-    background: Union[Literal["photos", "ground", "black"], tuple[float, float, float]] = Field(
+    background: Union[Literal["photos", "ground", "black"], tuple[Float, Float, Float]] = Field(
         "photos",
         description="what renders show where no Gaussian covers a pixel (held-out views, eval, "
         "previews; training composites over a random colour instead): photos = the training photos' mean "
@@ -105,13 +112,13 @@ class PartitionCfg(Strict):
     cells: tuple[PosInt, PosInt] = Field(
         (2, 2), description="m x n cells on the ground plane, with equal camera counts: one block each"
     )
-    up: Optional[tuple[float, float, float]] = Field(
+    up: Optional[tuple[Float, Float, Float]] = Field(
         None, description="override the up axis (world frame); default: found from the data"
     )
     levels: Optional[PosInt] = Field(None, description="LOD levels K; default from the scene")
     v0: Optional[PosFloat] = Field(None, description="coarsest anchor voxel size; default from the scene")
-    fork: Annotated[int, Field(ge=2)] = Field(2, description="voxel ratio between two anchor levels")
-    base_layer: Annotated[int, Field(ge=0)] = Field(
+    fork: Annotated[int, StrictType(), Field(ge=2)] = Field(2, description="voxel ratio between two anchor levels")
+    base_layer: Annotated[int, StrictType(), Field(ge=0)] = Field(
         7, description="GigaGS's base layer: the coarsest anchor voxel is the scene extent over fork^base_layer"
     )
     min_voxel: Optional[PosFloat] = Field(None, description="finest voxel size allowed (caps K)")
@@ -139,32 +146,32 @@ class TrainCfg(Strict):
     appearance_dim: NonNegInt = Field(
         32, description="length of the per-photo appearance embedding (exposure, white balance); 0 = off"
     )
-    lambda_app_ssim: float = Field(
+    lambda_app_ssim: Float = Field(
         0.25,
         ge=0,
         description="weight of 1 - SSIM beside the L1 loss (3DGS's "
         "0.2 / 0.8 ratio); SSIM is taken before the appearance gain, L1 after it",
     )
-    lambda_appearance_drift: float = Field(
+    lambda_appearance_drift: Float = Field(
         1.0,
         ge=0,
         description="weight that keeps the photos' mean "
         "appearance gain at 1, so that renders without appearance "
         "match their average exposure (0 = free)",
     )
-    lambda_flatten: float = Field(
+    lambda_flatten: Float = Field(
         100.0,
         description="weight of the flatten loss: each Gaussian's smallest scale over the scene distance, "
         "so Gaussians become planes with a normal (PGSR)",
     )
-    lambda_needle: float = Field(
+    lambda_needle: Float = Field(
         0.5,
         ge=0,
         description="weight of the needle loss: Gaussians longer "
         "than needle_ratio times their width (spikes in new views)",
     )
-    needle_ratio: float = Field(3.0, gt=1, description="largest over middle scale that is free")
-    drop_rate: float = Field(
+    needle_ratio: Float = Field(3.0, gt=1, description="largest over middle scale that is free")
+    drop_rate: Float = Field(
         0.1,
         ge=0,
         lt=1,
@@ -173,42 +180,42 @@ class TrainCfg(Strict):
         "(the rest are made more opaque to match), so that few photos of a place cannot "
         "be fitted by Gaussians that only work together; 0 = off",
     )
-    flatten_from: float = Field(
+    flatten_from: Float = Field(
         0.1, description="fraction of iterations where the flatten loss starts (then ramps over as long again)"
     )
-    lambda_normal_prior: float = Field(
+    lambda_normal_prior: Float = Field(
         0.05,
         description="weight of the SfM surface-normal prior on the "
         "Gaussians' flat axis (fades to 0 at normal_prior_until); 0 = off",
     )
-    normal_prior_until: float = Field(0.5, gt=0, le=1, description="fraction of iterations where the prior ends")
-    lambda_local: float = Field(
+    normal_prior_until: Float = Field(0.5, gt=0, le=1, description="fraction of iterations where the prior ends")
+    lambda_local: Float = Field(
         0.1,
         description="weight of the local depth-normal consistency loss: the normal "
         "from the rendered depth against the rendered planar normal, weighted by the photo's edges",
     )
-    local_from: float = Field(0.1, description="fraction of iterations where the local loss starts")
-    lambda_ncc: float = Field(
+    local_from: Float = Field(0.1, description="fraction of iterations where the local loss starts")
+    lambda_ncc: Float = Field(
         0.15, description="weight of the multi-view photometric term: NCC of 7x7 patches warped by the plane"
     )
-    lambda_geo: float = Field(
+    lambda_geo: Float = Field(
         0.03, description="weight of the multi-view geometric term: forward-backward reprojection error"
     )
-    multiview_from: float = Field(0.35, description="fraction of iterations where the multi-view losses start")
+    multiview_from: Float = Field(0.35, description="fraction of iterations where the multi-view losses start")
     multiview_every: PosInt = Field(2, description="multi-view losses every k-th iteration")
     multiview_pixels: PosInt = Field(2048, description="reference pixels sampled for the multi-view losses")
-    coverage: bool = Field(
+    coverage: Bool = Field(
         True,
         description="seed anchors where the sparse model leaves pixels of training "
         "views unexplained (forest, water, grass: few SfM points)",
     )
-    coverage_sweep: bool = Field(
+    coverage_sweep: Bool = Field(
         True,
         description="place seeded anchors at the depth where the training "
         "photo agrees best with its neighbours (plane sweep), not at the filled-in "
         "depth of the anchors around (a canopy stands above the ground around it)",
     )
-    coverage_renders: bool = Field(
+    coverage_renders: Bool = Field(
         False,
         description="also seed, during the first half of densification, "
         "where a training render stays transparent (more anchors, "
@@ -219,7 +226,7 @@ class TrainCfg(Strict):
         description="image cell (training pixels) that must hold an anchor before training; render "
         "seeding uses half of it; default: 1/25 of the training image's long side",
     )
-    skip_far_field: bool = Field(
+    skip_far_field: Bool = Field(
         False,
         description="oblique and kite flights: leave out of every loss, like "
         "masked pixels, the pixels whose ray misses the ground plane or meets it past 10 "
@@ -227,13 +234,13 @@ class TrainCfg(Strict):
         "anchors to explain); renders show scene.background there (ground: the photos' "
         "sky by direction). Off by default: meant for oblique flights, not nadir surveys",
     )
-    random_background: bool = Field(
+    random_background: Bool = Field(
         True,
         description="composite training renders over a random colour so "
         "that surfaces become opaque (the photos have no holes)",
     )
-    densify_from: float = Field(0.05, description="fraction of iterations where anchor growth and pruning start")
-    densify_until: float = Field(0.8, description="fraction of iterations where anchor growth and pruning end")
+    densify_from: Float = Field(0.05, description="fraction of iterations where anchor growth and pruning start")
+    densify_until: Float = Field(0.8, description="fraction of iterations where anchor growth and pruning end")
     densify_every: PosInt = Field(100, description="iterations between two growth-and-prune steps")
     max_anchors: Optional[PosInt] = Field(
         None,
@@ -285,8 +292,8 @@ class MergeCfg(Strict):
         "depth (coarser pixels fragment the fused surface), at most this many pixels on "
         "their long side (meshing time grows with it); null = no cap",
     )
-    min_component_fraction: float = Field(0.01, ge=0, le=1, description="cleaned mesh drops smaller components")
-    sh_degree: int = Field(
+    min_component_fraction: Float = Field(0.01, ge=0, le=1, description="cleaned mesh drops smaller components")
+    sh_degree: Int = Field(
         3,
         ge=0,
         le=3,
@@ -308,7 +315,7 @@ class ClusterCfg(Strict):
         description="CPUs each block actor reserves (on a single node with "
         "fewer blocks than slots, actors share all its CPUs)",
     )
-    gpus_per_worker: Annotated[float, Field(gt=0, le=8)] = Field(
+    gpus_per_worker: Annotated[float, StrictType(), Field(gt=0, le=8)] = Field(
         1.0, description="GPUs each block actor reserves on a GPU cluster; 0.5 = two small blocks per GPU"
     )
     expect_gpus: NonNegInt = Field(
@@ -316,7 +323,7 @@ class ClusterCfg(Strict):
         description="GPUs the cluster should have (a KubeRay cluster whose GPU "
         "workers are still joining); 0 = use what is there at start",
     )
-    wait_for_gpus_s: Annotated[float, Field(ge=0)] = Field(
+    wait_for_gpus_s: Annotated[float, StrictType(), Field(ge=0)] = Field(
         600.0,
         description="how long to wait for `expect_gpus` (or, with train.device: cuda, for any GPU) "
         "on a joined cluster before sizing the run",
@@ -333,7 +340,7 @@ class Config(Strict):
     merge: MergeCfg = Field(MergeCfg(), description="stitching the blocks, the PLY and the TSDF mesh")
     cluster: ClusterCfg = Field(ClusterCfg(), description="where and how many blocks train at once")
     output: Path = Field(Path("runs/scene"), description="the run folder (relative to the YAML)")
-    seed: int = Field(0, description="random seed of the plan and of training; same seed, same result")
+    seed: Int = Field(0, description="random seed of the plan and of training; same seed, same result")
 
     def resolved(self, base: Path) -> "Config":
         """Return a copy with every relative path made absolute against `base` (the YAML's folder)."""
@@ -475,6 +482,35 @@ def _loc(loc) -> str:
     return ".".join(str(p) for p in loc) or "<root>"
 
 
+def _field_of(loc) -> tuple[str, list]:
+    """(the key a validation error is about, what follows it: an item index, a union's member)."""
+    names: list[str] = []
+    rest: list = []
+    for p in loc:
+        if not rest and isinstance(p, str) and p.isidentifier():
+            names.append(p)
+        else:
+            rest.append(p)
+    return ".".join(names) or "<root>", rest
+
+
+def _error_lines(e: ValidationError, path: Path, set_keys: set) -> str:
+    """One line per bad key, naming it (and `--set` when the value came from there)."""
+    lines: dict[str, str] = {}
+    for err in e.errors():
+        key, rest = _field_of(err["loc"])
+        if key in lines:
+            continue
+        shown = "" if err["type"] == "missing" else f" (got {err.get('input')!r})"
+        if rest and isinstance(rest[-1], int):
+            shown = f" (item {rest[-1] + 1})" + shown
+        other = any(isinstance(p, str) for p in rest)  # a union: the first form it could take
+        hint = "; or another form this key takes (docs/configuration.md)" if other else ""
+        where = f"--set {key}" if any(key == k or key.startswith(k + ".") for k in set_keys) else f"{path}: {key}"
+        lines[key] = f"{where}: {err['msg']}{hint}{shown}"
+    return "\n".join(lines.values())
+
+
 def parse_overrides(items) -> list[tuple[list[str], object]]:
     """`key.path=value` strings (nerfstudio-style `--set`); values are YAML (`4`, `[2, 2]`, `cuda`)."""
     out = []
@@ -538,14 +574,7 @@ def load_config(path: str | Path, overrides=()) -> Config:
     try:
         cfg = Config.model_validate(data)
     except ValidationError as e:
-        lines = []
-        for err in e.errors():
-            val = err.get("input")
-            shown = "" if err["type"] == "missing" else f" (got {val!r})"
-            loc = _loc(err["loc"])
-            where = f"--set {loc}" if any(loc == k or loc.startswith(k + ".") for k in set_keys) else f"{path}: {loc}"
-            lines.append(f"{where}: {err['msg']}{shown}")
-        raise ConfigError("\n".join(lines)) from None
+        raise ConfigError(_error_lines(e, path, set_keys)) from None
     return cfg.resolved(path.resolve().parent)
 
 

@@ -297,18 +297,42 @@ class ImageCache:
         return img
 
 
+def incomplete_image(path: Path, data: bytes) -> Optional[str]:
+    """Why a JPEG or PNG file is cut short, or None. OpenCV decodes a truncated JPEG with the
+    missing rows grey and only a warning, so the data's end is checked: a JPEG's end marker after
+    its last scan, a PNG's IEND chunk at its end."""
+    suffix = path.suffix.lower()
+    if suffix in (".jpg", ".jpeg"):
+        if not data.startswith(b"\xff\xd8"):
+            return "not a JPEG (no start marker)"
+        sos = data.rfind(b"\xff\xda")  # the main image's last scan (an EXIF thumbnail comes before it)
+        if sos < 0 or data.find(b"\xff\xd9", sos) < 0:
+            return "truncated JPEG (its data ends before the end marker)"
+    elif suffix == ".png" and b"IEND" not in data[-12:]:
+        return "truncated PNG (no IEND chunk at its end)"
+    return None
+
+
 def check_image(cam: Camera) -> None:
-    """Raise SceneError unless the photo decodes at the size the model says. A JPEG is decoded
-    at 1/8 (its whole entropy-coded stream is still read, so truncation and corruption show
-    the same way, in a fraction of the time); other formats as `load_image` reads them. Its mask,
-    if it has one, must be readable and the photo's size."""
+    """Raise SceneError unless the photo is complete and decodes at the size the model says. A
+    JPEG is decoded at 1/8 (its whole entropy-coded stream is still read, so corruption shows the
+    same way, in a fraction of the time); other formats as `load_image` reads them. Its mask, if
+    it has one, must be readable and the photo's size."""
     import cv2
 
     if cam.mask_path is not None:
         load_mask(cam)
+    try:
+        data = cam.image_path.read_bytes()
+    except OSError as e:
+        raise SceneError(f"{cam.image_path}: cannot read the image ({e.strerror})") from None
+    why = incomplete_image(cam.image_path, data)
+    if why:
+        raise SceneError(f"{cam.image_path}: {why}")
     w0, h0 = cam.source_size or (cam.width * cam.downscale, cam.height * cam.downscale)
     if cam.image_path.suffix.lower() in (".jpg", ".jpeg"):
-        raw = cv2.imread(str(cam.image_path), cv2.IMREAD_REDUCED_COLOR_8 | cv2.IMREAD_IGNORE_ORIENTATION)
+        flags = cv2.IMREAD_REDUCED_COLOR_8 | cv2.IMREAD_IGNORE_ORIENTATION
+        raw = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
         if raw is not None and (raw.shape[1], raw.shape[0]) == (-(-w0 // 8), -(-h0 // 8)):
             return
     load_image(cam)
@@ -329,15 +353,23 @@ def load_image(cam: Camera) -> np.ndarray:
         if cam.image_path.suffix.lower() in (".jpg", ".jpeg")
         else 1
     )
+    try:  # read once: checked for completeness, then decoded from memory
+        raw_bytes = cam.image_path.read_bytes()
+    except OSError:
+        raise SceneError(f"{cam.image_path}: image missing or unreadable") from None
+    why = incomplete_image(cam.image_path, raw_bytes)
+    if why:
+        raise SceneError(f"{cam.image_path}: {why}")
+    data = np.frombuffer(raw_bytes, np.uint8)
     raw = None
     if reduce > 1:
         flag = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[reduce]
-        raw = cv2.imread(str(cam.image_path), flag | cv2.IMREAD_IGNORE_ORIENTATION)
+        raw = cv2.imdecode(data, flag | cv2.IMREAD_IGNORE_ORIENTATION)
         if raw is not None and (raw.shape[1], raw.shape[0]) != (-(-w0 // reduce), -(-h0 // reduce)):
             raw, reduce = None, 1  # not the size the model says: decode fully for the message
     if raw is None:
         reduce = 1
-        raw = cv2.imread(str(cam.image_path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        raw = cv2.imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if raw is None:
         raise SceneError(f"{cam.image_path}: image missing or unreadable")
     if reduce == 1 and (raw.shape[1] != w0 or raw.shape[0] != h0):
@@ -391,7 +423,7 @@ def load_mask(cam: Camera) -> np.ndarray:
 def _read_model(folder: Path):
     """(cameras, images, points) of a COLMAP model as flat arrays (`core.colmap_bin`). A text
     model is converted by pycolmap into a temporary binary one first."""
-    from .colmap_bin import read_cameras, read_images, read_points3D
+    from .colmap_bin import ColmapFormatError, read_cameras, read_images, read_points3D
 
     if not folder.is_dir():
         raise SceneError(f"{folder}: COLMAP model folder not found")
@@ -418,7 +450,9 @@ def _read_model(folder: Path):
             return read_cameras(t / "cameras.bin"), read_images(t / "images.bin"), read_points3D(t / "points3D.bin")
     except SceneError:
         raise
-    except Exception as e:  # struct / index errors on a truncated file, pycolmap's RuntimeError on text
+    except ColmapFormatError as e:  # names the file and the record
+        raise SceneError(f"{folder}: {e}") from None
+    except Exception as e:  # pycolmap's RuntimeError on a broken text model
         msg = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
         raise SceneError(
             f"{folder}: cannot read the COLMAP model ({kind} files corrupt or truncated?): {msg}"
@@ -426,16 +460,21 @@ def _read_model(folder: Path):
 
 
 def _registered(bims, colmap: Path, images: Path) -> list:
-    """The registered images (a finite, non-zero rotation) in name order; a name must stay
-    inside the image folder (no ../, no /abs)."""
-    reg = [im for im in bims if np.all(np.isfinite(im.qvec)) and np.linalg.norm(im.qvec) > 0]
+    """The registered images (a non-zero rotation) in name order; a name must stay inside the
+    image folder (no ../, no /abs), though the file there may be a symlink to elsewhere."""
+    for im in bims:  # NaN in a pose is a broken model, not an unregistered image
+        if not (np.isfinite(im.qvec).all() and np.isfinite(im.tvec).all()):
+            raise SceneError(
+                f"{colmap}: image {im.name!r} (id {im.image_id}) has a non-finite pose "
+                f"(rotation {im.qvec.tolist()}, translation {im.tvec.tolist()})"
+            )
+    reg = [im for im in bims if np.linalg.norm(im.qvec) > 0]
     if len(reg) == 0:
         raise SceneError(f"{colmap}: the model has no registered images")
     reg.sort(key=lambda im: im.name)
-    root = images.resolve()
-    for im in reg:
+    for im in reg:  # judged by the name alone: a symlinked photo (a NAS layout) may live anywhere
         p = Path(im.name)
-        if p.is_absolute() or ".." in p.parts or not (root / p).resolve().is_relative_to(root):
+        if p.is_absolute() or ".." in p.parts or not im.name.strip():
             raise SceneError(
                 f"{colmap}: image {im.image_id} is named {im.name!r}, which points outside "
                 f"scene.images ({images}); names must be paths inside that folder"
@@ -443,8 +482,16 @@ def _registered(bims, colmap: Path, images: Path) -> list:
     return reg
 
 
+MAX_SIDE = 1 << 17  # pixels: no camera's image is wider
+
+
 def _undistortion(c, distorted: str, colmap: Path) -> tuple[Optional[Undistortion], np.ndarray]:
     """A COLMAP camera's undistortion to pinhole (None without distortion) and its pinhole K."""
+    if not np.isfinite(np.asarray(c.params, float)).all() or not (0 < c.width <= MAX_SIDE and 0 < c.height <= MAX_SIDE):
+        raise SceneError(
+            f"{colmap}: camera {c.camera_id} ({c.model}) has non-finite parameters or a size that is no image's: "
+            f"{np.asarray(c.params).tolist()}, {c.width}x{c.height}"
+        )
     fx, fy, cx, cy, dist = _colmap_to_opencv(c.model, np.asarray(c.params, float))
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
     if dist is None or not np.any(dist != 0):
@@ -489,13 +536,13 @@ def _tracks(reg, bpts, undist: dict, cams: list[Camera]):
     index and keypoint position per observation, in the pinhole, downscaled images), by lookup
     of (image id, keypoint index), one undistortion call per camera model."""
     ids = np.array([im.image_id for im in reg], np.int64)
-    max_id = int(max(ids.max(), bpts.track_image.max() if len(bpts.track_image) else 0))
-    cam_of = np.full(max_id + 1, -1, np.int64)
-    cam_of[ids] = np.arange(len(reg))
+    by_id = np.argsort(ids)  # image id -> registered index by search (an id may be any uint32)
+    ti = bpts.track_image.astype(np.int64)
+    at = np.clip(np.searchsorted(ids[by_id], ti), 0, len(ids) - 1)
+    tc = np.where(ids[by_id][at] == ti, by_id[at], -1)
     kp_off = np.zeros(len(reg) + 1, np.int64)
     np.cumsum([len(im.xy) for im in reg], out=kp_off[1:])
     all_xy = np.concatenate([im.xy for im in reg]) if kp_off[-1] else np.zeros((0, 2))
-    tc = cam_of[bpts.track_image.astype(np.int64)]
     kp = bpts.track_point2D.astype(np.int64)
     ok = tc >= 0
     ok[ok] &= kp[ok] < (kp_off[tc[ok] + 1] - kp_off[tc[ok]])
@@ -543,6 +590,12 @@ def load_scene(
     if masks is not None and not Path(masks).is_dir():
         raise SceneError(f"{masks}: mask folder (scene.masks) not found")
     reg = _registered(bims, colmap, images)
+    bad = ~np.isfinite(bpts.xyz).all(1)
+    if bad.any():
+        raise SceneError(
+            f"{colmap}: point {int(bpts.ids[bad][0])} has non-finite coordinates {bpts.xyz[bad][0].tolist()} "
+            f"({int(bad.sum())} such point(s) in points3D)"
+        )
     undist: dict[int, tuple] = {}
     cams: list[Camera] = []
     for im in reg:

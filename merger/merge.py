@@ -113,7 +113,9 @@ def merge_blocks(run_dir: Path, cfg, plan) -> Merged:
         try:
             ck = load_ckpt(path, plan.config_hash)
         except CheckpointError as e:
-            raise MergeError(f"{folder}: {e}") from None
+            raise MergeError(
+                f"{e}; rerun `giga-orchestrate run`: it trains the block again from its newest good checkpoint"
+            ) from None
         m = AnchorModel.from_state(ck["model"], cfg.train.feat_dim, cfg.train.n_offsets)
         blocks.append((b.id, prune_to_cell(m, b.bounds)))
     return Merged(blocks, plan.T, plan.lv())

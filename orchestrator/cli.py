@@ -246,15 +246,34 @@ def plan(
     config: Path = typer.Argument(..., help="scene YAML"),
     out: Optional[Path] = typer.Option(None, "--out", help="run folder (default: the config's output)"),
     set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    replan: bool = typer.Option(
+        False,
+        "--replan",
+        help="accept a plan that differs from the one the folder's blocks were trained on; the old "
+        "plan and blocks move to RUN_DIR/superseded/",
+    ),
 ):
-    """Plan the partition: align, build LOD anchors, split cells, assign cameras, write RUN_DIR/plan."""
+    """Plan the partition: align, build LOD anchors, split cells, assign cameras, write RUN_DIR/plan.
+
+    In a run folder whose blocks were trained on another plan, the change is refused with what it
+    would redo, as `run` does (--replan accepts it; nothing is deleted)."""
     from core.lock import RunLock
-    from orchestrator.stages import stage_plan
+    from orchestrator.changes import ChangeRefused, assess, supersede
+    from orchestrator.run import check_run_folder
+    from orchestrator.stages import plan_identity, stage_plan
 
     cfg, scene = _load(config, overrides=set_)
     run_dir = out or cfg.output
+    check_run_folder(run_dir)
     with RunLock(run_dir, "plan"):
-        p = stage_plan(cfg, scene, run_dir, force=True)
+        a = assess(cfg, plan_identity(cfg, scene), run_dir)
+        if a.plan_stale:
+            if not replan:
+                raise ChangeRefused(a.message(run_dir))
+            moved = supersede(run_dir, a)
+            if moved:
+                typer.echo(f"the old plan and what was made from it moved to {moved}", err=True)
+        p = stage_plan(cfg, scene, run_dir)  # an unchanged plan is kept
     for b in p.blocks:
         typer.echo(
             f"block {b.id}: {len(b.core_cameras)} core cameras, {len(b.cameras)} cameras, "
@@ -467,7 +486,7 @@ def train_block_cmd(
 
         # a signal sets a flag; the block checkpoints at the next iteration, then this exits 130 / 143
         with RunLock(run_dir, f"train-block {block_id}"), signal_flag() as stop:
-            sweep_temp(run_dir / "blocks" / str(block_id))
+            sweep_temp(run_dir / "blocks" / str(block_id), folders=("",))
             r = train_block(
                 run_dir / "plan",
                 block_id,

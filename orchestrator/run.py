@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.errors import StageError
+from core.errors import InputError, StageError
 
 from .journal import Journal
 from .stages import block_done, stage_eval, stage_merge, stage_plan
@@ -61,6 +61,28 @@ def placement_for(cfg, n_blocks: int, journal: Journal | None = None):
     res = wait_for_gpus(cfg, ray.cluster_resources, say, joined)
     node_cpus = [n["Resources"].get("CPU", 0) for n in ray.nodes() if n.get("Alive")]
     return plan_placement(cfg, res, n_blocks, node_cpus), res
+
+
+RUN_MARKS = ("config.yaml", "run.lock", "plan/plan.json", "blocks", "merged")
+
+
+def is_run_folder(path: Path) -> bool:
+    """Whether `path` is a folder a run made (it holds what a run writes first or last)."""
+    path = Path(path)
+    return any((path / m).exists() for m in RUN_MARKS) or any(path.glob("journal*.mcap"))
+
+
+def check_run_folder(path: Path) -> None:
+    """A run writes, replaces and sweeps files in its folder: refuse an existing folder that holds
+    something else (a home folder, a project) before anything is written there."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{path}: the run folder is a file; name a folder with --out (or `output:`)")
+    if path.is_dir() and any(path.iterdir()) and not is_run_folder(path):
+        raise InputError(
+            f"{path}: not empty and not a giga-orchestrate run folder (no config.yaml, plan/ or journal); "
+            "a run writes and removes files in its folder, so name a new or empty one with --out (or `output:`)"
+        )
 
 
 def fresh_dir(path: Path) -> Path:
@@ -299,6 +321,7 @@ def run(
     scene = scene_from_config(cfg)
     check_gt_mesh(cfg)
     run_dir = fresh_dir(cfg.output) if fresh else Path(cfg.output)
+    check_run_folder(run_dir)
     cfg.output = run_dir
     with RunLock(run_dir, "run"), stop_signals():
         return _run_locked(cfg, scene, config_path, run_dir, rerun_url, quiet, overrides, log_every_s, replan)
@@ -418,7 +441,7 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
     if changes.continue_blocks:
         blocks = ", ".join(map(str, sorted(changes.continue_blocks)))
         log.warning(
-            "train.iterations raised to %d: blocks %s continue from their checkpoints", cfg.train.iterations, blocks
+            "train.iterations is now %d: blocks %s continue from their checkpoints", cfg.train.iterations, blocks
         )
     dash = Dashboard(run_dir, "driver", rerun_url)
     clock = StageClock(journal)

@@ -52,18 +52,30 @@ def stage_plan(cfg, scene, run_dir: Path, force: bool = False, quiet: bool = Fal
 
 
 def block_done(run_dir: Path, cfg, plan, block_id: int) -> bool:
-    r = Path(run_dir) / "blocks" / str(block_id) / "result.json"
+    """Whether a block is finished for this plan and train config: its result.json matches, and
+    its checkpoint holds the final iteration (a corrupt one falls back to ckpt.prev.pt, or the
+    block trains again from its newest good checkpoint: `worker.checkpoint.check_final`)."""
+    from worker.checkpoint import check_final
+
+    folder = Path(run_dir) / "blocks" / str(block_id)
+    r = folder / "result.json"
     if not r.is_file():
         return False
     try:
         res = json.loads(r.read_text())
     except ValueError:
         return False
-    return (
+    th = train_hash(cfg)
+    if not (
         res.get("plan_hash") == plan.config_hash
-        and res.get("config_hash") == train_hash(cfg)
+        and res.get("config_hash") == th
         and res.get("iterations") == cfg.train.iterations
-    )
+    ):
+        return False
+    ok, note = check_final(folder, cfg.train.iterations, plan.config_hash, th)
+    if note:
+        log.warning("block %d: %s", block_id, note)
+    return ok
 
 
 def result_digest(run_dir: Path, block_id: int) -> str | None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import time
 from pathlib import Path
 
@@ -93,14 +92,13 @@ def _mark_stale(blocks: dict) -> None:
 
 
 def _holder(run_dir: Path) -> dict | None:
-    """The run lock's record, with whether its process is alive (as far as this host can tell)."""
-    from core.lock import _alive, read_lock
+    """The run lock's record, with whether its holder still works (as far as this machine can tell)."""
+    from core.lock import holder_alive, read_lock
 
     lock = read_lock(run_dir)
     if not lock:
         return None
-    live = lock.get("host") != socket.gethostname() or _alive(int(lock.get("pid", -1)))
-    return {**lock, "alive": live}
+    return {**lock, "alive": holder_alive(run_dir, lock)}
 
 
 def _saved_config(cfg_p: Path) -> dict | None:

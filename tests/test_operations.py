@@ -229,7 +229,7 @@ def test_sigterm_checkpoints_blocks_and_rerun_resumes(tiny_scene, tmp_path):
     assert {b["block"]: b["state"] for b in s["blocks"]} == {0: "interrupted", 1: "interrupted"}
     assert s["lock"] is None
     # a leftover temp file of a write cut short is swept on the next start; rerun resumes
-    (run_dir / "blocks" / "0" / ".ckpt.pt.dead.tmp").write_bytes(b"x" * 1000)
+    (run_dir / "blocks" / "0" / ".ckpt.pt.d3ad_x9q.tmp").write_bytes(b"x" * 1000)
     t1 = time.time()
     r = subprocess.run(
         CLI + ["run", str(cfg), "--quiet", "--set", "train.iterations=" + str(max(stopped.values()) + 30)],
@@ -242,7 +242,7 @@ def test_sigterm_checkpoints_blocks_and_rerun_resumes(tiny_scene, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     st = {e["block"]: e["resumed_from"] for e in started(run_dir, t1)}
     assert st == stopped
-    assert not (run_dir / "blocks" / "0" / ".ckpt.pt.dead.tmp").exists()
+    assert not (run_dir / "blocks" / "0" / ".ckpt.pt.d3ad_x9q.tmp").exists()
     assert not (run_dir / "stop.request").exists()
 
 
@@ -430,3 +430,46 @@ def test_exit_codes_and_traceback_only_with_verbose(tmp_path, monkeypatch):
     monkeypatch.setitem(VERBOSE, "on", False)
     r = runner.invoke(app, ["-v", "status", str(tmp_path)])
     assert r.exit_code == 1 and "Traceback" in r.output and "boom" in r.output
+
+
+def test_a_finished_block_with_a_corrupt_checkpoint_is_never_stuck(done_run, tmp_path, caplog):
+    """ckpt.pt of a finished block corrupt: with ckpt.prev.pt at the final iteration it stands in
+    (one line says so) and the run merges; without a good one the block trains again from zero."""
+    import logging
+
+    from worker.checkpoint import load
+
+    cfg, run_dir = copy_run(done_run, tmp_path)
+    b0, b1 = run_dir / "blocks" / "0", run_dir / "blocks" / "1"
+    final = load(b0 / "ckpt.pt")["iteration"]
+    shutil.copyfile(b0 / "ckpt.pt", b0 / "ckpt.prev.pt")  # the previous save held the final iteration
+    (b0 / "ckpt.pt").write_bytes((b0 / "ckpt.pt").read_bytes()[:2000])
+    (b1 / "ckpt.prev.pt").unlink(missing_ok=True)
+    (b1 / "ckpt.pt").write_bytes(b"\0" * 100)
+    shutil.rmtree(run_dir / "merged")
+    t0 = time.time()
+    with caplog.at_level(logging.WARNING):
+        r = runner.invoke(app, ["run", str(cfg), "-q"])
+    assert r.exit_code == 0, r.output
+    notes = [m for m in caplog.messages if "ckpt.pt is corrupt" in m]
+    assert any("block 0" in m and "stands in" in m for m in notes), caplog.messages
+    assert any("block 1" in m and "trained again from zero" in m for m in notes), caplog.messages
+    assert load(b0 / "ckpt.pt")["iteration"] == final and list(b0.glob("ckpt.pt.corrupt-*"))
+    assert [e["block"] for e in started(run_dir, t0)] == [1]  # only the block with nothing good left
+    assert (run_dir / "merged" / "model.pt").is_file()
+
+
+def test_plan_follows_the_change_rules_of_run(done_run, tmp_path):
+    """`plan` with other cells in a folder of trained blocks: refused, listing what it would redo,
+    and nothing replaced; with --replan the old plan and blocks move to superseded/."""
+    cfg, run_dir = copy_run(done_run, tmp_path)
+    before = (run_dir / "plan" / "plan.json").read_bytes()
+    r = runner.invoke(app, ["plan", str(cfg), "--set", "partition.cells=[1,2]"])
+    assert r.exit_code == 2 and "partition.cells" in r.output and "--replan" in r.output, r.output
+    assert (run_dir / "plan" / "plan.json").read_bytes() == before and (run_dir / "blocks" / "0").is_dir()
+    r = runner.invoke(app, ["plan", str(cfg), "--set", "partition.cells=[1,2]", "--replan"])
+    assert r.exit_code == 0, r.output
+    sup = list((run_dir / "superseded").iterdir())
+    assert len(sup) == 1 and (sup[0] / "plan" / "plan.json").read_bytes() == before
+    assert (sup[0] / "blocks" / "0" / "result.json").is_file()
+    assert (run_dir / "plan" / "plan.json").read_bytes() != before

@@ -108,3 +108,37 @@ def peek_iteration(folder: Path) -> Optional[int]:
         except (OSError, CheckpointError, KeyError):
             continue
     return None
+
+
+def check_final(folder: Path, iterations: int, plan_hash: str, config_hash: str) -> tuple[bool, Optional[str]]:
+    """Whether a finished block's checkpoint holds its final iteration, and what was done if not
+    (a line for the log). A corrupt ckpt.pt is moved aside; when ckpt.prev.pt holds the final
+    iteration it takes its place; otherwise result.json goes aside too, so the block is trained
+    again from its newest good checkpoint. Never leaves a block that is done and cannot merge."""
+    folder = Path(folder)
+    try:
+        if int(load(folder / "ckpt.pt", plan_hash, config_hash)["iteration"]) == iterations:
+            return True, None
+        why = "ckpt.pt does not hold the final iteration"
+    except FileNotFoundError:
+        why = "ckpt.pt is missing"
+    except CorruptCheckpoint as e:
+        aside = folder / f"ckpt.pt.corrupt-{time.strftime('%Y%m%d-%H%M%S')}"
+        (folder / "ckpt.pt").rename(aside)
+        why = f"ckpt.pt is corrupt ({str(e).split(': ', 1)[-1]}; moved to {aside.name})"
+    except CheckpointError as e:
+        why = str(e)
+    try:
+        ck = load(folder / PREVIOUS, plan_hash, config_hash)
+        prev = int(ck["iteration"])
+    except (OSError, CheckpointError, KeyError):
+        prev = None
+    if prev == iterations:
+        write_bytes(folder / "ckpt.pt", (folder / PREVIOUS).read_bytes())
+        write_json(folder / "ckpt.json", {k: ck.get(k) for k in ("plan_hash", "config_hash", "iteration")})
+        return True, f"{folder}: {why}; ckpt.prev.pt holds the final iteration and stands in for it"
+    result = folder / "result.json"
+    if result.exists():
+        result.rename(folder / f"result.json.stale-{time.strftime('%Y%m%d-%H%M%S')}")
+    start = f"iteration {prev}" if prev is not None else "zero (no good checkpoint left)"
+    return False, f"{folder}: {why}; the block is trained again from {start}"

@@ -14,8 +14,8 @@ import typing
 import numpy as np
 import pytest
 import yaml
-from pydantic import BaseModel
 from conftest import BRIGHTON
+from pydantic import BaseModel
 from typer.testing import CliRunner
 
 from core.colmap_bin import (
@@ -187,7 +187,9 @@ def leaves(model, prefix=""):
 
 def test_a_wrong_type_for_every_config_key_is_one_line_naming_it(tmp_path):
     cfg = tmp_path / "s.yaml"
-    cfg.write_text(yaml.safe_dump({"scene": {"colmap": str(BRIGHTON / "sparse/0"), "images": str(BRIGHTON / "images")}}))
+    cfg.write_text(
+        yaml.safe_dump({"scene": {"colmap": str(BRIGHTON / "sparse/0"), "images": str(BRIGHTON / "images")}})
+    )
     n = 0
     for key, ann in leaves(Config):
         for v in bad_values(ann):
@@ -201,7 +203,9 @@ def test_a_wrong_type_for_every_config_key_is_one_line_naming_it(tmp_path):
 
 
 def tree(root):
-    return sorted((str(p.relative_to(root)), hashlib.sha256(p.read_bytes()).hexdigest()) for p in root.rglob("*") if p.is_file())
+    return sorted(
+        (str(p.relative_to(root)), hashlib.sha256(p.read_bytes()).hexdigest()) for p in root.rglob("*") if p.is_file()
+    )
 
 
 def test_bad_photos_and_masks_are_one_line_and_nothing_changes(tmp_path):

@@ -451,7 +451,7 @@ def _read_model(folder: Path):
     except SceneError:
         raise
     except ColmapFormatError as e:  # names the file and the record
-        raise SceneError(f"{folder}: {e}") from None
+        raise SceneError(f"{folder}: cannot read the COLMAP model: {e}") from None
     except Exception as e:  # pycolmap's RuntimeError on a broken text model
         msg = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
         raise SceneError(

@@ -3,11 +3,13 @@ survives containers, and nothing outside a run folder touched."""
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
 import time
 
+import pytest
 from conftest import write_config
 from typer.testing import CliRunner
 
@@ -142,6 +144,7 @@ def test_the_viewer_prints_the_url_that_opens_the_run_and_takes_a_free_port(tmp_
     rec.save(str(rrd))
     rec.log("x", rr.Points3D([[0, 0, 0]]))
     rec.flush()
+    rec.disconnect()
     taken = so.socket()
     taken.bind(("127.0.0.1", 0))
     taken.listen()
@@ -161,3 +164,45 @@ def test_the_viewer_prints_the_url_that_opens_the_run_and_takes_a_free_port(tmp_
     monkeypatch.setattr(viewer, "rerun_bin", lambda: "false")
     with pytest.raises(viewer.ViewerError, match="exited"):
         viewer.serve(rrd, timeout_s=5)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="no chromium (scripts/setup.sh installs it as root)")
+def test_the_printed_url_opens_the_recording_in_a_browser(tmp_path, capsys):
+    """Headless Chromium at the address `serve` prints shows the recording (a magenta image we
+    logged), not rerun's welcome page. The screenshot stays in the test's folder."""
+    import numpy as np
+    import rerun as rr
+
+    from orchestrator import viewer
+
+    rrd = tmp_path / "run.rrd"
+    rec = rr.RecordingStream("giga-browser-test")
+    rec.save(str(rrd))
+    img = np.zeros((64, 64, 3), np.uint8)
+    img[..., 0] = img[..., 2] = 255
+    rec.log("magenta", rr.Image(img))
+    rec.flush()
+    rec.disconnect()  # the file complete, as a finished run leaves run.rrd
+    p, _ = viewer.serve(rrd, grpc_port=viewer.free_port(9876), web_port=viewer.free_port(9090))
+    try:
+        url = capsys.readouterr().out.strip().split("open ", 1)[1]
+        flags = ["--headless=new", "--no-sandbox", "--disable-gpu-sandbox", "--enable-unsafe-swiftshader"]
+        flags += ["--use-angle=swiftshader", "--window-size=800,600", "--virtual-time-budget=15000"]
+        for attempt in range(3):  # headless Chromium sometimes shoots before the viewer's wasm runs
+            time.sleep(2)
+            shot = tmp_path / f"viewer{attempt}.png"
+            r = subprocess.run(["chromium", *flags, f"--screenshot={shot}", url], capture_output=True, timeout=240)
+            assert shot.is_file(), r.stderr[-2000:]
+            if _magenta(shot) > 0.02:
+                break
+    finally:
+        viewer.stop(p)
+    assert _magenta(shot) > 0.02, f"the recording did not show in {shot}"
+
+
+def _magenta(png) -> float:
+    import cv2
+
+    px = cv2.imread(str(png)).astype(int)
+    return float(((px[..., 2] > 200) & (px[..., 0] > 200) & (px[..., 1] < 80)).mean())

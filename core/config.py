@@ -265,6 +265,27 @@ class TrainCfg(Strict):
     checkpoint_every: PosInt = Field(500, description="iterations between two block checkpoints (and at the end)")
     log_every: PosInt = Field(50, description="iterations between two progress lines (the loop's only host read-back)")
     threads: NonNegInt = Field(0, description="torch threads; 0 = the worker's CPU share")
+    guard: Bool = Field(
+        True,
+        description="watch every log point for divergence (a non-finite loss or parameter, the loss or the "
+        "training PSNR running away); on a trip the block goes back to a state from before the trouble and "
+        "trains on with lower learning rates",
+    )
+    guard_loss_ratio: PosFloat = Field(
+        10.0, description="the loss guard trips when the loss stays above this many times its running minimum"
+    )
+    guard_psnr_drop: PosFloat = Field(
+        8.0,
+        description="the PSNR guard trips when the median training PSNR of the last 5 logs stays this many dB "
+        "below its best",
+    )
+    guard_patience: PosInt = Field(2, description="logs in a row a guard waits before it trips")
+    guard_lr_factor: Annotated[float, StrictType(), Field(gt=0, lt=1)] = Field(
+        0.5, description="learning rates are multiplied by this after each recovery"
+    )
+    guard_max_recoveries: NonNegInt = Field(
+        3, description="recoveries a block may make; one more trip fails the block with one line naming the guard"
+    )
 
 
 class MergeCfg(Strict):
@@ -304,6 +325,15 @@ class MergeCfg(Strict):
         "auto",
         description="levels of detail in merged/gaussians.ply: auto = per place, the levels the "
         "training cameras render there; finest = every level (as the closest camera)",
+    )
+    min_block_psnr: Float = Field(
+        5.0,
+        description="a block whose final training PSNR is below this (dB) is not merged: the run stops "
+        "before the merge naming it (`run --accept-diverged` merges it anyway)",
+    )
+    block_psnr_margin: PosFloat = Field(
+        10.0,
+        description="nor one whose final training PSNR is this many dB below the median of the other blocks'",
     )
 
 
@@ -406,6 +436,16 @@ NO_RESULT_KEYS = frozenset(
         "train.log_every",
         "train.checkpoint_every",
         "train.iterations",
+        # the guards and the merge's check act only when something runs away: a healthy run's
+        # results do not depend on them
+        "train.guard",
+        "train.guard_loss_ratio",
+        "train.guard_psnr_drop",
+        "train.guard_patience",
+        "train.guard_lr_factor",
+        "train.guard_max_recoveries",
+        "merge.min_block_psnr",
+        "merge.block_psnr_margin",
         "merge.memory_budget_mb",
     }
 )

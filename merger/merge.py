@@ -121,6 +121,24 @@ def merge_blocks(run_dir: Path, cfg, plan) -> Merged:
     return Merged(blocks, plan.T, plan.lv())
 
 
+def diverged_blocks(train_psnr: dict, mc) -> dict:
+    """{block: why} for the blocks whose final training PSNR (`result.json`'s `train_psnr`) is
+    below `merge.min_block_psnr`, or `merge.block_psnr_margin` dB below the median of the other
+    blocks': merged silently, such a block would spoil every view that sees its cell."""
+    known = {k: float(v) for k, v in train_psnr.items() if v is not None}
+    out = {}
+    for k, p in known.items():
+        others = [v for j, v in known.items() if j != k]
+        if p < mc.min_block_psnr:
+            out[k] = f"final training PSNR {p:.2f} dB, below merge.min_block_psnr ({mc.min_block_psnr:g} dB)"
+        elif others and p < float(np.median(others)) - mc.block_psnr_margin:
+            out[k] = (
+                f"final training PSNR {p:.2f} dB, {float(np.median(others)) - p:.1f} dB below the other blocks' "
+                f"median {float(np.median(others)):.2f} (merge.block_psnr_margin {mc.block_psnr_margin:g})"
+            )
+    return out
+
+
 def stitch(run_dir: Path, cfg, plan, scene) -> Merged:
     """`merge_blocks` with what is seen behind the model: the background colour of
     `scene.background`, and with `ground` the backdrop built from the training photos."""

@@ -357,6 +357,12 @@ def run(
         "move to RUN_DIR/superseded/",
     ),
     rerun_serve: bool = typer.Option(False, "--rerun-serve", help="also serve a live rerun web viewer on 127.0.0.1"),
+    accept_diverged: bool = typer.Option(
+        False,
+        "--accept-diverged",
+        help="merge blocks whose final training PSNR is far below the others' or under merge.min_block_psnr "
+        "(by default the run stops before the merge, naming them)",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no live table or progress bars"),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ):
@@ -393,6 +399,7 @@ def run(
             out=out,
             log_every_s=log_every_s,
             replan=replan,
+            accept_diverged=accept_diverged,
         )
     except BaseException:
         if server is not None:  # the viewer never outlives a failed run
@@ -431,6 +438,7 @@ def demo(
         rerun_serve=False,
         quiet=quiet,
         verbose=False,
+        accept_diverged=False,
     )
 
 

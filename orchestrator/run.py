@@ -304,6 +304,7 @@ def run(
     out: Path | None = None,
     log_every_s: float = 30.0,
     replan: bool = False,
+    accept_diverged: bool = False,
 ) -> dict:
     """The whole pipeline. `overrides` are `--set key.path=value` strings; `out` replaces the
     config's output folder. The resolved config is saved as RUN_DIR/config.yaml, and the block
@@ -324,7 +325,9 @@ def run(
     check_run_folder(run_dir)
     cfg.output = run_dir
     with RunLock(run_dir, "run"), stop_signals():
-        return _run_locked(cfg, scene, config_path, run_dir, rerun_url, quiet, overrides, log_every_s, replan)
+        return _run_locked(
+            cfg, scene, config_path, run_dir, rerun_url, quiet, overrides, log_every_s, replan, accept_diverged
+        )
 
 
 class StageClock:
@@ -426,7 +429,9 @@ def _train_stage(cfg, snapshot, plan, run_dir: Path, journal: Journal, view: Run
     return results
 
 
-def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overrides, log_every_s, replan) -> dict:
+def _run_locked(
+    cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overrides, log_every_s, replan, accept_diverged=False
+) -> dict:
     from core.config import save_config
 
     from .dashboard import Dashboard, finalize
@@ -459,7 +464,7 @@ def _run_locked(cfg, scene, config_path, run_dir: Path, rerun_url, quiet, overri
         with clock.stage("train"):
             results = _train_stage(cfg, snapshot, plan, run_dir, journal, view)
         with clock.stage("merge"):
-            stage_merge(cfg, scene, plan, run_dir, quiet=quiet)
+            stage_merge(cfg, scene, plan, run_dir, quiet=quiet, accept_diverged=accept_diverged)
         _log_outputs(dash, run_dir)
 
         def run_figures() -> dict:

@@ -127,10 +127,14 @@ def driver_device(cfg):
     return resolve_device("cpu" if cfg.train.device == "cpu" else "auto")
 
 
-def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: bool = False, journal=None) -> Path:
-    """Prune + stitch -> merged/model.pt, gaussians.ply; TSDF -> mesh.ply, mesh_clean.ply. All or nothing."""
+def stage_merge(
+    cfg, scene, plan, run_dir: Path, force: bool = False, quiet: bool = False, journal=None, accept_diverged=False
+) -> Path:
+    """Prune + stitch -> merged/model.pt, gaussians.ply; TSDF -> mesh.ply, mesh_clean.ply. All or
+    nothing. A block far below the others (`merger.merge.diverged_blocks`) stops it first, unless
+    `accept_diverged`."""
     from merger.export import write_splats
-    from merger.merge import save_merged, stitch
+    from merger.merge import MergeError, diverged_blocks, save_merged, stitch
     from merger.mesh import fuse_merged, write_mesh
     from merger.tsdf import clean
 
@@ -141,6 +145,16 @@ def stage_merge(cfg, scene, plan, run_dir: Path, force: bool = False, quiet: boo
     if not force and _merge_up_to_date(out, h, sources):
         log.info("merge: up to date, skipped")
         return out
+    bad = diverged_blocks({k: r.get("train_psnr") for k, r in block_results(run_dir, plan).items()}, cfg.merge)
+    if bad and not accept_diverged:
+        k, why = sorted(bad.items())[0]
+        more = f" (and block(s) {', '.join(sorted(bad)[1:])})" if len(bad) > 1 else ""
+        raise MergeError(
+            f"block {k}: {why}{more}: not merged; see `giga-orchestrate status {run_dir}`, train it again with other "
+            "settings, or rerun with --accept-diverged to merge it anyway"
+        )
+    for k, why in sorted(bad.items()):
+        log.warning("block %s: %s; merged anyway (--accept-diverged)", k, why)
     t0 = time.perf_counter()
     merged = stitch(run_dir, cfg, plan, scene)
     with atomic_dir(out) as tmp:

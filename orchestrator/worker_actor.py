@@ -79,6 +79,9 @@ class BlockWorker:
             if ev["event"] == "render":
                 dash.renders(block_id, ev["iteration"], ev["color"], ev["depth"], ev["normal"])
                 return
+            if ev["event"] == "guard_trip":  # the event log of the dashboard shows every trip
+                back = f"; back to iteration {ev['restored_to']}" if "restored_to" in ev else ""
+                dash.text(f"block {block_id}: {ev['guard']} guard at iteration {ev['iteration']}: {ev['detail']}{back}")
             if ev["event"] == "progress":
                 extra = {"pid": os.getpid(), "host": where["host"], "attempt": where["attempt"], "time": time.time()}
                 write_json(folder / "progress.json", {**ev, **extra}, durable=False)

@@ -70,3 +70,30 @@ def ray_session():
     )
     yield ray
     ray.shutdown()
+
+
+@pytest.fixture()
+def tiny_run(tiny_scene, tmp_path):
+    """A planned 2-block run of the tiny scene, 30 iterations: (config, scene, run folder)."""
+    from core.config import load_config
+    from core.scene import scene_from_config
+    from orchestrator.stages import stage_plan
+
+    cfgp = write_config(
+        tmp_path / "s.yaml",
+        tiny_scene,
+        tmp_path / "run",
+        train={
+            "iterations": 30,
+            "checkpoint_every": 15,
+            "densify_every": 10,
+            "densify_from": 0.1,
+            "local_from": 0.3,
+            "multiview_from": 0.5,
+            "n_offsets": 4,
+        },
+    )
+    cfg = load_config(cfgp)
+    scene = scene_from_config(cfg)
+    stage_plan(cfg, scene, cfg.output, quiet=True)
+    return cfg, scene, cfg.output

@@ -473,3 +473,23 @@ def test_plan_follows_the_change_rules_of_run(done_run, tmp_path):
     assert len(sup) == 1 and (sup[0] / "plan" / "plan.json").read_bytes() == before
     assert (sup[0] / "blocks" / "0" / "result.json").is_file()
     assert (run_dir / "plan" / "plan.json").read_bytes() != before
+
+
+def test_the_run_stops_before_merging_a_block_far_below_the_others(done_run, tmp_path):
+    """A finished block whose final training PSNR is far below its neighbours' is not merged
+    silently: exit 1, one line naming it and the way out; --accept-diverged merges it."""
+    cfg, run_dir = copy_run(done_run, tmp_path)
+    shutil.rmtree(run_dir / "merged")
+    res = run_dir / "blocks" / "1" / "result.json"
+    d = json.loads(res.read_text())
+    assert d["train_psnr"] > 5  # the real figure, now in every result
+    d["train_psnr"] = 3.0  # under merge.min_block_psnr
+    res.write_text(json.dumps(d))
+    r = runner.invoke(app, ["run", str(cfg), "-q"])
+    assert r.exit_code == 1, r.output
+    line = r.output.strip().splitlines()[-1]
+    assert "block 1" in line and "3.00 dB" in line and "--accept-diverged" in line and "Traceback" not in r.output
+    assert not (run_dir / "merged").exists()
+    r = runner.invoke(app, ["run", str(cfg), "-q", "--accept-diverged"])
+    assert r.exit_code == 0, r.output
+    assert (run_dir / "merged" / "model.pt").is_file()

@@ -5,7 +5,6 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import write_config
 
 from planner.anchors import Levels
 from worker.densify import DensifyStats, grow_and_prune
@@ -108,32 +107,6 @@ def test_the_trust_rule_counts_the_blocks_photos(tiny_run, tmp_path):
     t = BlockTrainer(run / "plan", 0, scene, cfg, tmp_path / "b")
     n = len(t.views)
     assert t.min_seen == pytest.approx(min(0.4, 1.5 / n) * cfg.train.densify_every)
-
-
-@pytest.fixture()
-def tiny_run(tiny_scene, tmp_path):
-    from core.config import load_config
-    from core.scene import scene_from_config
-    from orchestrator.stages import stage_plan
-
-    cfgp = write_config(
-        tmp_path / "s.yaml",
-        tiny_scene,
-        tmp_path / "run",
-        train={
-            "iterations": 30,
-            "checkpoint_every": 15,
-            "densify_every": 10,
-            "densify_from": 0.1,
-            "local_from": 0.3,
-            "multiview_from": 0.5,
-            "n_offsets": 4,
-        },
-    )
-    cfg = load_config(cfgp)
-    scene = scene_from_config(cfg)
-    stage_plan(cfg, scene, cfg.output, quiet=True)
-    return cfg, scene, cfg.output
 
 
 def test_resume_matches_uninterrupted_run(tiny_run, tmp_path):

@@ -10,6 +10,7 @@ nothing back to the host except at log points."""
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import time
@@ -27,6 +28,7 @@ from .coverage import seed_from_projection, seed_from_render
 from .densify import DensifyStats, grow_and_prune
 from .device import describe, image_to, mask_to, resolve_device
 from .ground import default_cell, far_field, far_pixels, ground_height, near_cells
+from .guard import BlockDiverged, Guard, Trip
 from .losses import (
     flatten_loss,
     local_consistency_loss,
@@ -43,6 +45,7 @@ from .losses import (
 )
 from .model import AnchorModel
 from .optim import make_optimizer, set_lr
+from .render.rasterize import NonFiniteError
 from .views import View, level_fn, neighbours, plan_views, render_view
 
 log = logging.getLogger(__name__)
@@ -159,6 +162,10 @@ class BlockTrainer:
         self.flat_from = int(self.tc.flatten_from * total)
         longest = max([max(v.width, v.height) for v in self.views] or [1])
         self.cover_cell = self.tc.coverage_cell or default_cell(longest)
+        tc = self.tc
+        self.guard = Guard(tc.guard_loss_ratio, tc.guard_psnr_drop, tc.guard_patience) if tc.guard else None
+        self._good: list[tuple[int, dict]] = []
+        self._psnr_log: list[float] = []
         self._setup()
 
     # -- state ---------------------------------------------------------------------------------
@@ -171,21 +178,30 @@ class BlockTrainer:
         if self.progress:
             self.progress({"event": "checkpoint_corrupt", "error": msg, "moved_to": str(aside)})
 
+    def _load_state(self, ck: dict) -> None:
+        """Model, appearance, optimizer, statistics, iteration and RNGs from a checkpoint payload
+        (on resume, and when a guard sends the block back to a good state)."""
+        tc, dev = self.tc, self.device
+        self.model = AnchorModel.from_state(ck["model"], tc.feat_dim, tc.n_offsets).to(dev)
+        self.app = self._new_appearance()
+        if self.app is not None:
+            self.app.load_state_dict(ck["appearance"])
+        self.opt = make_optimizer(self.model, self.app)
+        self.opt.load_state_dict(ck["optimizer"])  # moves the moments to the params' device
+        self.stats = DensifyStats.from_state(ck["stats"]).to(dev)
+        self.start = int(ck["iteration"])
+        torch.set_rng_state(ck["rng"]["torch"])
+        self.gen.set_state(ck["rng"]["gen"])
+        self.order = ck["order"].tolist()
+        self.lr_scale = float(ck.get("lr_scale", 1.0))
+        self.recoveries = int(ck.get("recoveries", 0))
+
     def _setup(self):
         tc, dev = self.tc, self.device
         ck = ckpt.load_latest(self.out_dir, self.phash, self.chash, self.total, on_corrupt=self._corrupt)
+        self.lr_scale, self.recoveries = 1.0, 0
         if ck is not None:
-            self.model = AnchorModel.from_state(ck["model"], tc.feat_dim, tc.n_offsets).to(dev)
-            self.app = self._new_appearance()
-            if self.app is not None:
-                self.app.load_state_dict(ck["appearance"])
-            self.opt = make_optimizer(self.model, self.app)
-            self.opt.load_state_dict(ck["optimizer"])  # moves the moments to the params' device
-            self.stats = DensifyStats.from_state(ck["stats"]).to(dev)
-            self.start = int(ck["iteration"])
-            torch.set_rng_state(ck["rng"]["torch"])
-            self.gen.set_state(ck["rng"]["gen"])
-            self.order = ck["order"].tolist()
+            self._load_state(ck)
             if self.progress:
                 self.progress({"event": "resumed", "iteration": self.start, "total": self.total})
             log.info("block %d: resumed at iteration %d on %s", self.block_id, self.start, dev)
@@ -283,6 +299,9 @@ class BlockTrainer:
         """One optimisation step; returns the loss terms as device tensors (read at log points)."""
         tc = self.tc
         set_lr(self.opt, it, self.total)
+        if self.lr_scale != 1.0:  # lowered by each recovery from a divergence
+            for g in self.opt.param_groups:
+                g["lr"] *= self.lr_scale
         if not self.order:
             self.order = torch.randperm(len(self.views), generator=self.gen).tolist()
         slot = self.order.pop()
@@ -415,24 +434,28 @@ class BlockTrainer:
             )
         return done, now
 
+    def _payload(self, it: int) -> dict:
+        return {
+            "plan_hash": self.phash,
+            "config_hash": self.chash,
+            "block_id": self.block_id,
+            "iteration": it,
+            "model": self.model.state_dict(),
+            "appearance": self.app.state_dict() if self.app else {},
+            "optimizer": self.opt.state_dict(),
+            "stats": self.stats.state(),
+            "rng": _rng_state(self.gen),
+            "order": torch.tensor(self.order, dtype=torch.long),
+            "levels": self.plan.levels.model_dump(),
+            "alignment": self.plan.alignment,
+            "lr_scale": self.lr_scale,
+            "recoveries": self.recoveries,
+        }
+
     def save_checkpoint(self, it: int, previews: bool = True):
-        ckpt.save(
-            self.path,
-            {
-                "plan_hash": self.phash,
-                "config_hash": self.chash,
-                "block_id": self.block_id,
-                "iteration": it,
-                "model": self.model.state_dict(),
-                "appearance": self.app.state_dict() if self.app else {},
-                "optimizer": self.opt.state_dict(),
-                "stats": self.stats.state(),
-                "rng": _rng_state(self.gen),
-                "order": torch.tensor(self.order, dtype=torch.long),
-                "levels": self.plan.levels.model_dump(),
-                "alignment": self.plan.alignment,
-            },
-        )
+        payload = self._payload(it)
+        ckpt.save(self.path, payload)
+        self._remember(it, payload)
         if self.progress:
             self.progress({"event": "checkpoint", "iteration": it, "path": str(self.path)})
         if self.progress and previews:
@@ -449,6 +472,52 @@ class BlockTrainer:
                 }
             )
 
+    # -- divergence guards ---------------------------------------------------------------------
+    def _remember(self, it: int, payload: dict) -> None:
+        """A state to come back to after a divergence: the last two taken while no guard was
+        suspicious (copies: the model trains on)."""
+        if self.guard is not None and self.guard.healthy and self._finite():
+            self._good = (self._good + [(it, copy.deepcopy(payload))])[-2:]
+
+    def _watch(self, done: int, terms: dict) -> Optional[int]:
+        """The guards at a log point: None to go on, else the iteration training goes back to
+        (a good state restored, learning rates lowered). Keeps the log's PSNR for the result."""
+        img, gt, m, _ = self._last
+        p = float(psnr(img, gt, m))
+        self._psnr_log.append(p)
+        if self.guard is None:
+            return None
+        trip = self.guard.check(done, float(terms["loss"]), p, self._finite())
+        return None if trip is None else self._recover(trip)
+
+    def _finite(self) -> bool:
+        return all(bool(torch.isfinite(t).all()) for t in self.model.parameters())
+
+    def _recover(self, trip: Trip) -> int:
+        """Back to the newest good state from before `trip.since`, learning rates lowered; or,
+        past `train.guard_max_recoveries` (or with no good state), the block fails in one line."""
+        done = trip.iteration
+        good = [g for g in self._good if g[0] <= trip.since]
+        what = f"{trip.guard} guard at iteration {done}: {trip.detail}"
+        if self.recoveries >= self.tc.guard_max_recoveries or not good:
+            if self.progress:
+                self.progress({"event": "guard_trip", "iteration": done, "guard": trip.guard, "detail": trip.detail})
+            raise BlockDiverged(
+                f"block {self.block_id} diverged ({what}) after {self.recoveries} recoveries "
+                f"(train.guard_max_recoveries); lower the learning rates or the loss weights of this block"
+            )
+        back, state = good[-1]
+        recoveries, scale = self.recoveries + 1, self.lr_scale * self.tc.guard_lr_factor
+        self._good = [g for g in self._good if g[0] <= back]
+        self._load_state(copy.deepcopy(state))
+        self.recoveries, self.lr_scale = recoveries, scale
+        self.guard.restart()
+        log.warning("block %d: %s; back to iteration %d, learning rates x%g", self.block_id, what, back, scale)
+        if self.progress:
+            ev = {"event": "guard_trip", "iteration": done, "guard": trip.guard, "detail": trip.detail}
+            self.progress({**ev, "restored_to": back, "lr_scale": scale, "recoveries": recoveries})
+        return back
+
     # -- the run -------------------------------------------------------------------------------
     def train(self, stop_at: Optional[int] = None, should_stop: Optional[Callable[[], bool]] = None) -> dict:
         """Train to `train.iterations`. `should_stop` is polled between iterations (a signal, a
@@ -457,18 +526,32 @@ class BlockTrainer:
         tc, total = self.tc, self.total
         t0 = time.perf_counter()
         last_log = (self.start, t0)
-        for it in range(self.start, total):
+        first = it = self.start
+        self._remember(it, self._payload(it))
+        while it < total:
             if stop_at is not None and it >= stop_at:
                 return {"stopped_at": it}
-            if should_stop is not None and it > self.start and should_stop():
+            if should_stop is not None and it > first and should_stop():
                 self.save_checkpoint(it, previews=False)
                 return {"stopped_at": it, "interrupted": True, "checkpoint": str(self.path)}
-            terms = self.step(it)
             done = it + 1
+            try:
+                terms = self.step(it)
+            except NonFiniteError as e:  # a NaN reached the renderer within a log interval
+                if self.guard is None:
+                    raise
+                it = self._recover(Trip(done, "non-finite", str(e), it))
+                self.guard.restart()
+                continue
             if done % tc.log_every == 0 or done == total:
+                back = self._watch(done, terms)
+                if back is not None:  # a guard tripped: on from a good state
+                    it = back
+                    continue
                 last_log = self.log_progress(done, terms, last_log)
             if done % tc.checkpoint_every == 0 and done < total:
                 self.save_checkpoint(done)
+            it = done
         self.save_checkpoint(total)
         ev = evaluate_views(
             self.model,
@@ -487,6 +570,9 @@ class BlockTrainer:
             "train_cameras": len(self.views),
             "test_views": ev["views"],
             "test_psnr": ev["psnr"],
+            # the median of the last five logs' training PSNR: the merge's check for a diverged block
+            "train_psnr": float(np.median(self._psnr_log[-5:])) if self._psnr_log else None,
+            "recoveries": self.recoveries,
             "core_test_psnr": (float(np.mean(ev["psnr_per_view"][: self.n_core_test])) if self.n_core_test else None),
             "device": describe(self.device),
             "plan_hash": self.phash,

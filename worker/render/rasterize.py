@@ -220,11 +220,15 @@ def select_backend(backend: str, device: torch.device) -> str:
     return backend
 
 
+class NonFiniteError(ValueError):
+    """A NaN or Inf reached the renderer (a training step that diverged)."""
+
+
 def _check_finite(**tensors):
     for name, x in tensors.items():
         if not torch.isfinite(x).all():
             bad = (~torch.isfinite(x)).sum().item()
-            raise ValueError(f"rasterize: {name} has {bad} NaN/Inf value(s)")
+            raise NonFiniteError(f"rasterize: {name} has {bad} NaN/Inf value(s)")
 
 
 def rasterize(

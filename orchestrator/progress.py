@@ -33,7 +33,18 @@ def plain_line(block_id: int, p: dict) -> str:
     parts += [f"{f['Gaussians']} Gaussians"] if f["Gaussians"] else []
     parts += [f"{f['it/s']} it/s"] if f["it/s"] else []
     parts += [f"ETA {f['ETA']}"] if f["ETA"] else []
+    loss = loss_parts(p)
+    parts += [loss] if loss else []
     return "  ".join(parts)
+
+
+def loss_parts(p: dict) -> str:
+    """`loss 0.312 = l1 0.051 + flatten 0.102 + ...`: the total and each weighted term in it,
+    largest first, so a term that runs away shows by name."""
+    if p.get("loss") is None:
+        return ""
+    parts = sorted(((k[5:], v) for k, v in p.items() if k.startswith("part_")), key=lambda kv: -abs(kv[1]))
+    return f"loss {p['loss']:.4g}" + (" = " + " + ".join(f"{k} {v:.3g}" for k, v in parts) if parts else "")
 
 
 class LiveTable:

@@ -115,3 +115,25 @@ def test_the_merge_refuses_a_block_far_below_its_neighbours():
     bad = diverged_blocks({"0": 9.6}, mc)  # alone: the floor still holds
     assert list(bad) == ["0"] and "12" in bad["0"]
     assert diverged_blocks({"0": None, "1": 27.0}, mc) == {}  # a result from before the field
+
+
+def test_every_weighted_loss_term_is_logged_and_they_add_up_to_the_loss(tiny_run, tmp_path):
+    """A runaway term shows by name: the progress event carries each weighted term (`part_*`),
+    they sum to the loss, and the plain progress line lists them, largest first."""
+    from orchestrator.progress import plain_line
+    from worker.train import BlockTrainer
+
+    cfg, scene, run = tiny_run
+    cfg.train.multiview_every = 1
+    t = BlockTrainer(run / "plan", 0, scene, cfg, tmp_path / "b")
+    seen = set()
+    for it in range(30):  # the terms come in on their schedules
+        terms = t.step(it)
+        parts = {k: float(v) for k, v in terms.items() if k.startswith("part_")}
+        assert sum(parts.values()) == pytest.approx(float(terms["loss"]), rel=1e-5), (it, parts, terms["loss"])
+        seen |= parts.keys()
+    assert {"part_l1", "part_ssim", "part_flatten", "part_local", "part_ncc", "part_geo"} <= seen
+    line = plain_line(
+        0, {"state": "running", "iteration": 25, "total": 30, "loss": 53.4, **parts, "part_flatten": 52.0}
+    )
+    assert "loss 53.4 = flatten 52" in line

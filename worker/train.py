@@ -91,7 +91,13 @@ def multiview_loss(model, ref: View, nbr: View, out_r, level_of, gt_r, gt_n, cfg
     e, inside = ncc_errors(_gray(gt_r), _gray(gt_n), pix, Hm, mask_n=mask_n)
     m = inside & geo_ok & (e < 0.9)
     ncc = torch.where(m, w * e, 0.0).sum() / m.sum().clamp_min(1)
-    return cfg.lambda_ncc * ncc + cfg.lambda_geo * geo, {"ncc": ncc.detach(), "geo": geo.detach()}
+    w_ncc, w_geo = cfg.lambda_ncc * ncc, cfg.lambda_geo * geo
+    return w_ncc + w_geo, {
+        "ncc": ncc.detach(),
+        "geo": geo.detach(),
+        "part_ncc": w_ncc.detach(),
+        "part_geo": w_geo.detach(),
+    }
 
 
 def _rng_state(gen):
@@ -331,12 +337,16 @@ class BlockTrainer:
         img_a = self.app.apply(img, lg) if lg is not None else img
         l1 = masked_mean((img_a - gt).abs(), m)
         l_ssim = 1 - ssim(img, gt, m)
-        loss = l1 + tc.lambda_app_ssim * l_ssim
+        w_ssim = tc.lambda_app_ssim * l_ssim
+        loss = l1 + w_ssim
+        terms = {"l1": l1.detach(), "ssim": l_ssim.detach(), "part_l1": l1.detach(), "part_ssim": w_ssim.detach()}
         if lg is not None and tc.lambda_appearance_drift > 0:
             # the photos' mean gain is pinned to 1: views rendered without appearance (test views,
             # the merged model, its PLY) then show the photos' average exposure in every block
-            loss = loss + tc.lambda_appearance_drift * self.app.drift(lg, slot)
-        return loss, {"l1": l1.detach(), "ssim": l_ssim.detach()}
+            w_drift = tc.lambda_appearance_drift * self.app.drift(lg, slot)
+            loss = loss + w_drift
+            terms["part_drift"] = w_drift.detach()
+        return loss, terms
 
     def _regularizers(self, loss, terms: dict, it: int, dec, out, v, gt, m):
         """`loss` plus the shape terms (flatten, needle, the SfM normal prior) and the local
@@ -346,22 +356,26 @@ class BlockTrainer:
         # the decoders are shared by all anchors: flattening from the first iteration can push
         # every anchor's opacity below zero before colours fit, so it starts late and ramps in
         ramp = min(1.0, max(0.0, (it - self.flat_from) / max(1, self.flat_from)))
-        loss = loss + tc.lambda_flatten * ramp * lf
-        terms["flatten"] = lf.detach()
+        w = tc.lambda_flatten * ramp * lf
+        loss = loss + w
+        terms.update(flatten=lf.detach(), part_flatten=w.detach())
         if tc.lambda_needle > 0:
             ln = needle_loss(dec.scales, tc.needle_ratio)
-            loss = loss + tc.lambda_needle * ln
-            terms["needle"] = ln.detach()
+            w = tc.lambda_needle * ln
+            loss = loss + w
+            terms.update(needle=ln.detach(), part_needle=w.detach())
         if tc.lambda_normal_prior > 0 and it < self.prior_until:
             # the SfM surface orients the Gaussians early (walls would stay horizontal discs),
             # fading out so that the photos and the multi-view losses have the last word
             lp = normal_prior_loss(dec.quats, dec.scales, self.model.normal[dec.anchor_idx])
-            loss = loss + tc.lambda_normal_prior * (1 - it / self.prior_until) * lp
-            terms["normal_prior"] = lp.detach()
+            w = tc.lambda_normal_prior * (1 - it / self.prior_until) * lp
+            loss = loss + w
+            terms.update(normal_prior=lp.detach(), part_normal_prior=w.detach())
         if it >= self.local_from and tc.lambda_local > 0:
             ll = local_consistency_loss(out.normal, out.depth, v.K, gt, out.alpha, m)
-            loss = loss + tc.lambda_local * ll
-            terms["local"] = ll.detach()
+            w = tc.lambda_local * ll
+            loss = loss + w
+            terms.update(local=ll.detach(), part_local=w.detach())
         return loss
 
     def _multiview(self, loss, terms: dict, it: int, slot: int, out, gt, m):

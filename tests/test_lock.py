@@ -3,12 +3,12 @@ survives containers, and nothing outside a run folder touched."""
 
 import json
 import os
-import shutil
 import socket
 import subprocess
 import sys
 import time
 
+import browser
 import pytest
 from conftest import write_config
 from typer.testing import CliRunner
@@ -167,10 +167,11 @@ def test_the_viewer_prints_the_url_that_opens_the_run_and_takes_a_free_port(tmp_
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(shutil.which("chromium") is None, reason="no chromium (scripts/setup.sh installs it as root)")
+@pytest.mark.skipif(not browser.available(), reason="no chromium (scripts/setup.sh installs it as root)")
 def test_the_printed_url_opens_the_recording_in_a_browser(tmp_path, capsys):
     """Headless Chromium at the address `serve` prints shows the recording (a magenta image we
-    logged), not rerun's welcome page. The screenshot stays in the test's folder."""
+    logged), not rerun's welcome page. The last screenshot stays in the test's folder."""
+    import cv2
     import numpy as np
     import rerun as rr
 
@@ -187,22 +188,14 @@ def test_the_printed_url_opens_the_recording_in_a_browser(tmp_path, capsys):
     p, _ = viewer.serve(rrd, grpc_port=viewer.free_port(9876), web_port=viewer.free_port(9090))
     try:
         url = capsys.readouterr().out.strip().split("open ", 1)[1]
-        flags = ["--headless=new", "--no-sandbox", "--disable-gpu-sandbox", "--enable-unsafe-swiftshader"]
-        flags += ["--use-angle=swiftshader", "--window-size=800,600", "--virtual-time-budget=15000"]
-        for attempt in range(3):  # headless Chromium sometimes shoots before the viewer's wasm runs
-            time.sleep(2)
-            shot = tmp_path / f"viewer{attempt}.png"
-            r = subprocess.run(["chromium", *flags, f"--screenshot={shot}", url], capture_output=True, timeout=240)
-            assert shot.is_file(), r.stderr[-2000:]
-            if _magenta(shot) > 0.02:
-                break
+        with browser.Browser() as b:
+            shot = b.wait_for(b.open(url), lambda im: _magenta(im) > 0.02)
     finally:
         viewer.stop(p)
-    assert _magenta(shot) > 0.02, f"the recording did not show in {shot}"
+    cv2.imwrite(str(tmp_path / "viewer.png"), shot)
+    assert _magenta(shot) > 0.02, f"the recording did not show: {tmp_path / 'viewer.png'}"
 
 
-def _magenta(png) -> float:
-    import cv2
-
-    px = cv2.imread(str(png)).astype(int)
+def _magenta(px) -> float:
+    px = px.astype(int)
     return float(((px[..., 2] > 200) & (px[..., 0] > 200) & (px[..., 1] < 80)).mean())

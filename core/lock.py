@@ -29,16 +29,6 @@ class LockHeld(InputError):
     pass
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # exists, owned by someone else
-        return True
-    return True
-
-
 def _read(path: str) -> Optional[str]:
     try:
         return Path(path).read_text().strip() or None

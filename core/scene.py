@@ -322,20 +322,20 @@ def check_image(cam: Camera) -> None:
 
     if cam.mask_path is not None:
         load_mask(cam)
-    try:
-        data = cam.image_path.read_bytes()
-    except OSError as e:
-        raise SceneError(f"{cam.image_path}: cannot read the image ({e.strerror})") from None
-    why = incomplete_image(cam.image_path, data)
-    if why:
-        raise SceneError(f"{cam.image_path}: {why}")
-    w0, h0 = cam.source_size or (cam.width * cam.downscale, cam.height * cam.downscale)
     if cam.image_path.suffix.lower() in (".jpg", ".jpeg"):
+        try:
+            data = cam.image_path.read_bytes()
+        except OSError as e:
+            raise SceneError(f"{cam.image_path}: cannot read the image ({e.strerror})") from None
+        why = incomplete_image(cam.image_path, data)
+        if why:
+            raise SceneError(f"{cam.image_path}: {why}")
+        w0, h0 = cam.source_size or (cam.width * cam.downscale, cam.height * cam.downscale)
         flags = cv2.IMREAD_REDUCED_COLOR_8 | cv2.IMREAD_IGNORE_ORIENTATION
         raw = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
         if raw is not None and (raw.shape[1], raw.shape[0]) == (-(-w0 // 8), -(-h0 // 8)):
             return
-    load_image(cam)
+    load_image(cam)  # reads, checks and decodes it whole (and says what is wrong)
 
 
 def load_image(cam: Camera) -> np.ndarray:

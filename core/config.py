@@ -79,6 +79,26 @@ class SceneCfg(Strict):
         "(block previews and the PLY header keep the mean colour); black; or [r, g, b] in 0-1",
     )
 
+    georef: Literal["auto", "gps", "gcp", "off"] = Field(
+        "auto",
+        description="put the outputs on the map, in east-north-up metres at an origin (RUN/plan/georef.json): "
+        "gps = from the photos' EXIF GPS positions (a robust similarity; where GPS heights disagree with the "
+        "photos the scene's up axis is kept, with a warning); gcp = from scene.gcps; auto = gcp when scene.gcps "
+        "is set, else gps when 3 or more photos record a position, else off; off = the SfM model's frame "
+        "(YAML's off / false mean the same). With a georeference, lengths given in the config (partition.v0, "
+        "partition.min_voxel, merge.voxel, merge.max_depth) are metres",
+    )
+    gcps: Optional[Path] = Field(
+        None,
+        description="ground control points: a gcp_list.txt in OpenDroneMap's format (first line the CRS, "
+        "e.g. EPSG:32615; then geo_x geo_y geo_z im_x im_y image_name [gcp_name], pixels in the photo as stored)",
+    )
+
+    @field_validator("georef", mode="before")
+    @classmethod
+    def _georef_switch(cls, v):
+        return {False: "off", True: "auto"}.get(v, v) if isinstance(v, bool) else v
+
     @field_validator("background")
     @classmethod
     def _colour_in_range(cls, v):
@@ -385,6 +405,7 @@ class Config(Strict):
         c.scene.images = fix(c.scene.images)
         c.scene.gt_mesh = fix(c.scene.gt_mesh)
         c.scene.masks = fix(c.scene.masks)
+        c.scene.gcps = fix(c.scene.gcps)
         c.output = fix(c.output)
         return c
 
@@ -403,8 +424,8 @@ class Config(Strict):
 # for the plan, the content of its inputs), so a setting that changes no result never redoes
 # work. Everything not listed changes no result: where and how fast it runs (train.device,
 # threads, log and checkpoint intervals, the cluster, merge.memory_budget_mb, image_cache_mb),
-# what it is compared with (scene.gt_mesh), where files are (scene.colmap and scene.images
-# enter by content, output; scene.masks enters by its path). `train.iterations` is handled
+# what it is compared with (scene.gt_mesh), where files are (scene.colmap, scene.images and
+# scene.gcps enter by content, output; scene.masks enters by its path). `train.iterations` is handled
 # apart: raising it continues.
 STAGE_KEYS = {
     # the plan holds the camera's response, fitted on the training photos' tracks
@@ -416,6 +437,8 @@ STAGE_KEYS = {
         "scene.exposure",
         "scene.test_every",
         "scene.test_images",
+        # the georeference (by its setting; the GCP file by content, `input_identity`) sets the up axis
+        "scene.georef",
     ),
     "train": (
         "train.",
@@ -507,6 +530,8 @@ def input_identity(cfg: Config, image_names) -> str:
                 with open(p, "rb") as f:
                     for chunk in iter(lambda: f.read(1 << 22), b""):
                         h.update(chunk)
+    if cfg.scene.gcps is not None and Path(cfg.scene.gcps).is_file():
+        h.update(b"gcps:" + Path(cfg.scene.gcps).read_bytes())
     images = Path(cfg.scene.images)
     for n in sorted(image_names):
         p = images / n

@@ -202,16 +202,19 @@ def test_view_metrics(merged, scene, views, dev, renders: Path) -> dict:
     return per
 
 
-def ply_metrics(path: Path, scene, indices, dev, response=None) -> dict:
+def ply_metrics(path: Path, scene, indices, dev, response=None, world=None) -> dict:
     """Test views of the exported PLY through a plain 3DGS render (world frame, SH colour, no
     decoder): what a splat viewer shows with its background set to the one the file names,
-    scored like the model (at each photo's exposure: the file holds the survey's)."""
+    scored like the model (at each photo's exposure: the file holds the survey's). `world`: the
+    4x4 SfM -> file frame (`Plan.world`) when the file is georeferenced."""
     from worker.tone import Tone, expose
 
     from .export import render_splats
-    from .ply import read_ply
+    from .ply import read_ply, to_world
 
     g = read_ply(path)
+    if world is not None:  # the file is in the outputs' frame: back into the cameras'
+        g = to_world(g, np.linalg.inv(world))
     tone = None if response is None else Tone(response, dev)
     out = {}
     for i in indices:
@@ -291,7 +294,7 @@ def gt_mesh_metrics(gt_path: Path, mesh_path: Path, plan, scene) -> dict:
         raise ValueError(f"{gt_path}: ground-truth mesh has no triangles")
     mesh = o3d.io.read_triangle_mesh(str(mesh_path))
     gt.transform(plan.T)
-    mesh.transform(plan.T)
+    mesh.transform(plan.aligned_from_out())  # the mesh is in the outputs' frame
     lo, hi = survey_box(plan, scene)
     cams = camera_tuples(plan_views(scene, plan, range(len(scene.cameras))))
     return mesh_metrics(mesh, gt, lo, hi, cams=cams)

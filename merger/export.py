@@ -135,12 +135,15 @@ def fit_sh(
 
 
 def export_merged(
-    merged, cams: list[Camera], T: np.ndarray, sh_degree: int = 3, lod: Lod = "auto", crop=None, ridge: float = 1.0
+    merged, cams: list[Camera], out: np.ndarray, sh_degree: int = 3, lod: Lod = "auto", crop=None, ridge: float = 1.0
 ) -> dict:
-    """All blocks' splats, in the model's frame (merger.ply.to_world puts them in the world's)."""
+    """All blocks' splats, in the model's frame (merger.ply.to_world puts them in the outputs'),
+    SH on the directions of the outputs' frame: `out` is the 4x4 similarity from the model's
+    frame to it (`Plan.out_from_aligned`)."""
+    from core.similarity import decompose
     from worker.views import level_fn
 
-    R_world = torch.as_tensor(np.linalg.inv(T)[:3, :3], dtype=torch.float32, device=merged.device)
+    R_world = torch.as_tensor(decompose(out)[1], dtype=torch.float32, device=merged.device)
     parts = [
         export_block(m, cams, level_fn(merged.levels), merged.levels.K, R_world, sh_degree, lod, crop, ridge)
         for _, m in merged.blocks
@@ -181,12 +184,14 @@ def render_splats(g: dict, viewmat: np.ndarray, K: np.ndarray, width: int, heigh
 def write_splats(
     path: Path, merged, scene, cfg, plan, sh_degree: int, lod: str, crop=None, durable: bool = False
 ) -> int:
-    """The merged model as a standard 3DGS PLY in the input's world frame: SH fitted over the
-    training cameras, the levels of detail they render; `crop` on the plan's ground plane."""
+    """The merged model as a standard 3DGS PLY in the outputs' frame (`Plan.world`: east-north-up
+    metres with a georeference, else the input's): SH fitted over the training cameras, the
+    levels of detail they render; `crop` on the plan's ground plane."""
     from worker.views import plan_views
 
     from .ply import to_world, write_ply
 
     cams = cameras_of(plan_views(scene, plan, scene.training_indices(cfg.scene), merged.device))
-    splats = export_merged(merged, cams, plan.T, sh_degree, lod, crop)
-    return write_ply(path, {**to_world(splats, plan.T), "background": merged.background}, durable=durable)
+    M = plan.out_from_aligned()
+    splats = export_merged(merged, cams, M, sh_degree, lod, crop)
+    return write_ply(path, {**to_world(splats, M), "background": merged.background}, durable=durable)

@@ -1,5 +1,5 @@
 """The merged model's surface: depth frames rendered from the model (one at a time, bounded
-memory), fused by the tiled TSDF of `merger.tsdf`, in the input's world frame, written as PLY."""
+memory), fused by the tiled TSDF of `merger.tsdf`, in the outputs' frame (`Plan.world`), written as PLY."""
 
 from __future__ import annotations
 
@@ -18,8 +18,11 @@ from .tsdf import Frame, frame_scale, fuse_stream, pixel_footprint
 
 
 def default_voxel(plan, cfg) -> float:
-    """The TSDF voxel: `merge.voxel`, else half the finest anchor level's voxel."""
-    return cfg.merge.voxel or float(plan.levels.v0 / plan.levels.fork ** max(0, plan.levels.K - 1)) * 0.5
+    """The TSDF voxel in the training frame's units: `merge.voxel` (metres with a georeference),
+    else half the finest anchor level's voxel."""
+    if cfg.merge.voxel:
+        return cfg.merge.voxel * plan.metre
+    return float(plan.levels.v0 / plan.levels.fork ** max(0, plan.levels.K - 1)) * 0.5
 
 
 def render_frames(merged, scene, plan, indices, max_side: int | None = None, scale: float = 1.0):
@@ -63,12 +66,12 @@ def camera_tuples(views) -> list[tuple]:
 
 def fuse_merged(merged, scene, plan, cfg, progress: Optional[Callable] = None):
     """The TSDF mesh of `merged` (on its device) from every camera pose (depth is rendered from
-    the model, so no image is needed), in the input's world frame with vertex normals; returns
+    the model, so no image is needed), in the outputs' frame (`Plan.world`) with vertex normals; returns
     (mesh, fusion stats, frame scale). `progress(i, n, what)` follows the fusion."""
     idx = list(range(len(scene.cameras)))
     voxel = default_voxel(plan, cfg)
     trunc = cfg.merge.trunc_voxels * voxel
-    depth_max = cfg.merge.max_depth or plan.levels.d_max * 1.5
+    depth_max = cfg.merge.max_depth * plan.metre if cfg.merge.max_depth else plan.levels.d_max * 1.5
     cams = camera_tuples(plan_views(scene, plan, idx))
     scale = frame_scale(pixel_footprint(apply(plan.T, scene.points), cams), voxel)
     # frames are rendered when fusion asks for them, one at a time (bounded memory)
@@ -82,7 +85,7 @@ def fuse_merged(merged, scene, plan, cfg, progress: Optional[Callable] = None):
         min_weight=cfg.merge.min_weight,
         progress=progress,
     )
-    mesh.transform(np.linalg.inv(plan.T))
+    mesh.transform(plan.out_from_aligned())
     mesh.compute_vertex_normals()
     return mesh, st, scale
 

@@ -42,24 +42,31 @@ def _rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     return q * np.where(q[:, :1] < 0, -1.0, 1.0)  # w >= 0 (q and -q are the same rotation)
 
 
-def to_world(g: dict, T: np.ndarray) -> dict:
-    """Gaussians from the aligned frame into the world frame (T: world -> aligned)."""
+def to_world(g: dict, M: np.ndarray) -> dict:
+    """Gaussians (tensors or arrays) through the 4x4 similarity `M` (the model's frame to the
+    outputs': `Plan.out_from_aligned`): means moved, rotations turned, scales scaled; SH stay
+    (fitted on the outputs' directions already, merger/export.py)."""
+    from core.similarity import decompose
     from worker.render import quat_to_rotmat
 
-    Ti = np.linalg.inv(T)
-    host = lambda x: x.detach().cpu().double()
-    means = host(g["means"]).numpy() @ Ti[:3, :3].T + Ti[:3, 3]
-    R = Ti[:3, :3] @ quat_to_rotmat(host(g["quats"])).numpy()
+    s, R, t = decompose(M)
+    import torch
+
+    host = lambda x: (x.detach().cpu() if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))).double()
+    means = host(g["means"]).numpy() @ (s * R).T + t
+    Rg = R @ quat_to_rotmat(host(g["quats"])).numpy()
     out = {
         "means": means,
-        "quats": _rotmat_to_quat(R),
-        "scales": host(g["scales"]).numpy(),
+        "quats": _rotmat_to_quat(Rg),
+        "scales": host(g["scales"]).numpy() * s,
         "opacities": host(g["opacities"]).numpy(),
     }
-    if "sh" in g:  # fitted on world-frame directions already (merger/export.py)
+    if "sh" in g:
         out["sh"] = host(g["sh"]).numpy()
     else:
         out["colors"] = host(g["colors"]).numpy()
+    if "background" in g:
+        out["background"] = g["background"]
     return out
 
 

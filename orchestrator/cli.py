@@ -158,6 +158,7 @@ def validate(
         errors.append(f"{config}: partition.cells: {cells} cells but only {len(scene.cameras)} cameras")
     if errors:
         _fail("\n".join(errors))
+    g = _georef(config, cfg, scene)
     masks = sum(c.mask_path is not None for c in scene.cameras)
     typer.echo(
         f"{config}: OK ({len(scene.cameras)} cameras, {len(scene.points)} points"
@@ -177,6 +178,23 @@ def validate(
         r = response_from_tracks(scene, held)
         if r is not None:
             typer.echo(f"{config}: {r.describe()}")
+    if g is None:
+        typer.echo(f"{config}: georeference: none (scene.georef {cfg.scene.georef}): outputs in the SfM model's frame")
+    else:
+        for line in g.line().splitlines():
+            typer.echo(f"{config}: {line}")
+
+
+def _georef(config: Path, cfg, scene):
+    """The georeference the plan will use (None: none); one that cannot be made is the one-line
+    error of its key or file."""
+    from core.errors import InputError
+    from planner.georef import georeference
+
+    try:
+        return georeference(scene, cfg)
+    except InputError as e:
+        _fail(f"{config}: {e}")
 
 
 @app.command()
@@ -187,8 +205,10 @@ def inspect(
     """Summarise the scene: images, registered images, points, bounding box, camera models."""
     cfg, scene = _load(config, check_images=False)
     info = scene.summary()
+    g = _georef(config, cfg, scene)
+    info["georeference"] = "none" if g is None else g.line().removeprefix("georeference: ")
     if as_json:
-        typer.echo(json.dumps(info))
+        typer.echo(json.dumps({**info, "georef": None if g is None else g.model_dump()}))
     else:
         for k, v in info.items():
             typer.echo(f"{k:>18}: {v}")
@@ -274,6 +294,9 @@ def plan(
             if moved:
                 typer.echo(f"the old plan and what was made from it moved to {moved}", err=True)
         p = stage_plan(cfg, scene, run_dir)  # an unchanged plan is kept
+    if p.georef is not None:
+        for line in p.georef.line().splitlines():
+            typer.echo(line, err=line.startswith("warning"))
     for b in p.blocks:
         typer.echo(
             f"block {b.id}: {len(b.core_cameras)} core cameras, {len(b.cameras)} cameras, "

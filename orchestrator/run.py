@@ -497,9 +497,10 @@ def _log_outputs(dash, run_dir: Path):
     import open3d as o3d
 
     from merger.ply import read_ply
+    from planner.plan import load_plan
 
     g = read_ply(run_dir / "merged" / "gaussians.ply", max_points=200_000)
-    T = np.asarray(json.loads((run_dir / "plan" / "plan.json").read_text())["alignment"])
+    T = load_plan(run_dir).aligned_from_out()  # the outputs' frame -> the dashboard's (aligned)
     dash.gaussians(g["means"] @ T[:3, :3].T + T[:3, 3], g["colors"])
     m = o3d.io.read_triangle_mesh(str(run_dir / "merged" / "mesh_clean.ply"))
     if len(m.triangles) == 0:

@@ -23,6 +23,7 @@ def plan_identity(cfg, scene) -> str:
 
 
 def stage_plan(cfg, scene, run_dir: Path, force: bool = False, quiet: bool = False):
+    from planner.georef import georeference
     from planner.plan import load_plan, make_plan, write_plan
 
     run_dir = Path(run_dir)
@@ -35,6 +36,10 @@ def stage_plan(cfg, scene, run_dir: Path, force: bool = False, quiet: bool = Fal
                 return p
         except FileNotFoundError:
             pass
+    georef = georeference(scene, cfg)
+    if georef is not None:
+        for line in georef.line().splitlines():
+            (log.warning if line.startswith("warning") else log.info)("plan: %s", line.removeprefix("warning: "))
     with Progress(transient=True, disable=quiet) as prog:
         task = prog.add_task("planning: camera visibility", total=len(scene.cameras))
         p, arrays, extras = make_plan(
@@ -44,6 +49,7 @@ def stage_plan(cfg, scene, run_dir: Path, force: bool = False, quiet: bool = Fal
             seed=cfg.seed,
             progress=lambda i, n: prog.update(task, completed=i),
             held_out=(scene.held_out(cfg.scene) if cfg.scene.exposure == "exif" else None),
+            georef=georef,
         )
     if p.response is not None:
         log.info("plan: %s", p.tone().describe())
@@ -187,8 +193,14 @@ def stage_merge(
             "tsdf": {**st, "frame_scale": scale},
             "merge_seconds": t1 - t0,
             "mesh_seconds": time.perf_counter() - t1,
-            "frame": "input world frame (the COLMAP model's)",
+            "frame": (
+                "east-north-up metres at the georeference's origin (georef.json)"
+                if plan.georef is not None
+                else "input world frame (the COLMAP model's)"
+            ),
         }
+        if plan.georef is not None:  # what the PLY and the meshes are in, beside them
+            write_json(tmp / "georef.json", plan.georef.model_dump())
         write_json(tmp / "merge.json", info)
     return out
 
@@ -241,7 +253,7 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False, extra=None)
         per = ev.test_view_metrics(merged, scene, views, dev, tmp / "renders")
     m: dict = {"views": per}
     if per:
-        ply = ev.ply_metrics(run_dir / "merged" / "gaussians.ply", scene, test, dev, plan.tone())
+        ply = ev.ply_metrics(run_dir / "merged" / "gaussians.ply", scene, test, dev, plan.tone(), plan.world)
         m.update(psnr=ev.mean_of(per, "psnr"), ssim=ev.mean_of(per, "ssim"))
         m.update(ply_psnr=ev.mean_of(ply, "psnr"), ply_ssim=ev.mean_of(ply, "ssim"))
         m["seam"] = ev.seam_metrics(per, views, plan)

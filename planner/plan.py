@@ -17,6 +17,7 @@ from core.atomic import atomic_dir
 from . import align as al
 from .anchors import Levels, anchor_normals, build_anchors, derive_levels, point_camera_distances
 from .cells import cell_of, split_cells
+from .georef import Georef
 from .visibility import AnchorGrid, CameraSet, buffer_scale, visible_anchors
 
 log = logging.getLogger(__name__)
@@ -61,10 +62,31 @@ class Plan(BaseModel):
     # from), fitted here once from the SfM tracks, which block workers do not load; None: photos
     # scale by one factor (no EXIF exposures, scene.exposure linear / ignore, too few pairs)
     response: Optional[dict] = None
+    # SfM -> east-north-up metres (`planner.georef`; also written as plan/georef.json); None: the
+    # outputs stay in the SfM model's frame
+    georef: Optional[Georef] = None
 
     @property
     def T(self) -> np.ndarray:
+        """4x4 SfM -> aligned (rigid): the frame blocks train in."""
         return np.asarray(self.alignment)
+
+    @property
+    def world(self) -> np.ndarray:
+        """4x4 SfM -> the outputs' frame: east-north-up metres with a georeference, else identity."""
+        return self.georef.M if self.georef is not None else np.eye(4)
+
+    def out_from_aligned(self) -> np.ndarray:
+        """4x4 similarity from the training frame to the outputs' (PLY, meshes)."""
+        return self.world @ np.linalg.inv(self.T)
+
+    def aligned_from_out(self) -> np.ndarray:
+        return self.T @ np.linalg.inv(self.world)
+
+    @property
+    def metre(self) -> float:
+        """SfM units per metre with a georeference (lengths in the config are metres), else 1."""
+        return 1.0 / self.georef.scale if self.georef is not None else 1.0
 
     def lv(self) -> Levels:
         return Levels(**self.levels.model_dump())
@@ -111,19 +133,31 @@ def assign(cams: CameraSet, xyz, level, levels: Levels, anchor_cell, n_cells, pr
     return assigned, train
 
 
-def make_plan(scene, pcfg, config_hash: str = "", progress: Callable | None = None, seed: int = 0, held_out=None):
+def make_plan(
+    scene,
+    pcfg,
+    config_hash: str = "",
+    progress: Callable | None = None,
+    seed: int = 0,
+    held_out=None,
+    georef: Optional[Georef] = None,
+):
     """`held_out`: with photo exposures, the held-out photos left out of the camera's response
-    (`core.exposure.response_from_tracks`); None fits no response."""
+    (`core.exposure.response_from_tracks`); None fits no response. `georef`: its up axis is the
+    plan's (unless `partition.up` is set), and `partition.v0` and `min_voxel` are metres."""
     t0 = time.perf_counter()
     centers = np.stack([c.center for c in scene.cameras])
     forwards = np.stack([c.forward for c in scene.cameras])
-    T = al.alignment(scene.points, centers, forwards, pcfg.up, seed)
+    up = pcfg.up if pcfg.up is not None or georef is None else georef.up_sfm()
+    unit = 1.0 / georef.scale if georef is not None else 1.0
+    T = al.alignment(scene.points, centers, forwards, up, seed)
     pts = al.apply(T, scene.points)
     cams = camera_set(scene, T)
     cc = cams.centers
     t1 = time.perf_counter()
     d = point_camera_distances(pts, scene.track_offsets, scene.track_cams, cc)
-    levels = derive_levels(pts, d, pcfg.levels, pcfg.v0, pcfg.fork, pcfg.base_layer, pcfg.min_voxel)
+    metres = lambda x: None if x is None else x * unit
+    levels = derive_levels(pts, d, pcfg.levels, metres(pcfg.v0), pcfg.fork, pcfg.base_layer, metres(pcfg.min_voxel))
     xyz, level = build_anchors(pts, levels)
     normal = anchor_normals(xyz, pts)
     t2 = time.perf_counter()
@@ -169,6 +203,7 @@ def make_plan(scene, pcfg, config_hash: str = "", progress: Callable | None = No
         blocks=blocks,
         n_anchors=int(len(xyz)),
         response=response,
+        georef=georef,
         timings={"align_s": t1 - t0, "anchors_s": t2 - t1, "assign_s": t3 - t2, "response_s": time.perf_counter() - t3},
     )
     extras = {
@@ -193,6 +228,8 @@ def write_plan(run_dir: Path, plan: Plan, arrays, extras) -> Path:
             np.savez(tmp / b.anchor_file, **a)
         partition_picture(tmp / "partition.png", plan, extras)
         (tmp / "plan.json").write_text(plan.model_dump_json(indent=2))
+        if plan.georef is not None:  # the same, on its own, for other tools
+            (tmp / "georef.json").write_text(plan.georef.model_dump_json(indent=2))
     return out
 
 

@@ -2,9 +2,11 @@
 image and the COLMAP model scaled by 1/2 (800x450 JPEGs; focal length, principal point and every
 2D observation halved; the SIMPLE_RADIAL k is in normalised coordinates and stays; keypoints
 without a 3D point are dropped). Written as a text model and, through pycolmap, as a binary one.
-Each JPEG keeps its original's exposure (EXIF exposure time, f-number, ISO: `core.exposure`).
+Each JPEG keeps its original's exposure (EXIF exposure time, f-number, ISO: `core.exposure`)
+and GPS position (`core.gps`).
 
     .venv/bin/python scripts/make_test_data.py ../shared/data/brighton_beach tests/data/brighton_beach
+    .venv/bin/python scripts/make_test_data.py ../shared/data/brighton_beach tests/data/brighton_beach --exif-only
 """
 
 from __future__ import annotations
@@ -21,23 +23,23 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 SCALE = 0.5
 
 
-def copy_exposure(src: Path, dst: Path) -> None:
-    """Give the JPEG `dst` the EXIF exposure tags of `src` (time, f-number, ISO), as a segment
-    inserted after its JFIF header: its pixels stay byte for byte what they were."""
+def copy_exif(src: Path, dst: Path) -> None:
+    """Give the JPEG `dst` the EXIF exposure tags of `src` (time, f-number, ISO: `core.exposure`)
+    and its GPS position (`core.gps`), as a segment after its JFIF header that replaces any EXIF
+    it had: its pixels stay byte for byte what they were. Run on its own (`--exif-only`) it
+    refreshes the copy's EXIF without encoding anything again."""
     from PIL import Image
 
     from core.exposure import EXIF_IFD, EXPOSURE_TIME, F_NUMBER, ISO
+    from core.gps import GPS_IFD, insert_exif
 
     with Image.open(src) as im:
-        ex = im.getexif().get_ifd(EXIF_IFD)
+        ex = im.getexif()
+        exposure, gps = ex.get_ifd(EXIF_IFD), ex.get_ifd(GPS_IFD)
     e = Image.Exif()
-    e.get_ifd(EXIF_IFD).update({k: ex[k] for k in (EXPOSURE_TIME, F_NUMBER, ISO) if k in ex})
-    payload = e.tobytes()
-    data = dst.read_bytes()
-    if data[:2] != b"\xff\xd8":
-        raise SystemExit(f"{dst}: not a JPEG")
-    pos = 4 + int.from_bytes(data[4:6], "big") if data[2:4] == b"\xff\xe0" else 2  # after APP0 (JFIF)
-    dst.write_bytes(data[:pos] + b"\xff\xe1" + (len(payload) + 2).to_bytes(2, "big") + payload + data[pos:])
+    e.get_ifd(EXIF_IFD).update({k: exposure[k] for k in (EXPOSURE_TIME, F_NUMBER, ISO) if k in exposure})
+    e.get_ifd(GPS_IFD).update(dict(gps))
+    dst.write_bytes(insert_exif(dst.read_bytes(), e))
 
 
 def main(src: Path, dst: Path):
@@ -72,7 +74,7 @@ def main(src: Path, dst: Path):
             raw, (round(raw.shape[1] * SCALE), round(raw.shape[0] * SCALE)), interpolation=cv2.INTER_AREA
         )
         cv2.imwrite(str(dst / "images" / im.name), small, [cv2.IMWRITE_JPEG_QUALITY, 90])
-        copy_exposure(src / "images" / im.name, dst / "images" / im.name)
+        copy_exif(src / "images" / im.name, dst / "images" / im.name)
     (txt / "images.txt").write_text("\n".join(lines) + "\n")
     pts = ["# 3D point list"]
     for pid, p in sorted(rec.points3D.items()):
@@ -99,4 +101,9 @@ def main(src: Path, dst: Path):
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]), Path(sys.argv[2]))
+    if "--exif-only" in sys.argv:
+        a, b = (Path(x) for x in sys.argv[1:] if x != "--exif-only")
+        for p in sorted((b / "images").glob("*.JPG")):
+            copy_exif(a / "images" / p.name, p)
+    else:
+        main(Path(sys.argv[1]), Path(sys.argv[2]))

@@ -13,14 +13,17 @@ import cv2
 import numpy as np
 
 
-def mesh_view(mesh_path: Path, cam) -> np.ndarray:
+def mesh_view(mesh_path: Path, cam, world=None) -> np.ndarray:
     """The mesh from camera `cam` (world frame), grey shaded by its normals; black where it misses."""
     import open3d as o3d
 
     from merger.tsdf import raycast_depth
 
     rs = o3d.t.geometry.RaycastingScene()
-    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(mesh_path))))
+    mesh = o3d.io.read_triangle_mesh(str(mesh_path))
+    if world is not None:  # a georeferenced mesh: back into the cameras' (SfM) frame
+        mesh.transform(np.linalg.inv(world))
+    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
     z, n = raycast_depth(rs, cam.K, cam.viewmat, cam.width, cam.height)
     light = np.array([0.6, -0.6, -0.5]) / np.linalg.norm([0.6, -0.6, -0.5])  # low, from the upper right
     shade = 0.35 + 0.65 * np.clip(n @ light, 0, 1)  # faces turned away stay grey, misses black
@@ -36,6 +39,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     from core.config import load_config
     from core.scene import scene_from_config
+    from planner.plan import load_plan
 
     cfg = load_config(args.run / "config.yaml")
     scene = scene_from_config(cfg, tracks=False)
@@ -44,7 +48,11 @@ def main(argv=None) -> None:
     i = held[names.index(args.view)] if args.view else held[0]
     cam = scene.cameras[i]
     render = cv2.imread(str(args.run / "eval" / "renders" / Path(cam.name).with_suffix(".png")))[:, :, ::-1]
-    panels = [scene.image(i), render.astype(np.float32) / 255, mesh_view(args.run / "merged" / "mesh_clean.ply", cam)]
+    panels = [
+        scene.image(i),
+        render.astype(np.float32) / 255,
+        mesh_view(args.run / "merged" / "mesh_clean.ply", cam, load_plan(args.run).world),
+    ]
     h = round(cam.height * args.width / cam.width)
     row = np.concatenate([cv2.resize(p, (args.width, h), interpolation=cv2.INTER_AREA) for p in panels], 1)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -31,6 +31,11 @@ class DemoSpec:
     exposure: float = 0.15  # +- relative gain per image
     tilt_deg: float = 17.0
     supersample: int = 2
+    # the untilted frame is east-north-up metres at this WGS84 place; gcp_list.txt gives
+    # `n_gcps` surface points in `gcp_crs` with their exact pixels (OpenDroneMap's format)
+    geo_origin: tuple[float, float, float] = (50.0614, 19.9366, 250.0)
+    gcp_crs: str = "EPSG:2180"
+    n_gcps: int = 8
 
 
 def _box(lo, hi):
@@ -181,8 +186,32 @@ def _pixel_rays(K, R, t, w, h, ss):
     return np.concatenate([np.broadcast_to(c, d.shape), d], 1).astype(np.float32), np.linalg.norm(d, axis=1)
 
 
+def write_demo_gcps(path: Path, spec: DemoSpec, X: np.ndarray, vis: np.ndarray, uvs: np.ndarray, names) -> None:
+    """gcp_list.txt: `spec.n_gcps` of the surface points `X` (untilted frame) seen by the most
+    photos, spread by farthest-point sampling, at their exact coordinates in `spec.gcp_crs` with
+    their exact pixels in up to 5 photos each."""
+    from .gcp import Gcp, write_gcps
+    from .geodesy import Origin, crs_from_lla, lla_from_enu
+
+    seen = vis.sum(0)
+    cand = np.where(seen >= 3)[0]
+    cand = cand[np.argsort(-seen[cand], kind="stable")][:2000]
+    pick = [int(cand[0])]
+    d = np.linalg.norm(X[cand, :2] - X[pick[0], :2], axis=1)
+    while len(pick) < min(spec.n_gcps, len(cand)):
+        j = int(np.argmax(d))
+        pick.append(int(cand[j]))
+        d = np.minimum(d, np.linalg.norm(X[cand, :2] - X[cand[j], :2], axis=1))
+    geo = crs_from_lla(lla_from_enu(X[pick], Origin(*spec.geo_origin)), spec.gcp_crs)
+    gcps = []
+    for k, (j, xyz) in enumerate(zip(pick, geo)):
+        cams = np.where(vis[:, j])[0][:5]
+        gcps.append(Gcp(f"gcp{k + 1}", xyz, [names[c] for c in cams], [tuple(uvs[c, j]) for c in cams]))
+    write_gcps(path, spec.gcp_crs, gcps)
+
+
 def write_demo_scene(out: str | Path, spec: DemoSpec = DemoSpec(), progress=None) -> dict:
-    """Write images/, sparse/0 (COLMAP), gt_mesh.ply and demo.json under `out`."""
+    """Write images/, sparse/0 (COLMAP), gt_mesh.ply, gcp_list.txt and demo.json under `out`."""
     import cv2
     import open3d as o3d
     import pycolmap
@@ -266,6 +295,7 @@ def write_demo_scene(out: str | Path, spec: DemoSpec = DemoSpec(), progress=None
         gt.transform(T)
         gt.compute_vertex_normals()
         o3d.io.write_triangle_mesh(str(tmp / "gt_mesh.ply"), gt)
+        write_demo_gcps(tmp / "gcp_list.txt", spec, X, vis & keep, uvs, names)
         info = {
             "spec": asdict(spec),
             "world_from_untilted": T.tolist(),
@@ -274,6 +304,8 @@ def write_demo_scene(out: str | Path, spec: DemoSpec = DemoSpec(), progress=None
             "n_points": int(keep.sum()),
             "gains": gains.tolist(),
             "up": T[:3, 2].tolist(),
+            "geo_origin": list(spec.geo_origin),
+            "gcp_crs": spec.gcp_crs,
         }
         (tmp / "demo.json").write_text(json.dumps(info, indent=2))
     return info

@@ -13,6 +13,7 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -31,6 +32,14 @@ class SurveySpec:
     points: int = 0  # surface samples (0: 700 per camera: about 1M points at N = 2,000)
     buildings_per_km2: float = 4500.0
     jpeg_quality: int = 88
+    # EXIF GPS in every photo: the true centre plus Gaussian noise of (horizontal, vertical) sigma
+    # in metres; None writes none. The world frame is east-north-up at `geo_origin` (WGS84).
+    gps_sigma: Optional[tuple[float, float]] = None
+    geo_origin: tuple[float, float, float] = (46.8427, -91.9935, 180.0)
+    # the COLMAP model's frame: sfm = scale * R world + t, R a tilt of `sfm_tilt_deg` about a
+    # random axis and a random heading (1 / 0: the world's own metres), as SfM leaves it
+    sfm_scale: float = 1.0
+    sfm_tilt_deg: float = 0.0
 
 
 def _grid(n: int) -> tuple[int, int]:
@@ -163,14 +172,52 @@ def intrinsics(spec: SurveySpec) -> np.ndarray:
     return np.array([[f, 0, spec.width / 2], [0, f, spec.height / 2], [0, 0, 1.0]])
 
 
+def sfm_from_world(spec: SurveySpec) -> np.ndarray:
+    """4x4 similarity from the world (east-north-up metres) to the COLMAP model's frame."""
+    rng = np.random.default_rng(spec.seed + 7)
+    axis = np.r_[rng.normal(size=2), 0.0]
+    axis /= np.linalg.norm(axis)
+    th = np.deg2rad(spec.sfm_tilt_deg)
+    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    yaw = rng.uniform(0, 2 * np.pi) if spec.sfm_tilt_deg else 0.0
+    Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    M = np.eye(4)
+    M[:3, :3] = spec.sfm_scale * (np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx) @ Rz
+    M[:3, 3] = rng.uniform(-50, 50, 3) if spec.sfm_tilt_deg else 0.0
+    return M
+
+
+def gps_fixes(spec: SurveySpec, centres: np.ndarray) -> np.ndarray:
+    """[N,3] latitude, longitude, height the photos record: the true centres plus noise."""
+    from .geodesy import Origin, lla_from_enu
+
+    rng = np.random.default_rng(spec.seed + 8)
+    sh, sv = spec.gps_sigma
+    noisy = centres + rng.normal(0, 1, centres.shape) * np.array([sh, sh, sv])
+    return lla_from_enu(noisy, Origin(*spec.geo_origin))
+
+
 def _encode(args):
-    """(low-res BGR uint8, path, size, quality): upsample and write one JPEG (a pool worker)."""
+    """(low-res BGR uint8, path, size, quality, GPS fix or None): upsample and write one JPEG
+    (a pool worker), with the fix as EXIF GPS."""
     import cv2
 
-    small, path, size, q = args
+    small, path, size, q, fix = args
     big = cv2.resize(small, size, interpolation=cv2.INTER_LINEAR)
-    if not cv2.imwrite(path, big, [cv2.IMWRITE_JPEG_QUALITY, q]):
-        raise OSError(f"{path}: could not write")
+    ok, data = cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, q])
+    if not ok:
+        raise OSError(f"{path}: could not encode")
+    data = data.tobytes()
+    if fix is not None:
+        from PIL import Image
+
+        from .gps import GPS_IFD, gps_exif, insert_exif
+
+        e = Image.Exif()
+        e.get_ifd(GPS_IFD).update(gps_exif(*fix))
+        data = insert_exif(data, e)
+    with open(path, "wb") as f:
+        f.write(data)
     return os.path.getsize(path)
 
 
@@ -206,6 +253,11 @@ def write_survey_scene(
     rng = np.random.default_rng(spec.seed + 4)
     gains = 1.0 + rng.uniform(-0.15, 0.15, spec.cameras)
     names = [f"{k // 500:02d}/img_{k:05d}.jpg" for k in range(spec.cameras)]  # 500 photos a folder
+    fixes = gps_fixes(spec, Cs) if spec.gps_sigma is not None else [None] * spec.cameras
+    S = sfm_from_world(spec)
+    s_sfm = float(np.cbrt(np.linalg.det(S[:3, :3])))
+    Q = S[:3, :3] / s_sfm
+    to_sfm = lambda X: X @ S[:3, :3].T + S[:3, 3]
     with atomic_dir(out) as tmp, ProcessPoolExecutor(workers or min(2, os.cpu_count() or 1)) as pool:
         for n in {Path(x).parent for x in names}:
             (tmp / "images" / n).mkdir(parents=True, exist_ok=True)
@@ -218,7 +270,14 @@ def write_survey_scene(
             small = (np.clip(col.reshape(rh, rw, 3) * gains[k], 0, 1)[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
             futs.append(
                 pool.submit(
-                    _encode, (small, str(tmp / "images" / names[k]), (spec.width, spec.height), spec.jpeg_quality)
+                    _encode,
+                    (
+                        small,
+                        str(tmp / "images" / names[k]),
+                        (spec.width, spec.height),
+                        spec.jpeg_quality,
+                        None if fixes[k] is None else tuple(map(float, fixes[k])),
+                    ),
                 )
             )
             if len(futs) > 8:  # keep the queue short (memory)
@@ -290,7 +349,15 @@ def write_survey_scene(
         for k in range(spec.cameras):
             s, e = starts[k], (starts[k + 1] if k + 1 < spec.cameras else len(oc))
             images.append(
-                BinImage(k + 1, names[k], 1, rotmat_to_qvec(Rs[k]), -Rs[k] @ Cs[k], oxy[s:e], new_id[op[s:e]] + 1)
+                BinImage(
+                    k + 1,
+                    names[k],
+                    1,
+                    rotmat_to_qvec(Rs[k] @ Q.T),
+                    -(Rs[k] @ Q.T) @ to_sfm(Cs[k]),
+                    oxy[s:e],
+                    new_id[op[s:e]] + 1,
+                )
             )
         by_pt = np.lexsort((oc, new_id[op]))
         P = int(keep.sum())
@@ -298,7 +365,7 @@ def write_survey_scene(
         np.cumsum(np.bincount(new_id[op], minlength=P), out=offs[1:])
         pts = BinPoints(
             np.arange(1, P + 1, dtype=np.uint64),
-            X[keep],
+            to_sfm(X[keep]),
             Xcol[keep],
             np.full(P, 0.5),
             offs,
@@ -314,6 +381,7 @@ def write_survey_scene(
         write_images(sp / "images.bin", images)
         write_points3D(sp / "points3D.bin", pts)
         gt = o3d.geometry.TriangleMesh(mesh)
+        gt.transform(S)
         gt.compute_vertex_normals()
         o3d.io.write_triangle_mesh(str(tmp / "gt_mesh.ply"), gt)
         info = {
@@ -324,6 +392,8 @@ def write_survey_scene(
             "extent_m": list(extent),
             "triangles": int(len(F)),
             "image_bytes": int(sum(p.stat().st_size for p in (tmp / "images").rglob("*.jpg"))),
+            "sfm_from_world": S.tolist(),
+            "centres_world": Cs.tolist(),
         }
         (tmp / "survey.json").write_text(json.dumps(info, indent=2))
     return info

@@ -581,6 +581,12 @@ def eval_cmd(
 @app.command()
 def export(
     run_dir: Path = typer.Argument(..., help="run folder with a merged model"),
+    fmt: str = typer.Option(
+        "ply",
+        "--format",
+        help="ply: the Gaussians as a 3DGS PLY (with --crs also the meshes); ortho: the orthophoto "
+        "ortho.tif and the elevation model dsm.tif (Cloud-Optimised GeoTIFFs) rendered straight down",
+    ),
     sh_degree: int = typer.Option(
         3, "--sh-degree", min=0, max=3, help="SH degree of the view-dependent colour (0 = one colour per splat)"
     ),
@@ -596,25 +602,68 @@ def export(
         help="XMIN YMIN XMAX YMAX on the plan's ground plane (the frame of "
         "plan/partition.png and the cell bounds in plan.json); default: everything",
     ),
-    out: Optional[Path] = typer.Option(None, "--out", help="PLY to write (default RUN_DIR/export/gaussians.ply)"),
+    crs: Optional[str] = typer.Option(
+        None,
+        "--crs",
+        help="a projected CRS (EPSG:32615, a proj string) for a georeferenced run: --format ply writes the "
+        "PLY and the meshes there, minus the offset it prints (and writes to crs.json); --format ortho "
+        "renders there (default: the UTM zone of the georeference's origin)",
+    ),
+    gsd: Optional[float] = typer.Option(
+        None, "--gsd", help="--format ortho: pixel size in metres (default: the photos' nadir GSD)"
+    ),
+    out: Optional[Path] = typer.Option(
+        None,
+        "--out",
+        help="PLY to write (default RUN_DIR/export/gaussians.ply); with --format ortho a folder (default RUN_DIR/export)",
+    ),
     config: Optional[Path] = typer.Option(None, help="scene YAML (default: the one the run used)"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
 ):
-    """Write the merged model as a standard 3D Gaussian Splatting PLY for splat viewers
-    (SuperSplat, gsplat, the 3DGS viewer), in the COLMAP model's world frame. Colour is fitted
-    as spherical harmonics over the directions the training cameras see each splat from; `run`
-    writes merged/gaussians.ply the same way (merge.sh_degree, merge.lod)."""
-    from merger.export import write_splats
-    from merger.merge import MergedModelError, load_merged
-    from orchestrator.stages import driver_device
+    """Write the merged model for other tools.
+
+    --format ply (default): a standard 3D Gaussian Splatting PLY for splat viewers (SuperSplat,
+    gsplat, the 3DGS viewer), in the outputs' frame: east-north-up metres at the georeference's
+    origin when the run has one (plan/georef.json), else the COLMAP model's. Colour is fitted as
+    spherical harmonics over the directions the training cameras see each splat from; `run`
+    writes merged/gaussians.ply the same way (merge.sh_degree, merge.lod).
+
+    --format ortho: merged/gaussians.ply rendered straight down, tile by tile, into ortho.tif
+    (RGB + alpha) and dsm.tif (heights in metres, nodata where nothing covers), georeferenced in
+    --crs, and a preview picture of both."""
+    from merger.merge import MergeError
     from planner.plan import load_plan
 
+    if fmt not in ("ply", "ortho"):
+        _fail(f"--format: expected ply or ortho, got {fmt!r}")
     if lod not in ("auto", "finest"):
         _fail(f"--lod: expected auto or finest, got {lod!r}")
     if crop is not None and not (crop[0] < crop[2] and crop[1] < crop[3]):
         _fail(f"--crop: expected XMIN YMIN XMAX YMAX with XMIN < XMAX and YMIN < YMAX, got {' '.join(map(str, crop))}")
+    if gsd is not None and (gsd <= 0 or gsd != gsd or gsd == float("inf")):
+        _fail(f"--gsd: expected a positive pixel size in metres, got {gsd}")
     if config is None:
         config = run_config(run_dir)
     cfg, scene = _load(config, check_images=False)
+    plan = load_plan(run_dir)
+    try:
+        if fmt == "ortho":
+            _export_ortho(run_dir, cfg, scene, plan, gsd, crs, out, quiet)
+        else:
+            _export_ply(run_dir, cfg, scene, plan, sh_degree, lod, crop, crs, out)
+    except MergeError as e:
+        _fail(str(e))
+
+
+def _export_ply(run_dir, cfg, scene, plan, sh_degree, lod, crop, crs, out) -> None:
+    from merger.export import write_splats
+    from merger.merge import MergedModelError, load_merged
+    from orchestrator.stages import driver_device
+
+    if crs is not None:
+        from merger.crs import target_crs
+
+        crs = target_crs(plan, crs)
     model = run_dir / "merged" / "model.pt"
     if not model.is_file():
         _fail(f"{model}: no merged model; run `giga-orchestrate run` first")
@@ -624,10 +673,101 @@ def export(
         _fail(str(e))
     out = out or run_dir / "export" / "gaussians.ply"
     out.parent.mkdir(parents=True, exist_ok=True)
-    n = write_splats(out, merged, scene, cfg, load_plan(run_dir), sh_degree, lod, crop, durable=True)
+    if crs is None:
+        n = write_splats(out, merged, scene, cfg, plan, sh_degree, lod, crop, durable=True)
+    else:
+        n = _write_in_crs(run_dir, out, merged, scene, cfg, plan, sh_degree, lod, crop, crs)
     if n == 0:
         typer.echo(f"warning: no splats in {out} (is --crop outside the scene? see plan/partition.png)", err=True)
     typer.echo(f"wrote {n} splats (SH degree {sh_degree}, LoD {lod}) to {out}")
+
+
+def _write_in_crs(run_dir, out, merged, scene, cfg, plan, sh_degree, lod, crop, crs) -> int:
+    """The PLY and the merged meshes in `crs`, minus an offset written beside them (crs.json)."""
+    import open3d as o3d
+
+    from core.atomic import write_json
+    from merger.crs import mesh_to_crs, offset_of, splats_to_crs
+    from merger.export import cameras_of, export_merged
+    from merger.mesh import write_mesh
+    from merger.ply import to_world, write_ply
+    from worker.views import plan_views
+
+    cams = cameras_of(plan_views(scene, plan, scene.training_indices(cfg.scene), merged.device))
+    M = plan.out_from_aligned()
+    g = splats_to_crs(to_world(export_merged(merged, cams, M, sh_degree, lod, crop), M), plan, crs)
+    offset = offset_of(g["means"])
+    g["means"] = g["means"] - offset
+    n = write_ply(out, {**g, "background": merged.background}, durable=True)
+    meshes = []
+    for name in ("mesh.ply", "mesh_clean.ply"):
+        src = run_dir / "merged" / name
+        if src.is_file():
+            write_mesh(out.parent / name, mesh_to_crs(o3d.io.read_triangle_mesh(str(src)), plan, crs, offset))
+            meshes.append(name)
+    write_json(
+        out.parent / "crs.json",
+        {"crs": crs, "offset": offset.tolist(), "files": [out.name, *meshes], "georef": plan.georef.model_dump()},
+    )
+    typer.echo(
+        f"in {crs}, minus the offset ({offset[0]:.0f}, {offset[1]:.0f}, {offset[2]:.0f}) m: "
+        f"{out.name}{''.join(', ' + m for m in meshes)} ({out.parent / 'crs.json'})"
+    )
+    return n
+
+
+def _export_ortho(run_dir, cfg, scene, plan, gsd, crs, out, quiet) -> None:
+    from rich.progress import Progress
+
+    from merger.ortho import nadir_gsd, write_ortho
+    from orchestrator.stages import driver_device
+    from planner.align import apply
+
+    ply = run_dir / "merged" / "gaussians.ply"
+    if not ply.is_file():
+        _fail(f"{ply}: no merged model; run `giga-orchestrate run` first")
+    if crs is not None:
+        from merger.crs import target_crs
+
+        crs = target_crs(plan, crs)  # a bad one fails here, before the model is read
+    if plan.georef is None:
+        typer.echo(
+            "warning: the run has no georeference (scene.georef): the orthophoto is in the plan's aligned frame, "
+            "in SfM units, without a CRS",
+            err=True,
+        )
+    if gsd is None:
+        gsd = nadir_gsd(scene, plan)
+        typer.echo(f"pixel size: the photos' nadir GSD, {gsd:.4g} {'m' if plan.georef else 'SfM units'}")
+    out = out or run_dir / "export"
+    with Progress(transient=True, disable=quiet) as prog:
+        task = prog.add_task("orthophoto: tiles", total=None)
+        info = write_ortho(
+            ply,
+            plan,
+            apply(plan.world, scene.points),
+            out,
+            gsd,
+            crs,
+            device=driver_device(cfg),
+            progress=lambda i, n: prog.update(task, completed=i, total=n),
+        )
+    w, h = info["size"]
+    hr = info["height_range"]
+    typer.echo(
+        f"wrote {info['ortho']} ({w} x {h} px at {gsd:.4g} {info['units']}, {info['crs'] or 'no CRS'}; "
+        f"{100 * info['covered']:.0f} % covered)"
+    )
+    typer.echo(
+        f"wrote {info['dsm']} (heights {hr[0]:.2f} to {hr[1]:.2f} {info['units']})" if hr else f"wrote {info['dsm']}"
+    )
+    chk = info["dsm_vs_points"]
+    if chk["n"]:
+        typer.echo(
+            f"DSM against the {chk['n']} SfM points it covers: median |dz| {chk['median_abs']:.3f} {info['units']} "
+            f"(median dz {chk['median']:+.3f})"
+        )
+    typer.echo(f"preview: {info['preview']}")
 
 
 @app.command()

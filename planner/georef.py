@@ -239,10 +239,12 @@ def gcp_points(scene, gcps, path: Path) -> tuple[list, np.ndarray]:
                 raise GeorefError(
                     f"{path}:{line}: image {im!r} is not a registered image of the COLMAP model"
                 ) from None
+            w0, h0 = c.source_size or (c.width, c.height)
+            if not (0 <= u <= w0 and 0 <= v <= h0):
+                raise GeorefError(f"{path}:{line}: pixel ({u:g}, {v:g}) lies outside {im!r}, {w0} x {h0} as stored")
             xy = np.array([[u, v]], float)
             if c.undistort is not None:
                 xy = c.undistort.points(xy)
-            w0, h0 = c.source_size or (c.width, c.height)
             xy = xy[0] * np.array([c.width / w0, c.height / h0])
             Ps.append(c.K @ np.c_[c.R, c.t])
             uv.append(xy)

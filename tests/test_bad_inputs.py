@@ -258,3 +258,41 @@ def test_zz_the_corpus_count(capsys):
     with capsys.disabled():
         print(f"\nbad-input corpus: {CASES['n']} cases")
     assert CASES["n"] > 400
+
+
+def test_bad_gcp_files_are_one_line_naming_the_file_and_line(tiny_scene, tmp_path):
+    """gcp_list.txt broken every way a hand-edited one is: each `validate` is one line naming
+    the file (and the line, where there is one), exit 2, and nothing on disk changes."""
+    good = (tiny_scene / "gcp_list.txt").read_text().splitlines()
+    crs, obs = good[0], good[1:]
+    f = tmp_path / "gcp_list.txt"
+    cfg = tmp_path / "s.yaml"
+    scene = {"colmap": str(tiny_scene / "sparse/0"), "images": str(tiny_scene / "images"), "gcps": str(f)}
+    cfg.write_text(yaml.safe_dump({"scene": scene}))
+    fields = obs[0].split()
+    cases = [
+        ("", "empty"),
+        (b"\x89PNG\r\n\x1a\n\x00\xff", "not a text file"),
+        ("EPSG:999999\n" + "\n".join(obs), "CRS"),
+        ("not a crs at all\n" + "\n".join(obs), "CRS"),
+        (crs + "\n", "no GCP observations"),
+        (crs + "\n" + " ".join(fields[:4]) + "\n" + "\n".join(obs), ":2:"),
+        (crs + "\n" + " ".join(["x", *fields[1:]]) + "\n" + "\n".join(obs[1:]), ":2:"),
+        (crs + "\n" + " ".join(["nan", *fields[1:]]) + "\n" + "\n".join(obs[1:]), "non-finite"),
+        (crs + "\n" + " ".join([*fields[:5], "nope.png", fields[6]]) + "\n" + "\n".join(obs[1:]), "nope.png"),
+        (crs + "\n" + " ".join([*fields[:3], "-5", fields[4], *fields[5:]]) + "\n" + "\n".join(obs[1:]), "outside"),
+        (crs + "\n" + "\n".join(obs) + "\n" + " ".join([str(float(fields[0]) + 3), *fields[1:]]), "other coordinates"),
+        (crs + "\n" + "\n".join(o for o in obs if o.split()[6] in ("gcp1", "gcp2")), "needs 3"),
+    ]
+    for text, needle in cases:
+        CASES["n"] += 1
+        f.write_bytes(text if isinstance(text, bytes) else text.encode())
+        before = tree(tmp_path)
+        r = runner.invoke(app, ["validate", str(cfg), "--no-decode"])
+        lines = r.output.strip().splitlines()
+        assert r.exit_code == 2 and len(lines) == 1 and str(f) in lines[0] and needle in lines[0], (needle, r.output)
+        assert tree(tmp_path) == before
+    CASES["n"] += 1
+    f.unlink()
+    r = runner.invoke(app, ["validate", str(cfg), "--no-decode"])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1 and "gcp_list.txt" in r.output, r.output

@@ -152,7 +152,14 @@ def gps_surveys(tmp_path_factory):
     out = {}
     for name, sigma in (("good", (2.0, 2.0)), ("heights", (2.0, 50.0))):
         spec = SurveySpec(
-            cameras=36, width=640, height=480, render_width=80, gps_sigma=sigma, sfm_scale=0.37, sfm_tilt_deg=25, points=8000
+            cameras=36,
+            width=640,
+            height=480,
+            render_width=80,
+            gps_sigma=sigma,
+            sfm_scale=0.37,
+            sfm_tilt_deg=25,
+            points=8000,
         )
         d = tmp_path_factory.mktemp(name) / "survey"
         out[name] = (d, write_survey_scene(d, spec, workers=1), spec)
@@ -341,3 +348,73 @@ def test_splats_through_a_similarity_and_back_are_unchanged():
     qa, qb = back["quats"], g["quats"].numpy()
     assert np.allclose(np.abs((qa * qb).sum(1)), 1, atol=1e-9)  # the same rotation (q or -q)
     assert np.allclose(back["scales"], g["scales"].numpy()) and np.allclose(back["means"], g["means"].numpy())
+
+
+# --- a georeferenced run, end to end -------------------------------------------------------
+
+
+def _distance_to_demo_mesh(info: dict, enu: np.ndarray, origin) -> np.ndarray:
+    """Distances (m) of points in ENU at `origin` to the demo's ground truth (built again)."""
+    import open3d as o3d
+
+    from core.demo_scene import DemoSpec, build_mesh
+
+    mesh, _, _ = build_mesh(DemoSpec(**info["spec"]))
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    lla = lla_from_enu(np.asarray(enu, float), origin)
+    U = enu_from_lla(lla[:, 0], lla[:, 1], lla[:, 2], Origin(*info["geo_origin"]))  # the untilted frame
+    return rs.compute_distance(o3d.core.Tensor(U.astype(np.float32))).numpy()
+
+
+@pytest.mark.slow
+def test_a_gcp_georeferenced_run_writes_its_outputs_in_metres_and_in_a_crs(tiny_scene, tmp_path, ray_session):
+    import open3d as o3d
+    import rasterio
+    from conftest import write_config
+
+    from merger.ply import read_ply
+    from orchestrator.run import run
+    from planner.plan import load_plan
+
+    cfgp = write_config(
+        tmp_path / "s.yaml", tiny_scene, tmp_path / "run", scene={"gcps": str(tiny_scene / "gcp_list.txt")}
+    )
+    run(cfgp, quiet=True)
+    rd = tmp_path / "run"
+    plan = load_plan(rd)
+    info = json.loads((tiny_scene / "demo.json").read_text())
+    assert json.loads((rd / "merged" / "georef.json").read_text()) == json.loads(
+        (rd / "plan" / "georef.json").read_text()
+    )
+    m = json.loads((rd / "metrics.json").read_text())
+    # frames agree: the PLY renders what the model does, the mesh lies on the GT (precision; a
+    # 40-iteration mesh recalls little of a GT whose ground reaches 56 m past the survey)
+    assert abs(m["ply_psnr"] - m["psnr"]) < 1.0 and m["mesh"]["precision@tau"] > 0.2, m
+    # the PLY and the mesh in east-north-up metres: on the ground truth there
+    g = read_ply(rd / "merged" / "gaussians.ply")
+    d = _distance_to_demo_mesh(info, g["means"], plan.georef.origin_)
+    assert np.median(d) < 0.3, np.median(d)  # 0.11 m measured (a 40-iteration model)
+    mesh = o3d.io.read_triangle_mesh(str(rd / "merged" / "mesh_clean.ply"))
+    assert np.median(_distance_to_demo_mesh(info, np.asarray(mesh.vertices), plan.georef.origin_)) < 0.4  # 0.21
+    # in the GCPs' CRS, minus the offset it states
+    r = runner.invoke(app, ["export", str(rd), "--crs", "EPSG:2180"])
+    assert r.exit_code == 0 and "EPSG:2180" in r.output, r.output
+    c = json.loads((rd / "export" / "crs.json").read_text())
+    assert c["crs"] == "EPSG:2180" and {"gaussians.ply", "mesh.ply", "mesh_clean.ply"} <= set(c["files"])
+    off = np.array(c["offset"])
+    for pts in (
+        read_ply(rd / "export" / "gaussians.ply")["means"],
+        np.asarray(o3d.io.read_triangle_mesh(str(rd / "export" / "mesh_clean.ply")).vertices),
+    ):
+        assert np.abs(pts[:, :2]).max() < 1000  # float32 keeps millimetres there
+        lla = lla_from_crs(pts + off, "EPSG:2180")
+        enu = enu_from_lla(lla[:, 0], lla[:, 1], lla[:, 2], plan.georef.origin_)
+        assert np.median(_distance_to_demo_mesh(info, enu, plan.georef.origin_)) < 0.4
+    # the orthophoto at the photos' nadir GSD (altitude 28 m, focal 50 px: 0.56 m)
+    r = runner.invoke(app, ["export", str(rd), "--format", "ortho", "-q"])
+    assert r.exit_code == 0 and "nadir GSD, 0.56" in r.output, r.output
+    with rasterio.open(rd / "export" / "dsm.tif") as src:
+        assert src.crs.to_epsg() == 32634 and abs(src.res[0] - 0.56) < 0.01
+    chk = json.loads((rd / "export" / "ortho.json").read_text())["dsm_vs_points"]
+    assert chk["n"] > 500 and chk["median_abs"] < 1.0, chk  # 0.53 m: a 40-iteration model of 64x48 photos

@@ -57,8 +57,10 @@ def quat_to_rotmat(q: Tensor) -> Tensor:
     ).reshape(q.shape[:-1] + (3, 3))
 
 
-def project(means, quats, scales, viewmat, K, width, height, eps2d=EPS2D, near=0.01, far=1e10):
-    """gsplat's pinhole EWA projection: -> means2d, conics, depths, radii [N,2], cam points, cam rotations."""
+def project(means, quats, scales, viewmat, K, width, height, eps2d=EPS2D, near=0.01, far=1e10, ortho=False):
+    """gsplat's pinhole EWA projection: -> means2d, conics, depths, radii [N,2], cam points, cam
+    rotations. `ortho`: an orthographic camera instead, pixel = K (x, y) with the Jacobian
+    [[fx, 0, 0], [0, fy, 0]] (gsplat's ortho mode): every ray parallel to the camera's z."""
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     N = means.shape[0]
     pc = means @ R.T + t
@@ -73,11 +75,14 @@ def project(means, quats, scales, viewmat, K, width, height, eps2d=EPS2D, near=0
     lim_xp, lim_xn = (width - cx) / fx + 0.3 * tan_x, cx / fx + 0.3 * tan_x
     lim_yp, lim_yn = (height - cy) / fy + 0.3 * tan_y, cy / fy + 0.3 * tan_y
     tzs = torch.where(tz.abs() < 1e-12, torch.full_like(tz, 1e-12), tz)
-    txc = tzs * torch.clamp(tx / tzs, min=-lim_xn, max=lim_xp)
-    tyc = tzs * torch.clamp(ty / tzs, min=-lim_yn, max=lim_yp)
-    # rows of J @ Mc with the perspective Jacobian J = [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]]
-    r0 = (fx / tzs)[:, None] * Mc[:, 0] - (fx * txc / tzs**2)[:, None] * Mc[:, 2]
-    r1 = (fy / tzs)[:, None] * Mc[:, 1] - (fy * tyc / tzs**2)[:, None] * Mc[:, 2]
+    if ortho:
+        r0, r1 = fx * Mc[:, 0], fy * Mc[:, 1]
+    else:
+        txc = tzs * torch.clamp(tx / tzs, min=-lim_xn, max=lim_xp)
+        tyc = tzs * torch.clamp(ty / tzs, min=-lim_yn, max=lim_yp)
+        # rows of J @ Mc with the perspective Jacobian J = [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]]
+        r0 = (fx / tzs)[:, None] * Mc[:, 0] - (fx * txc / tzs**2)[:, None] * Mc[:, 2]
+        r1 = (fy / tzs)[:, None] * Mc[:, 1] - (fy * tyc / tzs**2)[:, None] * Mc[:, 2]
     c00 = (r0 * r0).sum(-1) + eps2d
     c01 = (r0 * r1).sum(-1)
     c11 = (r1 * r1).sum(-1) + eps2d
@@ -85,7 +90,11 @@ def project(means, quats, scales, viewmat, K, width, height, eps2d=EPS2D, near=0
     det = cov2[:, 0, 0] * cov2[:, 1, 1] - cov2[:, 0, 1] * cov2[:, 1, 0]
     detc = det.clamp(min=1e-10)
     conics = torch.stack([cov2[:, 1, 1] / detc, -(cov2[:, 0, 1] + cov2[:, 1, 0]) / 2 / detc, cov2[:, 0, 0] / detc], -1)
-    means2d = torch.stack([fx * tx / tzs + cx, fy * ty / tzs + cy], -1)
+    means2d = (
+        torch.stack([fx * tx + cx, fy * ty + cy], -1)
+        if ortho
+        else torch.stack([fx * tx / tzs + cx, fy * ty / tzs + cy], -1)
+    )
     with torch.no_grad():
         rad = torch.stack(
             [
@@ -248,20 +257,25 @@ def rasterize(
     far: float = 1e10,
     planar: bool = True,
     threads: Optional[int] = None,
+    ortho: bool = False,
 ) -> RenderOutput:
     """Render N Gaussians (means [N,3], quats [N,4] wxyz, scales [N,3], opacities [N],
-    features [N,C]) with a world-to-camera `viewmat` [4,4] and intrinsics `K` [3,3]."""
+    features [N,C]) with a world-to-camera `viewmat` [4,4] and intrinsics `K` [3,3]. `ortho`: an
+    orthographic camera (pixel = K (x_cam, y_cam); the orthophoto and elevation model), whose
+    planar depth is the camera z where the blended plane meets each pixel's ray."""
     _check_finite(means=means, quats=quats, scales=scales, opacities=opacities, features=features, viewmat=viewmat, K=K)
     N, C = features.shape
     dev, dt = means.device, means.dtype
     be = select_backend(backend, dev)
     means2d, conics, depths, radii, pc, Rc = project(
-        means, quats, scales, viewmat, K, width, height, near=near, far=far
+        means, quats, scales, viewmat, K, width, height, near=near, far=far, ortho=ortho
     )
     if planar:
         idx = scales.detach().argmin(-1)
         n = Rc.gather(2, idx[:, None, None].expand(N, 3, 1))[..., 0]
-        flip = torch.where((n * pc).sum(-1, keepdim=True) > 0, -1.0, 1.0).to(dt)
+        # facing the camera: against the ray (orthographic: the camera's z axis)
+        facing = n[:, 2:3] if ortho else (n * pc).sum(-1, keepdim=True)
+        flip = torch.where(facing > 0, -1.0, 1.0).to(dt)
         n = n * flip
         D = -(n * pc).sum(-1, keepdim=True)
         feats = torch.cat([features, n, D], -1)
@@ -284,17 +298,15 @@ def rasterize(
         Nmap, Dmap = img[..., C : C + 3], img[..., C + 3 : C + 4]
         u = (torch.arange(width, dtype=dt, device=dev) + 0.5 - K[0, 2]) / K[0, 0]
         v = (torch.arange(height, dtype=dt, device=dev) + 0.5 - K[1, 2]) / K[1, 1]
-        r = torch.stack(
-            [
-                u[None, :].expand(height, width),
-                v[:, None].expand(height, width),
-                torch.ones(height, width, dtype=dt, device=dev),
-            ],
-            -1,
-        )
-        denom = -(Nmap * r).sum(-1, keepdim=True)
+        uu, vv = u[None, :].expand(height, width), v[:, None].expand(height, width)
+        if ortho:  # the ray (x, y, t): N . (x, y, t) = -D  ->  t = (D + Nx x + Ny y) / -Nz
+            num = Dmap + (Nmap[..., :2] * torch.stack([uu, vv], -1)).sum(-1, keepdim=True)
+            denom = -Nmap[..., 2:3]
+        else:  # the ray t (u, v, 1): t = D / -(N . r)
+            r = torch.stack([uu, vv, torch.ones(height, width, dtype=dt, device=dev)], -1)
+            num, denom = Dmap, -(Nmap * r).sum(-1, keepdim=True)
         ok = denom > 1e-6
-        depth = torch.where(ok, Dmap / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(Dmap))
+        depth = torch.where(ok, num / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(Dmap))
     else:
         Nmap = torch.zeros(height, width, 3, dtype=dt, device=dev)
         Dmap = depth = torch.zeros(height, width, 1, dtype=dt, device=dev)

@@ -309,3 +309,72 @@ def write_demo_scene(out: str | Path, spec: DemoSpec = DemoSpec(), progress=None
         }
         (tmp / "demo.json").write_text(json.dumps(info, indent=2))
     return info
+
+
+def _quat_z_to(n: np.ndarray) -> np.ndarray:
+    """wxyz quaternions turning +z onto the unit normals `n` [N,3]."""
+    z = np.array([0.0, 0, 1])
+    w = 1 + n @ z
+    q = np.c_[w, np.cross(np.broadcast_to(z, n.shape), n)]
+    q[w < 1e-9] = [0, 1, 0, 0]  # straight down: half a turn about x
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def gt_splats(spec: DemoSpec, origin, half: float, spacing: float, seed: int = 7) -> dict:
+    """The ground truth as flat splats (a perfect model, for checking what renders a model:
+    the orthophoto, exports) in east-north-up metres at `origin` (a `core.geodesy.Origin`):
+    surface samples every `spacing` metres within `half` of the centre, discs along the surface
+    coloured by the texture. Keys as `merger.ply.write_ply` takes them."""
+    from .geodesy import Origin, enu_from_lla, lla_from_enu
+
+    mesh, vid, _ = build_mesh(spec)
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    tri_n, tri_obj = np.asarray(mesh.triangle_normals), vid[F[:, 0]]
+    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    area = np.where((np.abs(V[F].mean(1)[:, :2]) < half).all(1), area, 0.0)
+    rng = np.random.default_rng(seed)
+    n = int(area.sum() / spacing**2)
+    ti = rng.choice(len(F), n, p=area / area.sum())
+    P = (V[F[ti]] * rng.dirichlet([1, 1, 1], n)[:, :, None]).sum(1)
+    lla = lla_from_enu(P, Origin(*spec.geo_origin))
+    return {
+        "means": enu_from_lla(lla[:, 0], lla[:, 1], lla[:, 2], origin),
+        "quats": _quat_z_to(tri_n[ti]),
+        "scales": np.c_[np.full((n, 2), 0.9 * spacing), np.full(n, 1e-3)],
+        "opacities": np.full(n, 0.95),
+        "colors": texture(P, tri_n[ti], tri_obj[ti], spec.seed),
+    }
+
+
+def gt_ortho(spec: DemoSpec, x0: float, y1: float, gsd: float, width: int, height: int, crs: str, ss: int = 3):
+    """The ground truth seen straight down on a north-up grid of `crs` (pixel (c, r)'s corner at
+    (x0 + c gsd, y1 - r gsd)): (mean colour of `ss` x `ss` rays per pixel [h,w,3], the surface's
+    height in `crs` at each pixel centre [h,w])."""
+    import open3d as o3d
+
+    from .geodesy import Origin, crs_from_lla, enu_from_lla, lla_from_crs, lla_from_enu
+
+    mesh, vid, _ = build_mesh(spec)
+    F = np.asarray(mesh.triangles)
+    tri_n, tri_obj = np.asarray(mesh.triangle_normals), vid[F[:, 0]]
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    o = Origin(*spec.geo_origin)
+
+    def rays_at(dc: float, dr: float) -> np.ndarray:
+        c, r = np.meshgrid(np.arange(width) + dc, np.arange(height) + dr)
+        x, y = x0 + gsd * c.ravel(), y1 - gsd * r.ravel()
+        ends = []
+        for h in (o.height + 200.0, o.height - 100.0):  # the CRS's vertical through the pixel
+            lla = lla_from_crs(np.c_[x, y, np.full(len(x), h)], crs)
+            ends.append(enu_from_lla(lla[:, 0], lla[:, 1], lla[:, 2], o))
+        d = ends[1] - ends[0]
+        return np.c_[ends[0], d / np.linalg.norm(d, axis=1, keepdims=True)].astype(np.float32)
+
+    sub = (np.arange(ss) + 0.5) / ss
+    rgb = sum(shade_rays(rs, rays_at(a, b), tri_n, tri_obj, spec.seed) for a in sub for b in sub) / ss**2
+    rays = rays_at(0.5, 0.5)
+    t = rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    P = rays[:, :3].astype(float) + rays[:, 3:] * t[:, None]
+    z = crs_from_lla(lla_from_enu(P, o), crs)[:, 2]
+    return rgb.reshape(height, width, 3), z.reshape(height, width)

@@ -183,6 +183,10 @@ def validate(
     else:
         for line in g.line().splitlines():
             typer.echo(f"{config}: {line}")
+        if g.checkpoints:  # the surveyor's checkpoint errors: each GCP against a fit without it
+            typer.echo(f"{config}: leave-one-out error of each GCP (fitted without it):")
+            for c in g.checkpoints:
+                typer.echo(f"  {c.name:>12}  {c.horizontal_m:8.3f} m horizontal  {c.vertical_m:8.3f} m vertical")
 
 
 def _georef(config: Path, cfg, scene):
@@ -326,6 +330,16 @@ def _setup_logging(verbose: bool):
     )
 
 
+def _run_georef(run_dir: Path):
+    """The run's georeference, or None (none, or no plan to read it from)."""
+    from planner.plan import load_plan
+
+    try:
+        return load_plan(run_dir).georef
+    except Exception:  # the summary never fails a finished run
+        return None
+
+
 def _summary(out: dict):
     m = out["metrics"]
     rd = Path(out["run_dir"])
@@ -333,6 +347,15 @@ def _summary(out: dict):
     typer.echo(f"merged model    {rd / 'merged' / 'model.pt'}")
     typer.echo(f"Gaussians (PLY) {rd / 'merged' / 'gaussians.ply'}  ({m.get('gaussians')} Gaussians)")
     typer.echo(f"mesh            {rd / 'merged' / 'mesh_clean.ply'}")
+    g = _run_georef(rd)
+    if g is not None:
+        typer.echo(
+            f"frame           east-north-up metres at {g.origin.lat:.6f}, {g.origin.lon:.6f} ({g.source}, "
+            f"{g.rms_m:.2f} m RMS; {rd / 'merged' / 'georef.json'})"
+        )
+        typer.echo(f"orthophoto, DSM giga-orchestrate export {rd} --format ortho  (GeoTIFFs; --crs for a CRS)")
+    else:
+        typer.echo("frame           the SfM model's (no georeference: scene.georef, scene.gcps)")
     typer.echo(f"dashboard       {rd / 'run.rrd'}  (giga-orchestrate view {rd})")
     if m.get("psnr") is not None:
         typer.echo(

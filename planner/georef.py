@@ -199,19 +199,8 @@ def fit_gps(
     if off > WARN_RMS_M:
         bad = f"the GPS residual is {off:.1f} m RMS: outputs are placed on the map only that well"
         warn = bad if warn is None else f"{warn}; {bad}"
-    s, R, t = choice
-    return Georef(
-        origin=OriginModel(lat=origin.lat, lon=origin.lon, height=origin.height),
-        sfm_to_world=SimModel(scale=s, rotation=np.asarray(R).tolist(), translation=np.asarray(t).tolist()),
-        rms_m=rms,
-        rms_horizontal_m=h,
-        rms_vertical_m=v,
-        source="gps",
-        used=int(inl.sum()),
-        of=n_fix,
-        up=up,
-        heights=heights,
-        warning=warn,
+    return _georef(
+        origin, choice, (rms, h, v), source="gps", used=int(inl.sum()), of=n_fix, up=up, heights=heights, warning=warn
     )
 
 
@@ -284,21 +273,24 @@ def fit_gcps(scene, path: Path) -> Georef:
     warn = (
         f"the GCP residual is {rms:.2f} m RMS: check the points' pixels and coordinates" if rms > WARN_RMS_M else None
     )
+    return _georef(
+        origin, sim, (rms, h, v), source="gcp", used=len(kept), of=len(gcps), up="gcp", heights="gcp", crs=crs,
+        checkpoints=checks, warning=warn,
+    )  # fmt: skip
+
+
+def _georef(origin: Origin, sim, residuals: tuple[float, float, float], **fields) -> Georef:
+    """A Georef of the similarity `sim` (s, R, t) to ENU at `origin` with its residual RMS
+    (all, horizontal, vertical) and the rest of `fields`."""
     s, R, t = sim
+    rms, h, v = residuals
     return Georef(
         origin=OriginModel(lat=origin.lat, lon=origin.lon, height=origin.height),
         sfm_to_world=SimModel(scale=s, rotation=np.asarray(R).tolist(), translation=np.asarray(t).tolist()),
         rms_m=rms,
         rms_horizontal_m=h,
         rms_vertical_m=v,
-        source="gcp",
-        used=len(kept),
-        of=len(gcps),
-        up="gcp",
-        heights="gcp",
-        crs=crs,
-        checkpoints=checks,
-        warning=warn,
+        **fields,
     )
 
 

@@ -263,6 +263,12 @@ def test_a_gcp_with_a_wrong_pixel_shows_in_its_leave_one_out_error(demo_scene_di
     g = fit_gcps(sc, tmp_path / "gcp_list.txt")
     worst = max(g.checkpoints, key=lambda c: np.hypot(c.horizontal_m, c.vertical_m))
     assert worst.name == gcps[2].name and np.hypot(worst.horizontal_m, worst.vertical_m) > 0.1
+    # validate lists each GCP's checkpoint error: the moved one stands out
+    scene = {"colmap": str(demo_scene_dir / "sparse/0"), "images": str(demo_scene_dir / "images")}
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump({"scene": {**scene, "gcps": str(tmp_path / "gcp_list.txt")}}))
+    r = runner.invoke(app, ["validate", str(tmp_path / "s.yaml"), "--no-decode"])
+    rows = {l.split()[0]: float(l.split()[1]) for l in r.output.splitlines() if l.startswith("  ")}
+    assert r.exit_code == 0 and len(rows) == 8 and max(rows, key=rows.get) == gcps[2].name, r.output
 
 
 # --- Brighton Beach: real GPS --------------------------------------------------------------

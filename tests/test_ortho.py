@@ -117,86 +117,6 @@ def test_orthographic_planar_depth_recovers_a_slope_exactly():
 # --- the demo scene, end to end through `export --format ortho` -----------------------------
 
 
-def _quat_z_to(n: np.ndarray) -> np.ndarray:
-    """wxyz quaternions turning +z onto the unit normals `n` [N,3]."""
-    z = np.array([0.0, 0, 1])
-    w = 1 + n @ z
-    xyz = np.cross(np.broadcast_to(z, n.shape), n)
-    q = np.c_[w, xyz]
-    flip = w < 1e-9
-    q[flip] = [0, 1, 0, 0]
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
-def oracle_splats(spec, origin, half: float, spacing: float) -> dict:
-    """The demo's ground truth as flat splats in the georeference's ENU frame (`origin`): surface
-    samples within `half` metres of the centre, discs along the surface, the texture's colour."""
-    from core.demo_scene import build_mesh, texture
-    from core.geodesy import Origin, enu_from_lla, lla_from_enu
-
-    mesh, vid, _ = build_mesh(spec)
-    V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
-    tri_n, tri_obj = np.asarray(mesh.triangle_normals), vid[F[:, 0]]
-    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
-    cen = V[F].mean(1)
-    area = np.where((np.abs(cen[:, :2]) < half).all(1), area, 0.0)
-    rng = np.random.default_rng(7)
-    n = int(area.sum() / spacing**2)
-    ti = rng.choice(len(F), n, p=area / area.sum())
-    P = (V[F[ti]] * rng.dirichlet([1, 1, 1], n)[:, :, None]).sum(1)
-    col = texture(P, tri_n[ti], tri_obj[ti], spec.seed)
-    lla = lla_from_enu(P, Origin(*spec.geo_origin))
-    E = enu_from_lla(lla[:, 0], lla[:, 1], lla[:, 2], origin)
-    return {
-        "means": E,
-        "quats": _quat_z_to(tri_n[ti]),
-        "scales": np.c_[np.full((n, 2), 0.9 * spacing), np.full(n, 1e-3)],
-        "opacities": np.full(n, 0.95),
-        "colors": col,
-    }
-
-
-def ground_truth_ortho(spec, transform, crs: str, width: int, height: int, ss: int = 3):
-    """The demo mesh ray-cast straight down at every pixel of the raster (`ss` x `ss` rays each):
-    (mean colour [h,w,3], height at the pixel centre [h,w] in the raster's heights)."""
-    import open3d as o3d
-
-    from core.demo_scene import build_mesh, shade_rays
-    from core.geodesy import Origin, crs_from_lla, enu_from_lla, lla_from_crs, lla_from_enu
-
-    mesh, vid, _ = build_mesh(spec)
-    F = np.asarray(mesh.triangles)
-    rs = o3d.t.geometry.RaycastingScene()
-    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-    o = Origin(*spec.geo_origin)
-
-    def cast(cols, rows):
-        x = transform.c + transform.a * cols.ravel()  # north up: no rotation terms
-        y = transform.f + transform.e * rows.ravel()
-        ends = []
-        for h in (o.height + 200.0, o.height - 100.0):
-            lla = lla_from_crs(np.c_[x, y, np.full(len(x), h)], crs)
-            ends.append(enu_from_lla(lla[:, 0], lla[:, 1], lla[:, 2], o))
-        d = ends[1] - ends[0]
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        rays = np.c_[ends[0], d].astype(np.float32)
-        return rays, shade_rays(rs, rays, np.asarray(mesh.triangle_normals), vid[F[:, 0]], spec.seed)
-
-    sub = (np.arange(ss) + 0.5) / ss
-    acc = np.zeros((height * width, 3))
-    for a in sub:
-        for b in sub:
-            c, r = np.meshgrid(np.arange(width) + a, np.arange(height) + b)
-            acc += cast(c, r)[1]
-    c, r = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    rays, _ = cast(c, r)
-    t = rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    P = rays[:, :3] + rays[:, 3:] * t[:, None]
-    lla = lla_from_enu(P.astype(float), o)
-    z = crs_from_lla(lla, crs)[:, 2]
-    return (acc / ss**2).reshape(height, width, 3), z.reshape(height, width)
-
-
 @pytest.fixture(scope="module")
 def oracle_run(tiny_scene, tmp_path_factory):
     """A GCP-georeferenced plan of the tiny demo scene whose merged/gaussians.ply is the exact
@@ -204,7 +124,7 @@ def oracle_run(tiny_scene, tmp_path_factory):
     from conftest import TINY
 
     from core.config import load_config
-    from core.demo_scene import DemoSpec
+    from core.demo_scene import DemoSpec, gt_splats
     from core.scene import scene_from_config
     from merger.ply import write_ply
     from orchestrator.stages import stage_plan
@@ -214,7 +134,7 @@ def oracle_run(tiny_scene, tmp_path_factory):
     cfg = load_config(cfgp)
     plan = stage_plan(cfg, scene_from_config(cfg), cfg.output, quiet=True)
     assert plan.georef is not None and plan.georef.source == "gcp"
-    g = oracle_splats(DemoSpec(**TINY), plan.georef.origin_, half=34.0, spacing=0.3)
+    g = gt_splats(DemoSpec(**TINY), plan.georef.origin_, half=34.0, spacing=0.3)
     (cfg.output / "merged").mkdir(parents=True)
     write_ply(cfg.output / "merged" / "gaussians.ply", g)
     return cfgp, cfg.output, plan
@@ -224,7 +144,7 @@ def test_demo_orthophoto_and_dsm_match_the_ground_truth_seen_straight_down(oracl
     import rasterio
     from conftest import TINY
 
-    from core.demo_scene import DemoSpec
+    from core.demo_scene import DemoSpec, gt_ortho
 
     cfgp, run, plan = oracle_run
     r = runner.invoke(app, ["export", str(run), "--format", "ortho", "--gsd", "0.5", "--config", str(cfgp), "-q"])
@@ -237,7 +157,7 @@ def test_demo_orthophoto_and_dsm_match_the_ground_truth_seen_straight_down(oracl
         assert o.count == 4 and o.dtypes[0] == "uint8" and d.dtypes[0] == "float32" and d.nodata == -9999
         assert o.width >= 100 and (o.width, o.height) == (d.width, d.height) and o.transform == d.transform
         rgba, dsm, tf, w, h = o.read(), d.read(1), o.transform, o.width, o.height
-    gt_rgb, gt_z = ground_truth_ortho(DemoSpec(**TINY), tf, "EPSG:32634", w, h)
+    gt_rgb, gt_z = gt_ortho(DemoSpec(**TINY), tf.c, tf.f, tf.a, w, h, "EPSG:32634")
     # where the oracle covers (its splats reach 34 m from the centre), the picture and heights
     # are the ground truth's
     a = rgba[3] / 255.0

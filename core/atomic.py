@@ -26,6 +26,17 @@ def fsync_path(path: str | os.PathLike) -> None:
         os.close(fd)
 
 
+def _umask() -> int:
+    m = os.umask(0)
+    os.umask(m)
+    return m
+
+
+# temp files are made private (0600, 0700); what is renamed into place gets the permissions a
+# plain open() would give it, so outputs are readable by whoever the user's umask lets read them
+_UMASK = _umask()
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike, durable: bool = True, keep_previous: str | None = None) -> Iterator[Path]:
     """Yield a temp path in the same folder; rename it onto `path` only if the block succeeds.
@@ -34,6 +45,7 @@ def atomic_path(path: str | os.PathLike, durable: bool = True, keep_previous: st
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TMP_SUFFIX, dir=path.parent)
+    os.fchmod(fd, 0o666 & ~_UMASK)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -118,6 +130,7 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    os.chmod(tmp, 0o777 & ~_UMASK)
     try:
         yield tmp
         for dirpath, _, filenames in os.walk(tmp):  # durable before it becomes visible

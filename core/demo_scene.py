@@ -36,6 +36,19 @@ class DemoSpec:
     geo_origin: tuple[float, float, float] = (50.0614, 19.9366, 250.0)
     gcp_crs: str = "EPSG:2180"
     n_gcps: int = 8
+    # the district's shape (the defaults are the demo's; `CITY` is a second scene unlike it)
+    building_heights: tuple[float, float] = (3.0, 12.0)
+    street: float = 2.0  # the least gap between two buildings (m)
+    slope: tuple[float, float] = (0.0, 0.0)  # the ground's gradient dz/dx, dz/dy
+
+
+# a second synthetic scene the defaults were not tuned on (issue: mesh accuracy in GSDs): taller
+# buildings on narrower streets, a sloping ground, 640x480 photos (GSD 8 cm)
+CITY = dict(
+    seed=5, extent=40.0, n_buildings=14, altitude=40.0, oblique_radius=34.0, oblique_altitude=30.0,
+    width=640, height=480, focal=500.0, n_points=60000, supersample=1, building_heights=(8.0, 25.0),
+    street=1.0, slope=(0.08, 0.03),
+)  # fmt: skip
 
 
 def _box(lo, hi):
@@ -56,7 +69,7 @@ def build_mesh(spec: DemoSpec):
     n = 56  # ground reaches past every camera's view
     xs = np.linspace(-2.8 * e, 2.8 * e, n + 1)
     X, Y = np.meshgrid(xs, xs)
-    Z = 0.4 * np.sin(X / 6.0) * np.cos(Y / 7.0)  # gentle terrain
+    Z = 0.4 * np.sin(X / 6.0) * np.cos(Y / 7.0) + spec.slope[0] * X + spec.slope[1] * Y  # gentle terrain
     ground.vertices = o3d.utility.Vector3dVector(np.stack([X, Y, Z], -1).reshape(-1, 3))
     tris = []
     for i in range(n):
@@ -72,19 +85,22 @@ def build_mesh(spec: DemoSpec):
         k += 1
         c = rng.uniform(-e * 0.75, e * 0.75, 2)
         sx, sy = rng.uniform(3, 7, 2)
-        if any(np.all(np.abs(c - p) < (np.array([sx, sy]) + s) / 2 + 2) for p, s in placed):
+        if any(np.all(np.abs(c - p) < (np.array([sx, sy]) + s) / 2 + spec.street) for p, s in placed):
             continue
-        h = rng.uniform(3, 12)
+        # on a slope a building stands on its footprint's lowest corner (and reaches below it)
+        z0 = spec.slope[0] * c[0] + spec.slope[1] * c[1]
+        b = z0 - 0.5 - (abs(spec.slope[0]) * sx + abs(spec.slope[1]) * sy) / 2
+        h = rng.uniform(*spec.building_heights) + z0
         shape = len(placed) % 3
         if shape == 0:  # box
-            m = _box([c[0] - sx / 2, c[1] - sy / 2, -0.5], [c[0] + sx / 2, c[1] + sy / 2, h])
+            m = _box([c[0] - sx / 2, c[1] - sy / 2, b], [c[0] + sx / 2, c[1] + sy / 2, h])
         elif shape == 1:  # cylinder tower
             r = min(sx, sy) / 2
-            m = o3d.geometry.TriangleMesh.create_cylinder(r, h + 0.5, resolution=24, split=1)
-            m.translate([c[0], c[1], (h + 0.5) / 2 - 0.5])
+            m = o3d.geometry.TriangleMesh.create_cylinder(r, h - b, resolution=24, split=1)
+            m.translate([c[0], c[1], (h + b) / 2])
         else:  # L-shaped block with two heights
-            m = _box([c[0] - sx / 2, c[1] - sy / 2, -0.5], [c[0] + sx / 2, c[1] - sy / 2 + 2.0, h])
-            m += _box([c[0] - sx / 2, c[1] - sy / 2, -0.5], [c[0] - sx / 2 + 2.0, c[1] + sy / 2, h * 0.6])
+            m = _box([c[0] - sx / 2, c[1] - sy / 2, b], [c[0] + sx / 2, c[1] - sy / 2 + 2.0, h])
+            m += _box([c[0] - sx / 2, c[1] - sy / 2, b], [c[0] - sx / 2 + 2.0, c[1] + sy / 2, z0 + (h - z0) * 0.6])
         placed.append((c, np.array([sx, sy])))
         parts.append(m)
         ids.append(np.full(len(m.vertices), len(placed)))

@@ -96,11 +96,23 @@ def visible_from(mesh, pts: np.ndarray, cams) -> np.ndarray:
     return vis
 
 
+def _prf(d_pg: np.ndarray, d_gp: np.ndarray, t: float) -> tuple:
+    """(precision, recall, F-score) at tolerance `t`; None where a side has no samples."""
+    P = float((d_pg < t).mean()) if len(d_pg) else None
+    R = float((d_gp < t).mean()) if len(d_gp) else None
+    F = (2 * P * R / (P + R) if P + R > 0 else 0.0) if P is not None and R is not None else None
+    return P, R, F
+
+
+GSD_TOLERANCES = (0.25, 0.5, 1.0)  # mesh tolerances in nadir GSDs, as surveys are judged
+
+
 def mesh_metrics(
-    mesh, gt, region_lo: np.ndarray, region_hi: np.ndarray, n: int = 100000, seed: int = 0, cams=None
+    mesh, gt, region_lo: np.ndarray, region_hi: np.ndarray, n: int = 100000, seed: int = 0, cams=None, gsd=None
 ) -> dict:
     """Both meshes in the same frame; GT samples are cropped to the observed region (box) and,
-    given `cams` [(K, viewmat, w, h)], to what the cameras see."""
+    given `cams` [(K, viewmat, w, h)], to what the cameras see; predicted samples to the box.
+    `gsd` (the nadir GSD, same units): precision / recall / F-score also at 0.25, 0.5 and 1 GSD."""
     g, gf = sample_mesh(gt, n * 4, seed, faces=True)
     inside = np.all((g >= region_lo) & (g <= region_hi), 1)
     g, gf = g[inside], gf[inside]
@@ -114,32 +126,35 @@ def mesh_metrics(
     d_gp = _dist_to_mesh(mesh, g)  # recall: GT -> predicted
     extent = float(np.linalg.norm(g.max(0) - g.min(0))) if len(g) else 0.0
     tau = 1.5 * mean_nn_spacing(g) if len(g) > 1 else 0.0
+    med = lambda d: float(np.median(d)) if len(d) and np.isfinite(d).any() else None
     out = {
         "tau": tau,
         "chamfer": float((d_pg.mean() + d_gp.mean()) / 2) if len(p) and len(g) and len(mesh.triangles) else None,
         "n_gt": int(len(g)),
         "n_pred": int(len(p)),
+        # the median distance of the prediction to the GT (accuracy) and of the GT to it (completeness)
+        "accuracy_median": med(d_pg),
+        "completeness_median": med(d_gp),
     }
-    for name, t in (("tau", tau), ("0.5pct", 0.005 * extent), ("1pct", 0.01 * extent)):
-        P = float((d_pg < t).mean()) if len(p) else 0.0
-        R = float((d_gp < t).mean()) if len(g) else 0.0
-        out[f"precision@{name}"], out[f"recall@{name}"] = P, R
-        out[f"fscore@{name}"] = 2 * P * R / (P + R) if P + R > 0 else 0.0
+    levels = [("tau", tau), ("0.5pct", 0.005 * extent), ("1pct", 0.01 * extent)]
+    if gsd is not None:
+        out["gsd"] = float(gsd)
+        levels += [(f"{k:g}gsd", k * gsd) for k in GSD_TOLERANCES]
+    for name, t in levels:
+        P, R, F = _prf(d_pg, d_gp, t)
+        out[f"precision@{name}"], out[f"recall@{name}"] = P or 0.0, R or 0.0
+        out[f"fscore@{name}"] = F or 0.0
         out[f"threshold@{name}"] = t
-    # walls and roofs / ground apart (at tau): recall over the GT samples of the class, precision
-    # over the predicted samples whose nearest GT face is of the class
+    # walls and roofs / ground apart: recall over the GT samples of the class, precision over the
+    # predicted samples whose nearest GT face is of the class
     cls = face_classes(gt)
     g_cls, p_cls = cls[gf], cls[_closest_face(gt, p)] if len(p) else np.zeros(0, np.int64)
     for k, name in ((0, "walls"), (1, "flat")):
         gm, pm = g_cls == k, p_cls == k
-        R = float((d_gp[gm] < tau).mean()) if gm.any() else None
-        P = float((d_pg[pm] < tau).mean()) if pm.any() else None
-        out[f"recall@tau_{name}"], out[f"precision@tau_{name}"] = R, P
-        out[f"fscore@tau_{name}"] = (
-            2 * P * R / (P + R)
-            if P is not None and R is not None and P + R > 0
-            else (0.0 if P is not None and R is not None else None)
-        )
+        for lv, t in [levels[0], *levels[3:]]:
+            P, R, F = _prf(d_pg[pm], d_gp[gm], t)
+            out[f"recall@{lv}_{name}"], out[f"precision@{lv}_{name}"], out[f"fscore@{lv}_{name}"] = R, P, F
+        out[f"accuracy_median_{name}"], out[f"completeness_median_{name}"] = med(d_pg[pm]), med(d_gp[gm])
         out[f"n_gt_{name}"] = int(gm.sum())
     return out
 
@@ -284,8 +299,11 @@ def survey_box(plan, scene) -> tuple[np.ndarray, np.ndarray]:
 
 def gt_mesh_metrics(gt_path: Path, mesh_path: Path, plan, scene) -> dict:
     """`mesh_metrics` of the mesh against the ground truth, in the aligned frame, inside the
-    survey area, over the ground truth some camera sees."""
+    survey area and the ground truth's extent, over the ground truth some camera sees; with
+    tolerances in the survey's nadir GSD (training-frame units)."""
     import open3d as o3d
+
+    from planner.gsd import nadir_gsd
 
     from .mesh import camera_tuples
 
@@ -296,5 +314,11 @@ def gt_mesh_metrics(gt_path: Path, mesh_path: Path, plan, scene) -> dict:
     gt.transform(plan.T)
     mesh.transform(plan.aligned_from_out())  # the mesh is in the outputs' frame
     lo, hi = survey_box(plan, scene)
+    # and to the ground truth's extent: a reconstruction past it is not wrong, only unscored
+    V = np.asarray(gt.vertices)
+    lo, hi = np.maximum(lo, V.min(0)), np.minimum(hi, V.max(0))
     cams = camera_tuples(plan_views(scene, plan, range(len(scene.cameras))))
-    return mesh_metrics(mesh, gt, lo, hi, cams=cams)
+    out = mesh_metrics(mesh, gt, lo, hi, cams=cams, gsd=nadir_gsd(scene, plan))
+    out["crop"] = "the survey area and the ground truth's extent, the ground truth that a camera sees"
+    out["metre"] = plan.metre  # the training frame's units per metre (1 without a georeference)
+    return out

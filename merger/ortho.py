@@ -244,7 +244,7 @@ def write_ortho(
         for tmp in (tmp_o, tmp_d):
             tmp.unlink(missing_ok=True)
     preview = out_dir / "ortho_dsm.jpg"
-    _preview(preview, prev_rgb, prev_h)
+    _preview(preview, prev_rgb, prev_h, "m" if units == "m" else "")
     allh = np.concatenate(hs) if hs else np.zeros(0)
     dz = np.concatenate(dz) if dz else np.zeros(0)
     info = {
@@ -271,8 +271,8 @@ def write_ortho(
     return info
 
 
-def _preview(path: Path, rgba: np.ndarray, height: np.ndarray) -> None:
-    """The orthophoto over white beside the DSM coloured by height (turbo), one JPEG."""
+def _preview(path: Path, rgba: np.ndarray, height: np.ndarray, units: str) -> None:
+    """The orthophoto over white beside the DSM coloured by height (turbo, with its scale), one JPEG."""
     import cv2
 
     from core.atomic import write_bytes
@@ -286,28 +286,20 @@ def _preview(path: Path, rgba: np.ndarray, height: np.ndarray) -> None:
     dsm[~ok] = 255
     gap = np.full((ortho.shape[0], 8, 3), 255, np.uint8)
     pic = np.concatenate([ortho, gap, dsm], 1)
+    # a colour bar under the DSM: its lowest and highest heights (1 and 99 %)
+    W, bw = pic.shape[1], dsm.shape[1]
+    bar = np.full((34, W, 3), 255, np.uint8)
+    ramp = cv2.applyColorMap(np.linspace(0, 255, bw).astype(np.uint8)[None], cv2.COLORMAP_TURBO)[0, :, ::-1]
+    bar[4:14, W - bw :] = ramp[None]
+    for text, x in ((f"{lo:.1f} {units}", W - bw), (f"{hi:.1f} {units}", W - 8 - 9 * len(f"{hi:.1f} {units}"))):
+        cv2.putText(bar, text, (max(0, x), 30), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    pic = np.concatenate([pic, bar], 0)
     ok_, buf = cv2.imencode(".jpg", pic[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 88])
     write_bytes(path, [buf.tobytes()], durable=False)
 
 
 def nadir_gsd(scene, plan) -> float:
-    """The survey's ground sampling distance in the outputs' units (metres with a georeference):
-    the median over the photos looking down of their height above the ground (the SfM points'
-    median height) over their focal length in pixels of the photos as stored."""
-    from planner.align import apply
+    """The survey's nadir GSD in the outputs' units (metres with a georeference)."""
+    from planner.gsd import nadir_gsd as gsd
 
-    pts = apply(plan.T, scene.points)
-    ground = float(np.median(pts[:, 2])) if len(pts) else 0.0
-    up = plan.T[2, :3]
-    gsds = []
-    for c in scene.cameras:
-        if -(c.forward @ up) < np.cos(np.deg2rad(25)):  # oblique: its GSD is no survey's
-            continue
-        h = float(apply(plan.T, c.center[None])[0, 2] - ground)
-        sw = (c.source_size or (c.width, c.height))[0]
-        f = c.K[0, 0] * sw / c.width
-        if h > 0:
-            gsds.append(h / f)
-    if not gsds:
-        raise ValueError("no camera looks down at the ground: the survey has no nadir GSD")
-    return float(np.median(gsds)) / plan.metre
+    return gsd(scene, plan) / plan.metre

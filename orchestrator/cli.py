@@ -380,6 +380,13 @@ def _summary(out: dict):
             f"R {f3(mm.get('recall@tau_walls'))});  roofs + ground F {f3(mm.get('fscore@tau_flat'))} "
             f"(P {f3(mm.get('precision@tau_flat'))}, R {f3(mm.get('recall@tau_flat'))})"
         )
+        if mm.get("gsd") is not None:
+            ks = ("0.25", "0.5", "1")
+            typer.echo(
+                f"  in GSDs       F {' / '.join(f3(mm.get(f'fscore@{k}gsd')) for k in ks)} at {' / '.join(ks)} GSD "
+                f"(GSD {mm['gsd'] / mm.get('metre', 1.0):.3g} m; median accuracy {f3(mm.get('accuracy_median'))}, "
+                f"completeness {f3(mm.get('completeness_median'))}; walls F at 1 GSD {f3(mm.get('fscore@1gsd_walls'))})"
+            )
     typer.echo(f"metrics         {rd / 'metrics.json'}")
 
 

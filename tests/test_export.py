@@ -143,3 +143,60 @@ def test_mesh_metrics_score_walls_and_roofs_apart():
     assert m["recall@tau"] > m["recall@tau_walls"] + 0.5
     full = mesh_metrics(gt, gt, np.array([-19.0, -19, -1]), np.array([19.0, 19, 11]), n=20000)
     assert full["fscore@tau_walls"] > 0.95 and full["fscore@tau_flat"] > 0.95
+
+
+def test_nadir_gsd_is_the_photos_height_over_their_focal(tiny_scene, tmp_path):
+    """The tiny demo's nadir grid flies 28 m over ground near z = 0 with a 50 px focal: 0.56 m,
+    whatever the SfM frame's tilt; obliques are left out; a downscale changes nothing."""
+    from conftest import write_config
+
+    from core.config import load_config
+    from core.scene import scene_from_config
+    from orchestrator.stages import stage_plan
+    from planner.gsd import nadir_gsd
+
+    for down in (1, 2):
+        cfg = load_config(
+            write_config(tmp_path / f"s{down}.yaml", tiny_scene, tmp_path / f"r{down}", scene={"downscale": down})
+        )
+        scene = scene_from_config(cfg)
+        plan = stage_plan(cfg, scene, cfg.output, quiet=True)
+        assert plan.georef is None and abs(nadir_gsd(scene, plan) - 28.0 / 50.0) < 0.02 * 0.56
+
+
+def test_a_mesh_past_the_ground_truth_scores_as_the_mesh_cropped_to_it(tiny_scene, tmp_path):
+    """eval scores the mesh inside the ground truth's extent: a ground truth of 20 x 20 m (a
+    square of ground and a building) against a reconstruction of the same building on 60 x 60 m
+    of ground scores as the reconstruction cropped to the square, not by the share of it
+    that lies inside the square."""
+    import open3d as o3d
+    from conftest import write_config
+
+    from core.config import load_config
+    from core.scene import scene_from_config
+    from merger.evaluate import gt_mesh_metrics, mesh_metrics, survey_box
+    from orchestrator.stages import stage_plan
+    from planner.align import apply
+
+    cfg = load_config(write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run"))
+    scene = scene_from_config(cfg)
+    plan = stage_plan(cfg, scene, cfg.output, quiet=True)
+    c = np.median(apply(plan.T, scene.points), 0)  # the survey's middle, on the ground (aligned frame)
+
+    def site(half: float):
+        m = o3d.geometry.TriangleMesh.create_box(2 * half, 2 * half, 0.01).translate(c + [-half, -half, -0.01])
+        return m + o3d.geometry.TriangleMesh.create_box(4, 4, 6).translate(c + [-2, -2, 0])
+
+    for name, half in (("gt", 10.0), ("past", 30.0), ("cut", 10.0)):
+        o3d.io.write_triangle_mesh(str(tmp_path / f"{name}.ply"), site(half).transform(np.linalg.inv(plan.T)))
+    past = gt_mesh_metrics(tmp_path / "gt.ply", tmp_path / "past.ply", plan, scene)
+    cut = gt_mesh_metrics(tmp_path / "gt.ply", tmp_path / "cut.ply", plan, scene)
+    for k in ("tau", "1gsd", "0.5gsd", "0.25gsd"):
+        for m in ("precision", "recall", "fscore"):
+            assert abs(past[f"{m}@{k}"] - cut[f"{m}@{k}"]) < 0.02, (m, k, past[f"{m}@{k}"], cut[f"{m}@{k}"])
+    assert past["fscore@0.5gsd"] > 0.95 and abs(past["gsd"] - 0.56) < 0.02
+    assert past["threshold@0.5gsd"] == 0.5 * past["gsd"]
+    # cropped to the survey area alone, the ground past the square counted against it
+    lo, hi = survey_box(plan, scene)
+    uncropped = mesh_metrics(site(30.0), site(10.0), lo, hi)
+    assert uncropped["precision@tau"] < 0.5 < past["precision@tau"], (uncropped["precision@tau"], past["precision@tau"])

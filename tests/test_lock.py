@@ -10,7 +10,7 @@ import time
 
 import browser
 import pytest
-from conftest import write_config
+from conftest import ROOT, write_config
 from typer.testing import CliRunner
 
 from orchestrator.cli import app
@@ -199,3 +199,18 @@ def test_the_printed_url_opens_the_recording_in_a_browser(tmp_path, capsys):
 def _magenta(px) -> float:
     px = px.astype(int)
     return float(((px[..., 2] > 200) & (px[..., 0] > 200) & (px[..., 1] < 80)).mean())
+
+
+def test_atomic_outputs_get_the_umasks_permissions_not_the_temp_files(tmp_path):
+    """A file or folder written atomically is readable as a plain open() would make it (a GIS
+    server or a colleague reads the outputs), not private like the temp name it was built under."""
+    import stat
+
+    code = (
+        "import os, sys; os.umask(0o022); from core.atomic import atomic_dir, write_json; "
+        "write_json(sys.argv[1] + '/a.json', {}); "
+        "d = atomic_dir(sys.argv[1] + '/d'); t = d.__enter__(); (t / 'x').write_text('1'); d.__exit__(None, None, None)"
+    )
+    subprocess.run([sys.executable, "-c", code, str(tmp_path)], check=True, cwd=ROOT)
+    assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o644
+    assert stat.S_IMODE((tmp_path / "d").stat().st_mode) == 0o755

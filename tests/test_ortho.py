@@ -212,3 +212,33 @@ def test_ortho_export_refuses_bad_options_in_one_line(oracle_run):
         r = runner.invoke(app, ["export", str(run), "--format", "ortho", "--config", str(cfgp), "-q", *args])
         assert r.exit_code == 2 and needle in r.output and len(r.output.strip().splitlines()) == 1, r.output
     assert {f: f.stat().st_mtime_ns for f in run.rglob("*") if f.is_file()} == before  # nothing written
+
+
+def test_without_a_georeference_the_orthophoto_is_in_the_aligned_frame_with_a_warning(tiny_scene, tmp_path):
+    import rasterio
+    from conftest import TINY
+
+    from core.config import load_config
+    from core.demo_scene import DemoSpec, gt_splats
+    from core.geodesy import Origin
+    from core.scene import scene_from_config
+    from merger.ply import to_world, write_ply
+    from orchestrator.stages import stage_plan
+
+    cfgp = write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "run")
+    cfg = load_config(cfgp)
+    plan = stage_plan(cfg, scene_from_config(cfg), cfg.output, quiet=True)
+    assert plan.georef is None
+    spec = DemoSpec(**TINY)
+    T = np.array(json.loads((tiny_scene / "demo.json").read_text())["world_from_untilted"])
+    g = to_world(gt_splats(spec, Origin(*spec.geo_origin), 34.0, 0.4), T)  # the SfM model's frame
+    (cfg.output / "merged").mkdir()
+    write_ply(cfg.output / "merged" / "gaussians.ply", g)
+    r = runner.invoke(app, ["export", str(cfg.output), "--format", "ortho", "--config", str(cfgp), "-q"])
+    assert r.exit_code == 0 and "no georeference" in r.output and "no CRS" in r.output, r.output
+    with rasterio.open(cfg.output / "export" / "dsm.tif") as d:
+        assert d.crs is None and abs(d.res[0] - 0.56) < 0.02
+        dsm = d.read(1)
+    info = json.loads((cfg.output / "export" / "ortho.json").read_text())
+    assert info["covered"] > 0.8 and info["dsm_vs_points"]["median_abs"] < 0.05, info
+    assert (dsm != -9999).mean() > 0.8

@@ -253,13 +253,6 @@ def test_bad_photos_and_masks_are_one_line_and_nothing_changes(tmp_path):
     bad(validate(imgs, masks), first.name)
 
 
-def test_zz_the_corpus_count(capsys):
-    """How many bad inputs the corpus ran (docs/operations.md quotes it)."""
-    with capsys.disabled():
-        print(f"\nbad-input corpus: {CASES['n']} cases")
-    assert CASES["n"] > 400
-
-
 def test_bad_gcp_files_are_one_line_naming_the_file_and_line(tiny_scene, tmp_path):
     """gcp_list.txt broken every way a hand-edited one is: each `validate` is one line naming
     the file (and the line, where there is one), exit 2, and nothing on disk changes."""
@@ -296,3 +289,10 @@ def test_bad_gcp_files_are_one_line_naming_the_file_and_line(tiny_scene, tmp_pat
     f.unlink()
     r = runner.invoke(app, ["validate", str(cfg), "--no-decode"])
     assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1 and "gcp_list.txt" in r.output, r.output
+
+
+def test_zz_the_corpus_count(capsys):
+    """How many bad inputs the corpus ran (docs/operations.md quotes it)."""
+    with capsys.disabled():
+        print(f"\nbad-input corpus: {CASES['n']} cases")
+    assert CASES["n"] > 400

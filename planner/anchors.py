@@ -64,11 +64,19 @@ def derive_levels(points, dists, K=None, v0=None, fork=2, base_layer=7, min_voxe
 
 
 def build_anchors(points: np.ndarray, levels: Levels):
-    """-> xyz [A,3] voxel centres, level [A]. Sort-based unique: O(P log P) time, O(P) memory."""
+    """-> xyz [A,3], level [A]: one anchor per occupied voxel of each level, at the centroid of
+    its points (inside the voxel: its key is the voxel's). A voxel centre would put a
+    flat ground's Gaussians up to half a voxel off the surface (their offsets start at zero),
+    the same way all over a level ground. Sort-based unique: O(P log P) time, O(P) memory."""
     xyz, lev = [], []
     for i in range(levels.K):
-        u = np.unique(levels.keys(points, i), axis=0)
-        xyz.append(levels.centres(u, i))
+        u, inv, n = np.unique(levels.keys(points, i), axis=0, return_inverse=True, return_counts=True)
+        inv = inv.reshape(-1)
+        c = np.stack([np.bincount(inv, weights=points[:, d], minlength=len(u)) for d in range(3)], 1) / n[:, None]
+        # kept 1 % of a voxel inside its faces: float32 (training) must find the same voxel
+        v = float(levels.voxel(i))
+        lo = levels.centres(u, i) - 0.49 * v
+        xyz.append(np.clip(c, lo, lo + 0.98 * v))
         lev.append(np.full(len(u), i, np.int8))
     return np.concatenate(xyz), np.concatenate(lev)
 

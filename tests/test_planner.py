@@ -179,3 +179,20 @@ def test_anchor_normals_of_ground_wall_and_corner():
     n = anchor_normals(np.array([[5, 2, 0.0], [2, 5, 2.5], [5, 5, 0.0]]), np.r_[ground, wall])
     assert abs(n[0, 2]) > 0.99 and abs(n[1, 1]) > 0.99  # ground faces up, the wall along y
     assert np.allclose(n[2], 0)  # the corner is not one plane: no prior
+
+
+def test_anchors_sit_at_their_points_centroid_on_a_level_ground():
+    """Points on the plane z = 0.37 (inside voxels whose centres are 0.4 - 0.37 away): every
+    anchor lies on the plane, as its Gaussians will until training moves them; one per voxel."""
+    from planner.anchors import build_anchors, derive_levels
+
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(0, 20, (5000, 2)), np.full(5000, 0.37)]
+    pts[0, 2] = 0.0  # the lattice starts at z = 0
+    lv = derive_levels(pts, np.full(len(pts), 20.0), K=2, v0=0.8)
+    xyz, level = build_anchors(pts[1:], lv)
+    for l in range(lv.K):
+        k = lv.keys(xyz[level == l], l)
+        assert len(np.unique(k, axis=0)) == len(k)
+        assert np.abs(lv.centres(k, l)[:, 2] - 0.37).max() > 0.02  # the centres are off the plane
+    assert np.abs(xyz[:, 2] - 0.37).max() < 1e-9

@@ -203,7 +203,7 @@ def test_densify_grows_on_the_planner_lattice_without_duplicates():
     """Anchors built by the planner from a point cloud whose minimum is off the 0-anchored grid;
     every offset of every anchor pushed to a large gradient: growth at the same level must find
     the planner's own voxels occupied (no near-duplicates), and every anchor, grown or planned,
-    sits on one lattice per level."""
+    sits in one voxel of its level's lattice."""
     from planner.anchors import build_anchors, derive_levels
 
     rng = np.random.default_rng(3)
@@ -232,11 +232,15 @@ def test_densify_grows_on_the_planner_lattice_without_duplicates():
     assert info["grown"] > 0  # the next level's voxels grow
     new_level = m.level[A:]
     assert (new_level >= 1).all()  # nothing new at the parents' own level
+    planned = torch.arange(m.num_anchors) < A
     for l in range(lv.K):
         k = lv.keys(m.xyz[m.level == l].double(), l)
         assert len(torch.unique(k, dim=0)) == len(k), f"duplicate anchors at level {l}"
-        on_grid = lv.centres(k, l).double()
-        assert torch.allclose(on_grid, m.xyz[m.level == l].double(), atol=1e-4), f"off-lattice anchor at level {l}"
+        # planned anchors at their points' centroid, inside their voxel; grown ones at its centre
+        off = m.xyz[m.level == l].double() - lv.centres(k, l).double()
+        mine = planned[m.level == l]
+        assert (off[mine].abs() <= 0.5 * lv.voxel(l) + 1e-4).all(), f"a planned anchor outside its voxel at level {l}"
+        assert torch.allclose(off[~mine], torch.zeros_like(off[~mine]), atol=1e-4), f"off-lattice growth at level {l}"
 
 
 def test_no_anchor_grows_at_a_level_no_camera_renders():

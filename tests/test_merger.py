@@ -44,13 +44,17 @@ def test_merge_is_exact_union_of_core_anchors(trained):
         z = np.load(run / "plan" / b.anchor_file)
         expanded.append({tuple(np.round(x, 4)) for x in z["xyz"]})
     assert expanded[0] & expanded[1], "blocks must share expanded anchors for this test to mean anything"
+    # an anchor is its level and position (a voxel and its child holding the same points share
+    # their centroid)
+    key = lambda x, l: (int(l), *np.round(x, 4))
     want = set()
     for b in plan.blocks:  # every trained anchor (grown ones too) that lies in its own cell
-        xyz = load(run / "blocks" / str(b.id) / "ckpt.pt")["model"]["xyz"].numpy()
+        st = load(run / "blocks" / str(b.id) / "ckpt.pt")["model"]
+        xyz, lev = st["xyz"].numpy(), st["level"].numpy()
         keep = in_cell(xyz[:, :2].astype(np.float64), (tuple(b.bounds.min), tuple(b.bounds.max)))
-        want |= {(b.id, tuple(np.round(x, 4))) for x in xyz[keep]}
+        want |= {(b.id, key(x, l)) for x, l in zip(xyz[keep], lev[keep])}
     merged = merge_blocks(run, cfg, plan)
-    got = [(i, tuple(np.round(x, 4))) for i, m in merged.blocks for x in m.xyz.numpy()]
+    got = [(i, key(x, l)) for i, m in merged.blocks for x, l in zip(m.xyz.numpy(), m.level.numpy())]
     assert len(got) == len(set(got)) == len(want) and set(got) == want
     allxyz = [x for _, x in got]
     assert len(allxyz) == len(set(allxyz))  # no anchor kept by two blocks

@@ -94,19 +94,28 @@ def raster_for(points_xy: np.ndarray, gsd: float, crs: Optional[str], units: str
     return Raster(x0, y1, gsd, max(1, round((x1 - x0) / gsd)), max(1, round((y1 - y0) / gsd)), crs, units)
 
 
+def footprints(s: dict, gsd: float) -> tuple[np.ndarray, np.ndarray]:
+    """(xy in the offset frame [N,2], reach [N]) of every splat: what a tile selects by. Made
+    once per raster and kept in `s` (each tile would otherwise redo it over all splats)."""
+    if s.get("_footprints", (None,))[0] != gsd:
+        from worker.render.rasterize import EPS2D
+
+        # the rasterizer's footprint: 3.33 sigma of the splat blurred by EPS2D pixels^2, whole pixels
+        sig = s["scales"].max(1).values.numpy().astype(np.float64)
+        reach = 3.4 * np.sqrt(sig**2 + EPS2D * gsd**2) + 2 * gsd
+        s["_footprints"] = (gsd, s["means"][:, :2] - s["offset"], reach)
+    return s["_footprints"][1], s["_footprints"][2]
+
+
 def render_tile(s: dict, r: Raster, col: int, row: int, w: int, h: int, device="cpu"):
     """(premultiplied RGB [h,w,3], alpha [h,w], height [h,w] or NODATA) of one tile."""
     from worker.render import rasterize
-    from worker.render.rasterize import EPS2D
 
     gsd = r.gsd
     ox, oy = s["offset"]
     tx0, ty1 = r.x0 + col * gsd - ox, r.y1 - row * gsd - oy  # the tile's top-left, offset frame
     tx1, ty0 = tx0 + w * gsd, ty1 - h * gsd
-    xy = s["means"][:, :2] - s["offset"]
-    # the rasterizer's footprint: 3.33 sigma of the splat blurred by EPS2D pixels^2, whole pixels
-    sig = s["scales"].max(1).values.numpy().astype(np.float64)
-    reach = 3.4 * np.sqrt(sig**2 + EPS2D * gsd**2) + 2 * gsd
+    xy, reach = footprints(s, gsd)
     sel = np.nonzero(
         (xy[:, 0] + reach > tx0) & (xy[:, 0] - reach < tx1) & (xy[:, 1] + reach > ty0) & (xy[:, 1] - reach < ty1)
     )[0]

@@ -17,15 +17,13 @@ def nadir_gsd(scene, plan) -> float:
     pts = apply(plan.T, scene.points)
     ground = float(np.median(pts[:, 2])) if len(pts) else 0.0
     up = plan.T[2, :3] / np.linalg.norm(plan.T[2, :3])
+    heights = apply(plan.T, np.stack([c.center for c in scene.cameras]))[:, 2] - ground
     gsds = []
-    for c in scene.cameras:
-        if -(c.forward @ up) < np.cos(np.deg2rad(NADIR_DEG)):
+    for c, h in zip(scene.cameras, heights):
+        if -(c.forward @ up) < np.cos(np.deg2rad(NADIR_DEG)) or h <= 0:
             continue
-        h = float(apply(plan.T, c.center[None])[0, 2] - ground)
-        sw = (c.source_size or (c.width, c.height))[0]
-        f = c.K[0, 0] * sw / c.width
-        if h > 0:
-            gsds.append(h / f)
+        f = c.K[0, 0] * (c.source_size or (c.width, c.height))[0] / c.width  # pixels as stored
+        gsds.append(float(h) / f)
     if not gsds:
         raise ValueError("no camera looks down at the ground: the survey has no nadir GSD")
     return float(np.median(gsds))

@@ -133,3 +133,21 @@ def local_similarity(origin: Origin, crs: str, span: float = 100.0) -> tuple[flo
     )
     xyz = crs_from_lla(lla_from_enu(enu, origin), crs)
     return umeyama(enu, xyz)
+
+
+def ecef_from_enu(origin: Origin) -> np.ndarray:
+    """4x4: east-north-up metres at `origin` -> WGS84 Earth-centred Earth-fixed metres (the
+    frame 3D Tiles place a tileset in)."""
+    from pyproj import Transformer
+
+    x, y, z = Transformer.from_pipeline(
+        "+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad +step +proj=cart +ellps=WGS84"
+    ).transform(origin.lon, origin.lat, origin.height)
+    la, lo = np.radians(origin.lat), np.radians(origin.lon)
+    east = [-np.sin(lo), np.cos(lo), 0.0]
+    north = [-np.sin(la) * np.cos(lo), -np.sin(la) * np.sin(lo), np.cos(la)]
+    up = [np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo), np.sin(la)]
+    M = np.eye(4)
+    M[:3, :3] = np.array([east, north, up]).T
+    M[:3, 3] = [x, y, z]
+    return M

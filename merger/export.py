@@ -100,6 +100,7 @@ def export_block(
         "scales": dec.scales,
         "opacities": dec.opacities,
         "sh": sh[dec.offset_mask],
+        "level": model.level[idx][:, None].expand(-1, model.n_offsets)[dec.offset_mask],
     }
 
 
@@ -148,7 +149,9 @@ def export_merged(
         export_block(m, cams, level_fn(merged.levels), merged.levels.K, R_world, sh_degree, lod, crop, ridge)
         for _, m in merged.blocks
     ]
-    return {k: torch.cat([p[k] for p in parts]) for k in ("means", "quats", "scales", "opacities", "sh")}
+    g = {k: torch.cat([p[k] for p in parts]) for k in ("means", "quats", "scales", "opacities", "sh", "level")}
+    g["block"] = torch.cat([torch.full_like(p["level"], i) for (i, _), p in zip(merged.blocks, parts)])
+    return g
 
 
 def cameras_of(views) -> list[Camera]:

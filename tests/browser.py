@@ -38,6 +38,7 @@ class Browser:
         os.close(r_in)
         os.close(w_out)
         self.buf, self.n = b"", 0
+        self.events: list[dict] = []  # every event chromium sent (console messages, exceptions)
 
     def call(self, method: str, session: str | None = None, **params) -> dict:
         self.n += 1
@@ -51,6 +52,8 @@ class Browser:
                 self.buf += chunk
             raw, self.buf = self.buf.split(b"\0", 1)
             m = json.loads(raw)
+            if "method" in m:
+                self.events.append(m)
             if m.get("id") == self.n:
                 if "error" in m:
                     raise RuntimeError(f"{method}: {m['error']}")
@@ -60,6 +63,26 @@ class Browser:
         """A new page at `url`; returns its session."""
         target = self.call("Target.createTarget", url=url)["targetId"]
         return self.call("Target.attachToTarget", targetId=target, flatten=True)["sessionId"]
+
+    def evaluate(self, session: str, expr: str, timeout_s: float = 60.0):
+        """The value of a JavaScript expression in the page (awaited when it is a promise)."""
+        r = self.call("Runtime.evaluate", session=session, expression=expr, awaitPromise=True, returnByValue=True,
+                      timeout=int(timeout_s * 1000))
+        if "exceptionDetails" in r:
+            raise RuntimeError(f"{expr}: {r['exceptionDetails'].get('exception', {}).get('description', r)}")
+        return r["result"].get("value")
+
+    def console_errors(self) -> list[str]:
+        """Errors the pages logged or threw (Runtime.enable must have been called on the session)."""
+        out = []
+        for e in self.events:
+            p = e.get("params", {})
+            if e["method"] == "Runtime.consoleAPICalled" and p.get("type") in ("error", "assert"):
+                out.append(" ".join(str(a.get("value", a.get("description", ""))) for a in p.get("args", [])))
+            elif e["method"] == "Runtime.exceptionThrown":
+                d = p.get("exceptionDetails", {})
+                out.append(d.get("exception", {}).get("description") or d.get("text", "exception"))
+        return out
 
     def screenshot(self, session: str) -> np.ndarray:
         """The page as BGR uint8 [H, W, 3]."""

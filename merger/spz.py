@@ -1,0 +1,93 @@
+"""SPZ v2, the Gaussian splat payload of glTF's KHR_gaussian_splatting_compression_spz_2 (the
+form CesiumJS renders splat tiles from). No maintained Python package writes it, so it is packed
+here with numpy and gzip, and the tests read it back with the decoder CesiumJS itself ships
+(`@spz-loader/core`, Niantic's C++ reader compiled to WebAssembly).
+
+The layout (Niantic's `load-spz.cc`, version 2), all of it gzip-compressed: a 16-byte header
+(magic "NGSP", version, point count, SH degree, fractional bits, flags), then per attribute
+for every point: positions as 24-bit fixed point, opacities as uint8 of the sigmoid, DC colour
+as uint8 (scale 0.15 around 0.5), log-scales as uint8 in steps of 1/16 from -10, rotations as
+the x, y, z of the unit quaternion with w >= 0 (uint8), and the higher SH bands as uint8 in
+steps of 1/128, colour channel innermost.
+
+Coordinates are written as given: CesiumJS unpacks SPZ without a change of axes, so the caller
+passes glTF's own frame (y up)."""
+
+from __future__ import annotations
+
+import gzip
+import struct
+
+import numpy as np
+
+MAGIC = 0x5053474E
+VERSION = 2
+COLOR_SCALE = 0.15
+FRACTIONAL_BITS = 12  # 1/4096 of a unit; 24 bits reach +-2048 units from the tile's origin
+MAX_ABS = (1 << 23) / (1 << FRACTIONAL_BITS)
+
+
+def _u8(x: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
+def pack(
+    means: np.ndarray,
+    quats_xyzw: np.ndarray,
+    scales: np.ndarray,
+    opacities: np.ndarray,
+    sh: np.ndarray,
+    antialiased: bool = True,
+) -> bytes:
+    """One SPZ blob. `means` [N,3] within +-MAX_ABS, `quats_xyzw` [N,4] (any norm), `scales`
+    [N,3] linear, `opacities` [N] in 0..1, `sh` [N, (d+1)^2, 3] coefficients (band 0 first)."""
+    means = np.asarray(means, np.float64)
+    n = len(means)
+    if n and np.abs(means).max() >= MAX_ABS:
+        raise ValueError(f"SPZ positions must lie within +-{MAX_ABS:g} of the tile's origin")
+    sh = np.asarray(sh, np.float64).reshape(n, -1, 3)
+    degree = int(round(np.sqrt(sh.shape[1]))) - 1
+    if (degree + 1) ** 2 != sh.shape[1] or not 0 <= degree <= 3:
+        raise ValueError(f"SH with {sh.shape[1]} coefficients per channel is not of degree 0..3")
+    fixed = np.rint(means * (1 << FRACTIONAL_BITS)).astype(np.int64) & 0xFFFFFF
+    pos = np.stack([fixed & 0xFF, (fixed >> 8) & 0xFF, fixed >> 16], -1).astype(np.uint8)  # [N,3,3] LE
+    alpha = _u8(np.clip(np.asarray(opacities, np.float64), 0, 1) * 255.0)
+    color = _u8(sh[:, 0] * (COLOR_SCALE * 255.0) + 0.5 * 255.0)
+    logs = np.log(np.clip(np.asarray(scales, np.float64), 1e-30, None))
+    scale = _u8((logs + 10.0) * 16.0)
+    q = np.asarray(quats_xyzw, np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True).clip(1e-30)
+    q = q * np.where(q[:, 3:] < 0, -1.0, 1.0)
+    rot = _u8(q[:, :3] * 127.5 + 127.5)
+    rest = _u8(sh[:, 1:] * 128.0 + 128.0)  # [N, B-1, 3]: channel innermost
+    flags = 1 if antialiased else 0
+    header = struct.pack("<IIIBBBB", MAGIC, VERSION, n, degree, FRACTIONAL_BITS, flags, 0)
+    body = b"".join(a.tobytes() for a in (pos, alpha, color, scale, rot, rest))
+    return gzip.compress(header + body, compresslevel=6, mtime=0)
+
+
+def unpack(blob: bytes) -> dict:
+    """The inverse of `pack` (for tests and tools; CesiumJS has its own)."""
+    raw = gzip.decompress(blob)
+    magic, version, n, degree, fb, flags, _ = struct.unpack("<IIIBBBB", raw[:16])
+    if magic != MAGIC or version != VERSION:
+        raise ValueError(f"not an SPZ v2 blob (magic {magic:#x}, version {version})")
+    a = np.frombuffer(raw, np.uint8, offset=16)
+    B = (degree + 1) ** 2
+    sizes = [9 * n, n, 3 * n, 3 * n, 3 * n, 3 * (B - 1) * n]
+    parts = np.split(a, np.cumsum(sizes)[:-1])
+    p = parts[0].reshape(n, 3, 3).astype(np.int64)
+    fixed = p[..., 0] | (p[..., 1] << 8) | (p[..., 2] << 16)
+    fixed = np.where(fixed & 0x800000, fixed - (1 << 24), fixed)
+    xyz = parts[4].reshape(n, 3) / 127.5 - 1.0
+    w = np.sqrt(np.clip(1.0 - (xyz**2).sum(1), 0.0, None))
+    dc = (parts[2].reshape(n, 1, 3) / 255.0 - 0.5) / COLOR_SCALE
+    rest = (parts[5].reshape(n, B - 1, 3).astype(np.float64) - 128.0) / 128.0
+    return {
+        "means": fixed / float(1 << fb),
+        "opacities": parts[1] / 255.0,
+        "sh": np.concatenate([dc, rest], 1),
+        "scales": np.exp(parts[3].reshape(n, 3) / 16.0 - 10.0),
+        "quats_xyzw": np.c_[xyz, w],
+        "antialiased": bool(flags & 1),
+    }

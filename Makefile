@@ -4,7 +4,7 @@ PY    := $(VENV)/bin/python
 
 .PHONY: demo test test-fast lint setup bench docs
 
-$(STAMP): pyproject.toml scripts/setup.sh
+$(STAMP): pyproject.toml scripts/setup.sh web/package-lock.json
 	bash scripts/setup.sh
 
 setup: $(STAMP)

@@ -7,7 +7,8 @@ The layout (Niantic's `load-spz.cc`, version 2), all of it gzip-compressed: a 16
 (magic "NGSP", version, point count, SH degree, fractional bits, flags), then per attribute
 for every point: positions as 24-bit fixed point, opacities as uint8 of the sigmoid, DC colour
 as uint8 (scale 0.15 around 0.5), log-scales as uint8 in steps of 1/16 from -10, rotations as
-the x, y, z of the unit quaternion with w >= 0 (uint8), and the higher SH bands as uint8 in
+the x, y, z of the unit quaternion with w >= 0 (uint8; of the four quaternions that give the
+same Gaussian, the one with the largest w, `largest_w`), and the higher SH bands as uint8 in
 steps of 1/128, colour channel innermost.
 
 Coordinates are written as given: CesiumJS unpacks SPZ without a change of axes, so the caller
@@ -29,6 +30,26 @@ MAX_ABS = (1 << 23) / (1 << FRACTIONAL_BITS)
 
 def _u8(x: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
+def largest_w(q_xyzw: np.ndarray) -> np.ndarray:
+    """Unit quaternions of the same Gaussians with the largest w, w >= 0. SPZ v2 stores x, y, z in
+    8 bits and recomputes w, which loses degrees as w nears 0; but a Gaussian turned 180 degrees
+    about one of its own axes is the same Gaussian (q times i, j or k: a signed permutation of
+    q's components), so one of the four has |w| >= 1/2."""
+    q = q_xyzw / np.linalg.norm(q_xyzw, axis=1, keepdims=True).clip(1e-30)
+    x, y, z, w = q.T
+    cand = np.stack(
+        [
+            np.stack([x, y, z, w], -1),
+            np.stack([w, z, -y, -x], -1),  # q * i
+            np.stack([-z, w, x, -y], -1),  # q * j
+            np.stack([y, -x, w, -z], -1),  # q * k
+        ]
+    )  # [4, N, 4] as x y z w
+    pick = np.abs(cand[..., 3]).argmax(0)
+    out = cand[pick, np.arange(len(q))]
+    return out * np.where(out[:, 3:] < 0, -1.0, 1.0)
 
 
 def pack(
@@ -55,9 +76,7 @@ def pack(
     color = _u8(sh[:, 0] * (COLOR_SCALE * 255.0) + 0.5 * 255.0)
     logs = np.log(np.clip(np.asarray(scales, np.float64), 1e-30, None))
     scale = _u8((logs + 10.0) * 16.0)
-    q = np.asarray(quats_xyzw, np.float64)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True).clip(1e-30)
-    q = q * np.where(q[:, 3:] < 0, -1.0, 1.0)
+    q = largest_w(np.asarray(quats_xyzw, np.float64))
     rot = _u8(q[:, :3] * 127.5 + 127.5)
     rest = _u8(sh[:, 1:] * 128.0 + 128.0)  # [N, B-1, 3]: channel innermost
     flags = 1 if antialiased else 0

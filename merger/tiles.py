@@ -68,12 +68,11 @@ def splat_glb(g: dict, idx: np.ndarray, center: np.ndarray) -> bytes:
     """The glb of the splats `idx` of `g` (tileset frame, `quats` w x y z, linear scales and
     opacities), positions relative to `center`."""
     import pygltflib as gl
+    import torch
 
     from worker.render import quat_to_rotmat
 
     from .ply import _rotmat_to_quat
-
-    import torch
 
     C = GLTF_FROM_TILE
     p = (g["means"][idx] - center) @ C.T
@@ -249,12 +248,14 @@ def write_tileset(
     cap: int = CAP,
     progress: Optional[Callable[[int], None]] = None,
     sidecar: Optional[dict] = None,
+    then: Optional[Callable[[Path], dict]] = None,
 ) -> dict:
     """Writes `out/tileset.json` and `out/tiles/*.glb`. `g`: splats in the tileset frame (x east,
     y north, z up), `xy` their ground-plane coordinates in the plan's frame, `level` and `cell`
     per splat, `cells` the plan's cell rectangles there ((x0, y0), (x1, y1), None for open),
     `errors` per level (`level_errors`), `ecef` the root transform; `sidecar`: JSON files to
-    write beside tileset.json (name -> object). Returns a summary."""
+    write beside tileset.json (name -> object); `then(folder)`: more to write into the folder
+    before it is swapped in (its dict joins the summary). Returns a summary."""
     from core.atomic import atomic_dir
 
     with atomic_dir(out) as tmp:
@@ -262,17 +263,14 @@ def write_tileset(
         if progress is not None:
             tiler.on_tile = progress
         kids = []
-        for c, ((x0, y0), (x1, y1)) in enumerate(cells):
+        for c in range(len(cells)):
             sel = np.nonzero(cell == c)[0]
             if len(sel) == 0:
                 continue
-            sx, sy = xy[sel, 0], xy[sel, 1]
-            rect = (
-                sx.min() if x0 is None else max(x0, sx.min()),
-                sy.min() if y0 is None else max(y0, sy.min()),
-                sx.max() if x1 is None else min(x1, sx.max()),
-                sy.max() if y1 is None else min(y1, sy.max()),
-            )
+            # the quadtree over what the cell holds: a Gaussian of an anchor near the cell's edge
+            # may lie past it
+            (x0, y0), (x1, y1) = xy[sel].min(0), xy[sel].max(0)
+            rect = (x0, y0, x1, y1)
             t = tiler.build(sel, rect, 0, f"c{c}_")
             if t is not None:
                 kids.append(t)
@@ -294,7 +292,8 @@ def write_tileset(
         (tmp / "tileset.json").write_text(json.dumps(tileset, indent=1))
         for name, obj in (sidecar or {}).items():
             (tmp / name).write_text(json.dumps(obj, indent=1))
-        return {"tiles": tiler.written, "splats": int(len(level)), "levels": int(tiler.K)}
+        more = then(tmp) if then is not None else {}
+    return {"tiles": tiler.written, "splats": int(len(level)), "levels": int(tiler.K), **more}
 
 
 def json_matrix(m: list) -> np.ndarray:
@@ -411,12 +410,19 @@ def overview(g: dict, sel: np.ndarray, width: int = 1280, height: int = 720) -> 
     right /= np.linalg.norm(right)
     fx = width / (2 * math.tan(math.radians(30)))
     K = [[fx, 0, width / 2], [0, fx, height / 2], [0, 0, 1]]
-    return {"center": pos.tolist(), "forward": f.tolist(), "up": np.cross(right, f).tolist(),
-            "width": width, "height": height, "K": K}
+    return {
+        "center": pos.tolist(),
+        "forward": f.tolist(),
+        "up": np.cross(right, f).tolist(),
+        "width": width,
+        "height": height,
+        "K": K,
+    }
 
 
-def export_run(run_dir: Path, cfg, scene, plan, out: Path, sh_degree: int = 3, cap: int = CAP, progress=None,
-               device="cpu") -> dict:
+def export_run(
+    run_dir: Path, cfg, scene, plan, out: Path, sh_degree: int = 3, cap: int = CAP, progress=None, device="cpu"
+) -> dict:
     """`export --format 3dtiles`: the run's merged model (merged/model.pt, every level of detail;
     else merged/gaussians.ply) as a tileset in `out`, with `viewer.json` (poses for `view --tiles`)."""
     from core.similarity import decompose
@@ -449,6 +455,7 @@ def export_run(run_dir: Path, cfg, scene, plan, out: Path, sh_degree: int = 3, c
         sel = np.nonzero(cell == i)[0]
         if len(sel):
             blocks.append({"id": b.id, "photos": len(b.cameras), "view": overview(g, sel)})
+    mesh = run_dir / "merged" / "mesh_clean.ply"  # in the outputs' frame; without a georeference the
     meta = {
         "title": f"{run_dir.name}: {len(level):,} Gaussians",
         "note": ("" if georef else "not georeferenced: placed at lat 0, lon 0 in SfM units; ") + f"from {source}",
@@ -458,7 +465,173 @@ def export_run(run_dir: Path, cfg, scene, plan, out: Path, sh_degree: int = 3, c
         "near": float(max(1e-3 * np.linalg.norm(hi - lo), 1e-3)),
         "cameras": camera_poses(scene, plan, range(len(scene.cameras))),
         "blocks": blocks,
+        "mesh": mesh.is_file(),
     }
-    info = write_tileset(out, g, xy, level, cell, [((b.bounds.min[0], b.bounds.min[1]), (b.bounds.max[0],
-                         b.bounds.max[1])) for b in plan.blocks], errors, ecef, cap, progress, {"viewer.json": meta})
+    cells = [((b.bounds.min[0], b.bounds.min[1]), (b.bounds.max[0], b.bounds.max[1])) for b in plan.blocks]
+    to_tile = np.eye(4) if georef else plan.aligned_from_out()  # tileset's is the aligned one
+    xy_from_tile = plan.aligned_from_out() if georef else np.eye(4)
+    info = write_tileset(
+        out,
+        g,
+        xy,
+        level,
+        cell,
+        cells,
+        errors,
+        ecef,
+        cap,
+        progress,
+        {"viewer.json": meta},
+        then=lambda tmp: (
+            {"mesh": write_mesh_tileset(tmp / "mesh", mesh, to_tile, xy_from_tile, cells, ecef)}
+            if mesh.is_file()
+            else {}
+        ),
+    )
     return {**info, "source": source, "georeferenced": georef, "origin": lla, "errors": errors}
+
+
+# --- the TSDF mesh, as plain glTF triangles --------------------------------------------------------
+
+
+def mesh_glb(V: np.ndarray, F: np.ndarray, colors: Optional[np.ndarray], center: np.ndarray) -> bytes:
+    """Triangles (tileset frame, positions relative to `center`) as an unlit glb with vertex
+    colours (KHR_materials_unlit: the colours are the fused photos', lighting is in them)."""
+    import pygltflib as gl
+
+    p = ((V - center) @ GLTF_FROM_TILE.T).astype(np.float32)
+    idx = np.ascontiguousarray(F, dtype=np.uint32)
+    parts = [p.tobytes(), idx.tobytes()]
+    attrs = {"POSITION": 0}
+    acc = [
+        gl.Accessor(
+            bufferView=0,
+            componentType=gl.FLOAT,
+            count=len(p),
+            type=gl.VEC3,
+            min=p.min(0).tolist(),
+            max=p.max(0).tolist(),
+        ),
+        gl.Accessor(bufferView=1, componentType=gl.UNSIGNED_INT, count=idx.size, type=gl.SCALAR),
+    ]
+    if colors is not None:
+        c = np.clip(np.rint(np.asarray(colors) * 255), 0, 255).astype(np.uint8)
+        parts.append(np.c_[c, np.full(len(c), 255, np.uint8)].tobytes())  # VEC4: 4-byte aligned
+        attrs["COLOR_0"] = 2
+        acc.append(
+            gl.Accessor(bufferView=2, componentType=gl.UNSIGNED_BYTE, normalized=True, count=len(c), type=gl.VEC4)
+        )
+    views, blob = [], b""
+    targets = [gl.ARRAY_BUFFER, gl.ELEMENT_ARRAY_BUFFER, gl.ARRAY_BUFFER]
+    for k, b in enumerate(parts):
+        views.append(gl.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(b), target=targets[k]))
+        blob += b + b"\0" * (-len(b) % 4)
+    gltf = gl.GLTF2(
+        asset=gl.Asset(version="2.0", generator="giga-orchestrate"),
+        extensionsUsed=["KHR_materials_unlit"],
+        scene=0,
+        scenes=[gl.Scene(nodes=[0])],
+        nodes=[gl.Node(mesh=0)],
+        meshes=[gl.Mesh(primitives=[gl.Primitive(attributes=gl.Attributes(**attrs), indices=1, material=0)])],
+        materials=[
+            gl.Material(
+                pbrMetallicRoughness=gl.PbrMetallicRoughness(metallicFactor=0.0),
+                doubleSided=True,
+                extensions={"KHR_materials_unlit": {}},
+            )
+        ],
+        accessors=acc,
+        bufferViews=views,
+        buffers=[gl.Buffer(byteLength=len(blob))],
+    )
+    gltf.set_binary_blob(blob)
+    return b"".join(gltf.save_to_bytes())
+
+
+def write_mesh_tileset(
+    out: Path, mesh_ply: Path, to_tile: np.ndarray, xy_from_tile: np.ndarray, cells: list, ecef: np.ndarray
+) -> int:
+    """`out/tileset.json` and one glb per plan cell of the mesh in `mesh_ply` (`to_tile`: its
+    frame to the tileset's; `xy_from_tile`: the tileset frame to the plan's, where the cells
+    are). Returns the number of triangles."""
+    import open3d as o3d
+
+    from core.atomic import atomic_dir
+    from planner.cells import in_cell
+
+    m = o3d.io.read_triangle_mesh(str(mesh_ply))
+    V = np.asarray(m.vertices) @ to_tile[:3, :3].T + to_tile[:3, 3]
+    F = np.asarray(m.triangles)
+    col = np.asarray(m.vertex_colors) if m.has_vertex_colors() else None
+    if len(F) == 0:
+        return 0
+    cen = V[F].mean(1)
+    xy = (cen @ xy_from_tile[:3, :3].T + xy_from_tile[:3, 3])[:, :2]
+    with atomic_dir(out) as tmp:
+        kids = []
+        left = np.ones(len(F), bool)
+        for c, rect in enumerate(cells):
+            sel = left & in_cell(xy, rect)
+            if c == len(cells) - 1:
+                sel = left.copy()
+            left &= ~sel
+            if not sel.any():
+                continue
+            f = F[sel]
+            used, inv = np.unique(f.ravel(), return_inverse=True)
+            v = V[used]
+            lo, hi = v.min(0), v.max(0)
+            center = np.round(0.5 * (lo + hi), 3)
+            uri = f"mesh_c{c}.glb"
+            (tmp / uri).write_bytes(mesh_glb(v, inv.reshape(-1, 3), None if col is None else col[used], center))
+            kids.append(Tile(lo, hi, center, 0.0, uri, int(sel.sum())))
+        root = Tiler._join(None, kids, 0.0, -1)
+        tree = root.to_json(np.zeros(3))
+        tree["transform"] = (ecef @ json_matrix(tree["transform"])).T.ravel().tolist()
+        ext = float(np.linalg.norm(root.hi - root.lo))
+        tree["geometricError"] = ext / 10
+        tree["refine"] = "REPLACE"
+        ts = {"asset": {"version": "1.1", "generator": "giga-orchestrate"}, "geometricError": ext, "root": tree}
+        (tmp / "tileset.json").write_text(json.dumps(ts, indent=1))
+    return int(len(F))
+
+
+def read_tiles(folder: Path) -> dict:
+    """Every Gaussian of a tileset written by `write_tileset`, back in the tileset frame (through
+    each tile's transform below the root): means, quats (w x y z), scales, opacities, sh: what a
+    viewer of the tiles draws with every tile loaded (for checks and tools)."""
+    import pygltflib as gl
+
+    ts = json.loads((folder / "tileset.json").read_text())
+    meta = folder / "viewer.json"  # the tileset frame's own place (the root's adds an offset)
+    root = np.asarray(json.loads(meta.read_text())["transform"]).reshape(4, 4).T if meta.is_file() else None
+    root = json_matrix(ts["root"]["transform"]) if root is None else root
+    parts = []
+    for t, T in walk(ts):
+        if "content" not in t:
+            continue
+        glb = gl.GLTF2.load_binary(folder / t["content"]["uri"])
+        ext = glb.meshes[0].primitives[0].extensions["KHR_gaussian_splatting"]["extensions"]
+        view = glb.bufferViews[ext["KHR_gaussian_splatting_compression_spz_2"]["bufferView"]]
+        blob = glb.binary_blob()[view.byteOffset or 0 : (view.byteOffset or 0) + view.byteLength]
+        s = spz.unpack(blob)
+        local = np.linalg.inv(root) @ T  # the tile's frame in the tileset's (a translation)
+        C = GLTF_FROM_TILE
+        q = s["quats_xyzw"][:, [3, 0, 1, 2]]
+        import torch
+
+        from worker.render import quat_to_rotmat
+
+        from .ply import _rotmat_to_quat
+
+        R = quat_to_rotmat(torch.as_tensor(q)).numpy()
+        parts.append(
+            {
+                "means": s["means"] @ C + local[:3, 3],  # C is orthogonal: C^T p, as rows
+                "quats": _rotmat_to_quat(C.T @ R),
+                "scales": s["scales"],
+                "opacities": s["opacities"],
+                "sh": rotate_sh(s["sh"], C.T),
+            }
+        )
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}

@@ -615,7 +615,9 @@ def export(
         "ply",
         "--format",
         help="ply: the Gaussians as a 3DGS PLY (with --crs also the meshes); ortho: the orthophoto "
-        "ortho.tif and the elevation model dsm.tif (Cloud-Optimised GeoTIFFs) rendered straight down",
+        "ortho.tif and the elevation model dsm.tif (Cloud-Optimised GeoTIFFs) rendered straight down; "
+        "3dtiles: a 3D Tiles 1.1 tileset of the Gaussians with level of detail (and of the mesh) for CesiumJS "
+        "and other 3D Tiles viewers (see `view --tiles`)",
     ),
     sh_degree: int = typer.Option(
         3, "--sh-degree", min=0, max=3, help="SH degree of the view-dependent colour (0 = one colour per splat)"
@@ -642,10 +644,14 @@ def export(
     gsd: Optional[float] = typer.Option(
         None, "--gsd", help="--format ortho: pixel size in metres (default: the photos' nadir GSD)"
     ),
+    tile_size: int = typer.Option(
+        100_000, "--tile-size", min=1000, help="--format 3dtiles: Gaussians per tile before a level splits in four"
+    ),
     out: Optional[Path] = typer.Option(
         None,
         "--out",
-        help="PLY to write (default RUN_DIR/export/gaussians.ply); with --format ortho a folder (default RUN_DIR/export)",
+        help="PLY to write (default RUN_DIR/export/gaussians.ply); with --format ortho a folder (default "
+        "RUN_DIR/export), with --format 3dtiles the tileset's folder (default RUN_DIR/export/3dtiles)",
     ),
     config: Optional[Path] = typer.Option(None, help="scene YAML (default: the one the run used)"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
@@ -660,12 +666,17 @@ def export(
 
     --format ortho: merged/gaussians.ply rendered straight down, tile by tile, into ortho.tif
     (RGB + alpha) and dsm.tif (heights in metres, nodata where nothing covers), georeferenced in
-    --crs, and a preview picture of both."""
+    --crs, and a preview picture of both.
+
+    --format 3dtiles: tileset.json and one glb per tile (KHR_gaussian_splatting, SPZ-compressed):
+    one subtree per plan cell, coarse anchor levels in the parent tiles, finer levels in their
+    children, on the globe at the georeference's origin; mesh/tileset.json holds the TSDF mesh.
+    `giga-orchestrate view RUN --tiles` opens it in CesiumJS; docs/tiles.md for other viewers."""
     from merger.merge import MergeError
     from planner.plan import load_plan
 
-    if fmt not in ("ply", "ortho"):
-        _fail(f"--format: expected ply or ortho, got {fmt!r}")
+    if fmt not in ("ply", "ortho", "3dtiles"):
+        _fail(f"--format: expected ply, ortho or 3dtiles, got {fmt!r}")
     if lod not in ("auto", "finest"):
         _fail(f"--lod: expected auto or finest, got {lod!r}")
     if crop is not None and not (crop[0] < crop[2] and crop[1] < crop[3]):
@@ -679,6 +690,8 @@ def export(
     try:
         if fmt == "ortho":
             _export_ortho(run_dir, cfg, scene, plan, gsd, crs, out, quiet)
+        elif fmt == "3dtiles":
+            _export_tiles(run_dir, cfg, scene, plan, sh_degree, tile_size, out, quiet)
         else:
             _export_ply(run_dir, cfg, scene, plan, sh_degree, lod, crop, crs, out)
     except MergeError as e:
@@ -800,12 +813,73 @@ def _export_ortho(run_dir, cfg, scene, plan, gsd, crs, out, quiet) -> None:
     typer.echo(f"preview: {info['preview']}")
 
 
+def _export_tiles(run_dir, cfg, scene, plan, sh_degree, tile_size, out, quiet) -> None:
+    from rich.progress import Progress
+
+    from merger.tiles import export_run
+    from orchestrator.stages import driver_device
+
+    if not (run_dir / "merged" / "model.pt").is_file() and not (run_dir / "merged" / "gaussians.ply").is_file():
+        _fail(f"{run_dir / 'merged' / 'model.pt'}: no merged model; run `giga-orchestrate run` first")
+    if plan.georef is None:
+        typer.echo(
+            "warning: the run has no georeference (scene.georef): the tileset stands at latitude 0, longitude 0, "
+            "in SfM units",
+            err=True,
+        )
+    out = out or run_dir / "export" / "3dtiles"
+    with Progress(transient=True, disable=quiet) as prog:
+        task = prog.add_task("3D Tiles: tiles written", total=None)
+        info = export_run(
+            run_dir,
+            cfg,
+            scene,
+            plan,
+            out,
+            sh_degree,
+            tile_size,
+            lambda n: prog.update(task, completed=n),
+            device=driver_device(cfg),
+        )
+    lat, lon, h = info["origin"]
+    typer.echo(
+        f"wrote {out / 'tileset.json'}: {info['splats']:,} Gaussians in {info['tiles']} tiles over "
+        f"{info['levels']} levels (SH degree {sh_degree}), at lat {lat:.6f}, lon {lon:.6f}, height {h:.1f} m"
+    )
+    if info.get("mesh"):
+        typer.echo(f"wrote {out / 'mesh' / 'tileset.json'}: the mesh, {info['mesh']:,} triangles")
+    typer.echo(f"open it: giga-orchestrate view {run_dir} --tiles")
+
+
 @app.command()
 def view(
     run_dir: Path = typer.Argument(..., help="run folder"),
     web: bool = typer.Option(True, help="web viewer on 127.0.0.1 (else the native viewer)"),
+    tiles: bool = typer.Option(
+        False, "--tiles", help="the 3D Tiles (`export --format 3dtiles`) in CesiumJS instead of the recording"
+    ),
+    tiles_dir: Optional[Path] = typer.Option(
+        None, "--tiles-dir", help="with --tiles: the tileset's folder (default RUN_DIR/export/3dtiles)"
+    ),
+    port: int = typer.Option(8088, "--port", help="with --tiles: the port on 127.0.0.1 (taken: a free one)"),
 ):
-    """Open the run's rerun recording (RUN_DIR/run.rrd), served on 127.0.0.1 only."""
+    """Open the run's rerun recording (RUN_DIR/run.rrd), served on 127.0.0.1 only; with --tiles its
+    3D Tiles in CesiumJS (offline: no Cesium ion, no imagery), with a link to fly to each block."""
+    if tiles:
+        import time
+
+        from orchestrator.tiles_view import read_meta, serve
+        from orchestrator.viewer import free_port
+
+        d = tiles_dir or run_dir / "export" / "3dtiles"
+        srv, url = serve(d, read_meta(d), free_port(port))
+        typer.echo(f"3D Tiles of {d} in CesiumJS: {url}  (Ctrl-C stops)")
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            srv.shutdown()
+        return
     from orchestrator.viewer import view_recording
 
     rrd = run_dir / "run.rrd"

@@ -80,8 +80,21 @@ class Handler(SimpleHTTPRequestHandler):
 def serve(tiles: Path, meta: dict, port: int = 0) -> tuple[ThreadingHTTPServer, str]:
     """Starts the server in a thread on 127.0.0.1 (`port` 0: any free one); (server, address)."""
     if not (tiles / "tileset.json").is_file():
-        raise TilesViewError(f"{tiles / 'tileset.json'}: no tileset; run `giga-orchestrate export RUN --format 3dtiles`")
+        raise TilesViewError(
+            f"{tiles / 'tileset.json'}: no tileset; run `giga-orchestrate export RUN --format 3dtiles`"
+        )
     h = partial(Handler, tiles=tiles, cesium=cesium_dir(), meta=json.dumps(meta).encode())
     srv = ThreadingHTTPServer(("127.0.0.1", port), h)
     threading.Thread(target=srv.serve_forever, daemon=True).start()
     return srv, f"http://127.0.0.1:{srv.server_address[1]}/"
+
+
+def read_meta(tiles: Path) -> dict:
+    """The poses `export --format 3dtiles` wrote beside the tileset (viewer.json)."""
+    p = tiles / "viewer.json"
+    if not p.is_file():
+        raise TilesViewError(f"{p}: no viewer poses; run `giga-orchestrate export RUN --format 3dtiles` first")
+    try:
+        return json.loads(p.read_text())
+    except ValueError as e:
+        raise TilesViewError(f"{p}: not JSON ({e}); export the tileset again") from None

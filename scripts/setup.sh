@@ -25,6 +25,21 @@ if ! command -v chromium >/dev/null && [ "$(id -u)" = 0 ] && command -v apt-get 
   apt-get install -y -q chromium >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q chromium >/dev/null; } || echo "[setup] chromium not installed: its test will be skipped" >&2
 fi
 
+# CesiumJS (what `view --tiles` serves) and the Khronos glTF-Validator (what the tests check the
+# tiles with) come from npm, pinned by web/package-lock.json; Node.js from apt when we are root.
+if ! command -v npm >/dev/null && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+  echo "[setup] installing nodejs and npm (CesiumJS for view --tiles)"
+  apt-get install -y -q nodejs npm >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q nodejs npm >/dev/null; } || echo "[setup] npm not installed: view --tiles and its tests need it" >&2
+fi
+if command -v npm >/dev/null; then
+  if [ ! -f web/node_modules/.package-lock.json ] || ! cmp -s web/package-lock.json web/node_modules/.lock-installed; then
+    echo "[setup] installing CesiumJS and the glTF validator (npm ci in web/)"
+    (cd web && npm ci --no-audit --no-fund --loglevel=error >/dev/null) && cp web/package-lock.json web/node_modules/.lock-installed
+  fi
+else
+  echo "[setup] npm not found: view --tiles needs CesiumJS (cd web && npm ci)" >&2
+fi
+
 if [ ! -x "$VENV/bin/python" ]; then
   echo "[setup] creating virtual environment in $VENV"
   "$PY" -m venv "$VENV"

@@ -66,8 +66,14 @@ class Browser:
 
     def evaluate(self, session: str, expr: str, timeout_s: float = 60.0):
         """The value of a JavaScript expression in the page (awaited when it is a promise)."""
-        r = self.call("Runtime.evaluate", session=session, expression=expr, awaitPromise=True, returnByValue=True,
-                      timeout=int(timeout_s * 1000))
+        r = self.call(
+            "Runtime.evaluate",
+            session=session,
+            expression=expr,
+            awaitPromise=True,
+            returnByValue=True,
+            timeout=int(timeout_s * 1000),
+        )
         if "exceptionDetails" in r:
             raise RuntimeError(f"{expr}: {r['exceptionDetails'].get('exception', {}).get('description', r)}")
         return r["result"].get("value")

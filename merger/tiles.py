@@ -26,7 +26,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, Iterable, Iterator, Optional
 
 import numpy as np
 
@@ -166,6 +166,13 @@ def splat_bounds(g: dict, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (g["means"][idx] - r).min(0), (g["means"][idx] + r).max(0)
 
 
+def tile_error(errors: list[float], l: int) -> float:
+    """geometricError of a tile holding level l (the finest: 0; before level 0: twice level 0's)."""
+    if l >= len(errors) - 1:
+        return 0.0
+    return errors[max(l, 0)] * (2.0 if l < 0 else 1.0)
+
+
 class Tiler:
     """Builds the tree over `g` (tileset frame; `xy`: the plan's ground-plane coordinates the
     cells and quadrants are cut in; `level` per splat), writing each tile's glb under `root`."""
@@ -177,10 +184,7 @@ class Tiler:
         self.on_tile: Callable[[int], None] = lambda n: None
 
     def error(self, l: int) -> float:
-        """geometricError of a tile holding level l (before level 0: one fork coarser)."""
-        if l >= self.K - 1:
-            return 0.0
-        return self.errors[max(l, 0)] * (2.0 if l < 0 else 1.0)
+        return tile_error(self.errors, l)
 
     def build(self, sel: np.ndarray, rect, l: int, name: str, depth: int = 0) -> Optional[Tile]:
         if len(sel) == 0:
@@ -238,45 +242,39 @@ def level_errors(levels, focal_px: float, unit: float) -> list[float]:
 
 def write_tileset(
     out: Path,
-    g: dict,
-    xy: np.ndarray,
-    level: np.ndarray,
-    cell: np.ndarray,
-    cells: list,
+    parts: Iterable[tuple[int, dict, np.ndarray, np.ndarray]],
     errors: list[float],
     ecef: np.ndarray,
     cap: int = CAP,
     progress: Optional[Callable[[int], None]] = None,
-    sidecar: Optional[dict] = None,
     then: Optional[Callable[[Path], dict]] = None,
 ) -> dict:
-    """Writes `out/tileset.json` and `out/tiles/*.glb`. `g`: splats in the tileset frame (x east,
-    y north, z up), `xy` their ground-plane coordinates in the plan's frame, `level` and `cell`
-    per splat, `cells` the plan's cell rectangles there ((x0, y0), (x1, y1), None for open),
-    `errors` per level (`level_errors`), `ecef` the root transform; `sidecar`: JSON files to
-    write beside tileset.json (name -> object); `then(folder)`: more to write into the folder
+    """Writes `out/tileset.json` and `out/tiles/*.glb`, one plan cell at a time: `parts` yields
+    (cell index, its splats in the tileset frame (x east, y north, z up), their ground-plane xy
+    in the plan's frame, their levels), so memory holds one cell. `errors` per level
+    (`level_errors`), `ecef` the root transform; `then(folder)`: more to write into the folder
     before it is swapped in (its dict joins the summary). Returns a summary."""
     from core.atomic import atomic_dir
 
     with atomic_dir(out) as tmp:
-        tiler = Tiler(g, xy, level, errors, tmp, cap)
-        if progress is not None:
-            tiler.on_tile = progress
-        kids = []
-        for c in range(len(cells)):
-            sel = np.nonzero(cell == c)[0]
-            if len(sel) == 0:
+        kids, written, n = [], [0], 0
+        for c, g, xy, level in parts:
+            if len(level) == 0:
                 continue
+            tiler = Tiler(g, xy, level, errors, tmp, cap)
+            tiler.written = written[0]
+            if progress is not None:
+                tiler.on_tile = progress
             # the quadtree over what the cell holds: a Gaussian of an anchor near the cell's edge
             # may lie past it
-            (x0, y0), (x1, y1) = xy[sel].min(0), xy[sel].max(0)
-            rect = (x0, y0, x1, y1)
-            t = tiler.build(sel, rect, 0, f"c{c}_")
+            (x0, y0), (x1, y1) = xy.min(0), xy.max(0)
+            t = tiler.build(np.arange(len(level)), (x0, y0, x1, y1), 0, f"c{c}_")
+            written[0], n = tiler.written, n + len(level)
             if t is not None:
                 kids.append(t)
         if not kids:
             raise ValueError("no Gaussians to tile")
-        root = Tiler._join(None, kids, tiler.error(-1), -1)
+        root = Tiler._join(None, kids, tile_error(errors, -1), -1)
         ext = float(np.linalg.norm(root.hi - root.lo))
         tree = root.to_json(np.zeros(3))
         tree["transform"] = (ecef @ np.asarray(json_matrix(tree["transform"]))).T.ravel().tolist()
@@ -290,10 +288,8 @@ def write_tileset(
             "root": tree,
         }
         (tmp / "tileset.json").write_text(json.dumps(tileset, indent=1))
-        for name, obj in (sidecar or {}).items():
-            (tmp / name).write_text(json.dumps(obj, indent=1))
         more = then(tmp) if then is not None else {}
-    return {"tiles": tiler.written, "splats": int(len(level)), "levels": int(tiler.K), **more}
+    return {"tiles": written[0], "splats": int(n), "levels": len(errors), **more}
 
 
 def json_matrix(m: list) -> np.ndarray:
@@ -330,25 +326,37 @@ def place(plan) -> tuple[np.ndarray, tuple[float, float, float], bool]:
     return ecef_from_enu(Origin(*DEFAULT_ORIGIN)), DEFAULT_ORIGIN, False
 
 
-def model_splats(merged, cams, plan, sh_degree: int) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
-    """Every level of the merged model as splats in the tileset frame: (g, ground-plane xy in the
-    plan's frame, level, cell index), SH fitted over the training cameras (`merger.export`)."""
-    from .export import export_merged
+def model_cells(merged, cams, plan, sh_degree: int) -> Iterator[tuple[int, dict, np.ndarray, np.ndarray]]:
+    """Every level of the merged model, one block (= plan cell) at a time, as `write_tileset`
+    takes them: (cell index, splats in the tileset frame, ground-plane xy in the plan's frame,
+    level), SH fitted over the training cameras (`merger.export`)."""
+    import torch
+
+    from core.similarity import decompose
+    from worker.views import level_fn
+
+    from .export import export_block
     from .ply import to_world
 
     M = tile_frame(plan)
-    e = export_merged(merged, cams, M, sh_degree, "finest")
+    R = torch.as_tensor(decompose(M)[1], dtype=torch.float32, device=merged.device)
     ids = {b.id: i for i, b in enumerate(plan.blocks)}
-    xy = e["means"][:, :2].detach().cpu().double().numpy()
-    level = e["level"].cpu().numpy()
-    cell = np.array([ids[int(b)] for b in e["block"].cpu().numpy()], dtype=np.int64)
-    return to_world(e, M), xy, level, cell
+    for bid, m in merged.blocks:
+        e = export_block(m, cams, level_fn(merged.levels), merged.levels.K, R, sh_degree, "finest")
+        xy = e["means"][:, :2].detach().cpu().double().numpy()
+        yield ids[bid], to_world(e, M), xy, e["level"].cpu().numpy()
 
 
-def ply_splats(ply: Path, plan) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
+def model_splats(merged, cams, plan, sh_degree: int) -> dict:
+    """All of `model_cells` in one dict of splats (for checks: what the tiles should hold)."""
+    parts = [g for _, g, _, _ in model_cells(merged, cams, plan, sh_degree)]
+    return {k: np.concatenate([p[k] for p in parts]) for k in ("means", "quats", "scales", "opacities", "sh")}
+
+
+def ply_cells(ply: Path, plan) -> Iterator[tuple[int, dict, np.ndarray, np.ndarray]]:
     """A PLY in the outputs' frame (merged/gaussians.ply, when no merged model is at hand) as
-    `model_splats` gives: each splat's level is the one whose voxel its largest axis matches,
-    its cell the plan cell its centre lies in."""
+    `model_cells` gives it: each splat's level is the one whose voxel its largest axis matches,
+    its cell the plan cell its centre lies in (the PLY is read whole)."""
     from core.similarity import decompose
     from planner.cells import in_cell
 
@@ -369,7 +377,9 @@ def ply_splats(ply: Path, plan) -> tuple[dict, np.ndarray, np.ndarray, np.ndarra
         m = (cell < 0) & in_cell(xy, (tuple(b.bounds.min), tuple(b.bounds.max)))
         cell[m] = i
     cell[cell < 0] = 0
-    return g, xy, level, cell
+    for c in range(len(plan.blocks)):
+        m = cell == c
+        yield c, {k: v[m] for k, v in g.items() if k != "background"}, xy[m], level[m]
 
 
 def camera_poses(scene, plan, indices) -> list[dict]:
@@ -423,8 +433,9 @@ def overview(g: dict, sel: np.ndarray, width: int = 1280, height: int = 720) -> 
 def export_run(
     run_dir: Path, cfg, scene, plan, out: Path, sh_degree: int = 3, cap: int = CAP, progress=None, device="cpu"
 ) -> dict:
-    """`export --format 3dtiles`: the run's merged model (merged/model.pt, every level of detail;
-    else merged/gaussians.ply) as a tileset in `out`, with `viewer.json` (poses for `view --tiles`)."""
+    """`export --format 3dtiles`: the run's merged model (merged/model.pt, every level of detail,
+    one block at a time; else merged/gaussians.ply) as a tileset in `out`, with `viewer.json`
+    (poses for `view --tiles`) and the TSDF mesh's tileset in `out/mesh`."""
     from core.similarity import decompose
 
     model = run_dir / "merged" / "model.pt"
@@ -437,57 +448,53 @@ def export_run(
 
         merged = load_merged(model, cfg).to(device)
         cams = cameras_of(plan_views(scene, plan, scene.training_indices(cfg.scene), merged.device))
-        g, xy, level, cell = model_splats(merged, cams, plan, sh_degree)
-        source = str(model)
+        parts, source = model_cells(merged, cams, plan, sh_degree), str(model)
     elif ply.is_file():
-        g, xy, level, cell = ply_splats(ply, plan)
-        source = str(ply)
+        parts, source = ply_cells(ply, plan), str(ply)
     else:
         raise FileNotFoundError(f"{model}: no merged model; run `giga-orchestrate run` first")
     train = scene.training_indices(cfg.scene)
     focal = float(np.median([scene.cameras[i].K[0, 0] for i in train]))
-    unit = decompose(tile_frame(plan))[0]
-    errors = level_errors(plan.lv(), focal, unit)
+    errors = level_errors(plan.lv(), focal, decompose(tile_frame(plan))[0])
     ecef, lla, georef = place(plan)
-    lo, hi = g["means"].min(0), g["means"].max(0)
-    blocks = []
-    for i, b in enumerate(plan.blocks):
-        sel = np.nonzero(cell == i)[0]
-        if len(sel):
-            blocks.append({"id": b.id, "photos": len(b.cameras), "view": overview(g, sel)})
-    mesh = run_dir / "merged" / "mesh_clean.ply"  # in the outputs' frame; without a georeference the
-    meta = {
-        "title": f"{run_dir.name}: {len(level):,} Gaussians",
-        "note": ("" if georef else "not georeferenced: placed at lat 0, lon 0 in SfM units; ") + f"from {source}",
-        "transform": ecef.T.ravel().tolist(),
-        "origin": list(lla),
-        "georeferenced": georef,
-        "near": float(max(1e-3 * np.linalg.norm(hi - lo), 1e-3)),
-        "cameras": camera_poses(scene, plan, range(len(scene.cameras))),
-        "blocks": blocks,
-        "mesh": mesh.is_file(),
-    }
-    cells = [((b.bounds.min[0], b.bounds.min[1]), (b.bounds.max[0], b.bounds.max[1])) for b in plan.blocks]
-    to_tile = np.eye(4) if georef else plan.aligned_from_out()  # tileset's is the aligned one
+    blocks, bounds, count = [], [], [0]
+
+    def noted(parts):  # each cell's overview pose and extent, as it passes
+        for c, g, xy, level in parts:
+            count[0] += len(level)
+            if len(level):
+                b = plan.blocks[c]
+                blocks.append({"id": b.id, "photos": len(b.cameras), "view": overview(g, np.arange(len(level)))})
+                bounds.append((g["means"].min(0), g["means"].max(0)))
+            yield c, g, xy, level
+
+    mesh = run_dir / "merged" / "mesh_clean.ply"  # in the outputs' frame; the tileset's is the
+    to_tile = np.eye(4) if georef else plan.aligned_from_out()  # aligned one without a georeference
     xy_from_tile = plan.aligned_from_out() if georef else np.eye(4)
-    info = write_tileset(
-        out,
-        g,
-        xy,
-        level,
-        cell,
-        cells,
-        errors,
-        ecef,
-        cap,
-        progress,
-        {"viewer.json": meta},
-        then=lambda tmp: (
+    cells = [((b.bounds.min[0], b.bounds.min[1]), (b.bounds.max[0], b.bounds.max[1])) for b in plan.blocks]
+
+    def then(tmp: Path) -> dict:
+        more = (
             {"mesh": write_mesh_tileset(tmp / "mesh", mesh, to_tile, xy_from_tile, cells, ecef)}
             if mesh.is_file()
             else {}
-        ),
-    )
+        )
+        lo, hi = np.min([b[0] for b in bounds], 0), np.max([b[1] for b in bounds], 0)
+        meta = {
+            "title": f"{run_dir.name}: {count[0]:,} Gaussians",
+            "note": ("" if georef else "not georeferenced: placed at lat 0, lon 0 in SfM units; ") + f"from {source}",
+            "transform": ecef.T.ravel().tolist(),
+            "origin": list(lla),
+            "georeferenced": georef,
+            "near": float(max(1e-3 * np.linalg.norm(hi - lo), 1e-3)),
+            "cameras": camera_poses(scene, plan, range(len(scene.cameras))),
+            "blocks": sorted(blocks, key=lambda b: b["id"]),
+            "mesh": bool(more.get("mesh")),
+        }
+        (tmp / "viewer.json").write_text(json.dumps(meta, indent=1))
+        return more
+
+    info = write_tileset(out, noted(parts), errors, ecef, cap, progress, then)
     return {**info, "source": source, "georeferenced": georef, "origin": lla, "errors": errors}
 
 

@@ -454,7 +454,7 @@ def test_cesium_renders_a_trained_models_levels_and_sh_as_our_renderer_does(merg
     plan = load_plan(run)
     sc = scene_from_config(cfg, check_images=False)
     merged = load_merged(run / "merged" / "model.pt", cfg)
-    g = model_splats(merged, cameras_of(plan_views(sc, plan, sc.training_indices(cfg.scene))), plan, 3)[0]
+    g = model_splats(merged, cameras_of(plan_views(sc, plan, sc.training_indices(cfg.scene))), plan, 3)
     cam = read_meta(tileset)["cameras"][sc.held_out(cfg.scene)[0]]
     psnr, covered, errors = cesium_vs_ours(tileset, cam, g, 4, tmp_path)
     print(f"CesiumJS vs our render of {cam['name']} (trained): {psnr:.1f} dB, {covered:.1f} where covered ({tmp_path})")

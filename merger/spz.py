@@ -5,7 +5,8 @@ here with numpy and gzip, and the tests read it back with the decoder CesiumJS i
 
 The layout (Niantic's `load-spz.cc`, version 2), all of it gzip-compressed: a 16-byte header
 (magic "NGSP", version, point count, SH degree, fractional bits, flags), then per attribute
-for every point: positions as 24-bit fixed point, opacities as uint8 of the sigmoid, DC colour
+for every point: positions as 24-bit fixed point (as many fractional bits as the farthest
+position leaves, at most 20: 1/16 mm for a tile reaching 100 m), opacities as uint8 of the sigmoid, DC colour
 as uint8 (scale 0.15 around 0.5), log-scales as uint8 in steps of 1/16 from -10, rotations as
 the x, y, z of the unit quaternion with w >= 0 (uint8; of the four quaternions that give the
 same Gaussian, the one with the largest w, `largest_w`), and the higher SH bands as uint8 in
@@ -24,8 +25,8 @@ import numpy as np
 MAGIC = 0x5053474E
 VERSION = 2
 COLOR_SCALE = 0.15
-FRACTIONAL_BITS = 12  # 1/4096 of a unit; 24 bits reach +-2048 units from the tile's origin
-MAX_ABS = (1 << 23) / (1 << FRACTIONAL_BITS)
+MAX_BITS = 20  # fractional bits of the 24-bit positions: as many as the tile's extent leaves
+MAX_ABS = float((1 << 23) - 1)  # with 0 fractional bits
 
 
 def _u8(x: np.ndarray) -> np.ndarray:
@@ -58,19 +59,23 @@ def pack(
     scales: np.ndarray,
     opacities: np.ndarray,
     sh: np.ndarray,
-    antialiased: bool = True,
+    antialiased: bool = False,
 ) -> bytes:
     """One SPZ blob. `means` [N,3] within +-MAX_ABS, `quats_xyzw` [N,4] (any norm), `scales`
-    [N,3] linear, `opacities` [N] in 0..1, `sh` [N, (d+1)^2, 3] coefficients (band 0 first)."""
+    [N,3] linear, `opacities` [N] in 0..1, `sh` [N, (d+1)^2, 3] coefficients (band 0 first).
+    `antialiased`: the flag for splats trained with Mip-Splatting's opacity compensation; ours
+    render as classic 3DGS (a 0.3 px dilation, no compensation)."""
     means = np.asarray(means, np.float64)
     n = len(means)
-    if n and np.abs(means).max() >= MAX_ABS:
+    reach = float(np.abs(means).max()) if n else 0.0
+    if not reach < MAX_ABS:
         raise ValueError(f"SPZ positions must lie within +-{MAX_ABS:g} of the tile's origin")
+    bits = int(np.clip(np.floor(np.log2(MAX_ABS / max(reach, 1e-30))), 0, MAX_BITS))
     sh = np.asarray(sh, np.float64).reshape(n, -1, 3)
     degree = int(round(np.sqrt(sh.shape[1]))) - 1
     if (degree + 1) ** 2 != sh.shape[1] or not 0 <= degree <= 3:
         raise ValueError(f"SH with {sh.shape[1]} coefficients per channel is not of degree 0..3")
-    fixed = np.rint(means * (1 << FRACTIONAL_BITS)).astype(np.int64) & 0xFFFFFF
+    fixed = np.rint(means * (1 << bits)).astype(np.int64) & 0xFFFFFF
     pos = np.stack([fixed & 0xFF, (fixed >> 8) & 0xFF, fixed >> 16], -1).astype(np.uint8)  # [N,3,3] LE
     alpha = _u8(np.clip(np.asarray(opacities, np.float64), 0, 1) * 255.0)
     color = _u8(sh[:, 0] * (COLOR_SCALE * 255.0) + 0.5 * 255.0)
@@ -80,7 +85,7 @@ def pack(
     rot = _u8(q[:, :3] * 127.5 + 127.5)
     rest = _u8(sh[:, 1:] * 128.0 + 128.0)  # [N, B-1, 3]: channel innermost
     flags = 1 if antialiased else 0
-    header = struct.pack("<IIIBBBB", MAGIC, VERSION, n, degree, FRACTIONAL_BITS, flags, 0)
+    header = struct.pack("<IIIBBBB", MAGIC, VERSION, n, degree, bits, flags, 0)
     body = b"".join(a.tobytes() for a in (pos, alpha, color, scale, rot, rest))
     return gzip.compress(header + body, compresslevel=6, mtime=0)
 

@@ -58,9 +58,9 @@ def test_spz_reads_back_through_the_decoder_cesium_ships(tmp_path):
     (tmp_path / "a.spz").write_bytes(blob)
     d = node("spz_decode.mjs", tmp_path / "a.spz")[0]
     ours = unpack(blob)
-    assert d["numPoints"] == 300 and d["shDegree"] == 3 and d["antialiased"]
+    assert d["numPoints"] == 300 and d["shDegree"] == 3 and not d["antialiased"]  # classic 3DGS, as we render
     P = np.array(d["positions"]).reshape(-1, 3)
-    assert np.abs(P - g["means"]).max() <= 0.5 / 4096 + 1e-6  # 12 fractional bits, no change of axes
+    assert np.abs(P - g["means"]).max() <= 0.5 / 8192 + 1e-6  # 13 fractional bits for +-500, no change of axes
     assert np.allclose(P, ours["means"], atol=1e-6)
     assert np.allclose(np.array(d["alphas"]), g["opacities"], atol=0.5 / 255 + 1e-6)
     assert np.allclose(np.array(d["scales"]).reshape(-1, 3), g["scales"], rtol=np.expm1(1 / 32) + 1e-4)
@@ -460,3 +460,43 @@ def test_cesium_renders_a_trained_models_levels_and_sh_as_our_renderer_does(merg
     print(f"CesiumJS vs our render of {cam['name']} (trained): {psnr:.1f} dB, {covered:.1f} where covered ({tmp_path})")
     assert errors == [], errors
     assert psnr >= 20.0 and covered >= 20.0, f"{psnr:.1f} / {covered:.1f} dB; see {tmp_path}"
+
+
+@needs_node
+def test_view_tiles_serves_the_page_tiles_and_cesium_on_localhost_only(tileset):
+    import sys
+    from urllib.error import HTTPError
+    from urllib.request import urlopen
+
+    from merger.tiles import walk
+
+    p = subprocess.Popen(
+        [sys.executable, "-c", "from orchestrator.cli import app; app()", "view", "RUN", "--tiles"]
+        + ["--tiles-dir", str(tileset), "--port", "0"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        line = p.stdout.readline()
+        assert "CesiumJS: http://127.0.0.1:" in line, line
+        url = line.split("CesiumJS: ", 1)[1].split()[0]
+        page = urlopen(url, timeout=10).read().decode()
+        assert "/cesium/Cesium.js" in page and "giga.look" in page
+        assert "http://" not in page and "https://" not in page  # nothing from outside this server
+        ts = json.loads(urlopen(url + "tiles/tileset.json", timeout=10).read())
+        first = next(t for t, _ in walk(ts) if "content" in t)
+        r = urlopen(url + "tiles/" + first["content"]["uri"], timeout=10)
+        assert r.headers["Content-Type"] == "model/gltf-binary" and r.read(4) == b"glTF"
+        meta = json.loads(urlopen(url + "meta.json", timeout=10).read())
+        assert len(meta["cameras"]) > 0 and meta["georeferenced"] and len(meta["blocks"]) == 2
+        r = urlopen(url + "cesium/Cesium.js", timeout=10)
+        assert r.headers["Content-Type"] == "text/javascript" and len(r.read()) > 1e6
+        for bad in ("tiles/../../plan/plan.json", "cesium/../../../package.json", "etc/passwd"):
+            with pytest.raises(HTTPError) as e:
+                urlopen(url + bad, timeout=10)
+            assert e.value.code == 404
+    finally:
+        p.terminate()
+        p.wait(10)

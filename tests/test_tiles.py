@@ -357,6 +357,7 @@ def cesium_vs_ours(d: Path, cam: dict, g: dict, scale: int, out: Path) -> tuple[
         with browser.Browser(flags) as b:
             s = b.open("about:blank")
             b.call("Runtime.enable", session=s)
+            b.call("Network.enable", session=s)
             b.call(
                 "Emulation.setDeviceMetricsOverride", session=s, width=W, height=H, deviceScaleFactor=1, mobile=False
             )
@@ -380,8 +381,11 @@ def cesium_vs_ours(d: Path, cam: dict, g: dict, scale: int, out: Path) -> tuple[
                     break
                 prev = shot.astype(float)
             errors = b.console_errors() + b.evaluate(s, "giga.errors")
+            fetched = [e["params"]["request"]["url"] for e in b.events if e["method"] == "Network.requestWillBeSent"]
     finally:
         srv.shutdown()
+    outside = [u for u in fetched if not u.startswith((url, "data:", "blob:"))]
+    assert len(fetched) > 10 and not outside, outside  # offline: nothing but this server
     out.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out / "cesium.png"), shot)
     K = np.array(cam["K"]) * np.array([[W / cam["width"]], [H / cam["height"]], [1.0]])

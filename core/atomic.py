@@ -83,7 +83,7 @@ def write_bytes(path: str | os.PathLike, data, durable: bool = True, keep_previo
 # characters) and `.NAME.old` of a folder swap
 _TEMP = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
 # the folders of a run that the project writes, relative to the run folder (`*`: any block id)
-RUN_FOLDERS = ("", "plan", "plan/blocks", "blocks", "blocks/*", "merged", "eval", "rerun")
+RUN_FOLDERS = ("", "plan", "plan/blocks", "blocks", "blocks/*", "merged", "merged.tiles", "eval", "rerun")
 SWAPPED = ("plan", "merged", "eval")  # folders replaced whole by `atomic_dir`
 
 

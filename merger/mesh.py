@@ -64,10 +64,11 @@ def camera_tuples(views) -> list[tuple]:
     ]
 
 
-def fuse_merged(merged, scene, plan, cfg, progress: Optional[Callable] = None):
+def fuse_merged(merged, scene, plan, cfg, progress: Optional[Callable] = None, store=None):
     """The TSDF mesh of `merged` (on its device) from every camera pose (depth is rendered from
     the model, so no image is needed), in the outputs' frame (`Plan.world`) with vertex normals; returns
-    (mesh, fusion stats, frame scale). `progress(i, n, what)` follows the fusion."""
+    (mesh, fusion stats, frame scale). `progress(i, n, what)` follows the fusion; `store`
+    (`merger.tsdf.TileStore`) keeps finished tiles for a rerun."""
     idx = list(range(len(scene.cameras)))
     voxel = default_voxel(plan, cfg)
     trunc = cfg.merge.trunc_voxels * voxel
@@ -84,6 +85,7 @@ def fuse_merged(merged, scene, plan, cfg, progress: Optional[Callable] = None):
         depth_max,
         min_weight=cfg.merge.min_weight,
         progress=progress,
+        store=store,
     )
     mesh.transform(plan.out_from_aligned())
     mesh.compute_vertex_normals()

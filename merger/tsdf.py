@@ -10,9 +10,13 @@ block count fits the budget."""
 
 from __future__ import annotations
 
+import io
+import json
 import logging
+import shutil
 from dataclasses import dataclass
-from typing import Callable
+from pathlib import Path
+from typing import Callable, Optional
 
 import numpy as np
 
@@ -260,31 +264,45 @@ def fuse_stream(
     depth_max: float,
     progress=None,
     min_weight: float = 3.0,
+    store: Optional[TileStore] = None,
 ):
     """-> (Open3D mesh in the aligned frame, stats). Frames are made on demand (`frame(i)`, a
     render) and never all held: a first pass keeps only each frame's ground box and the set of
     voxel blocks the surface touches (which grows with the surface, not with the number of
     frames); each tile then re-makes just the frames whose box reaches it. `budget_mb` bounds the
-    whole process: a tile's grid gets what the process does not already use."""
+    whole process: a tile's grid gets what the process does not already use. With a `store`,
+    finished tiles are kept on disk and a rerun with the same store fuses only the rest."""
     bs = voxel * BLOCK_RES
     frames = _FrameCache(frame, budget_mb)
-    boxes, keys = _surface_extent(frames, n, bs, progress)
-    if len(keys) == 0:
-        raise ValueError("TSDF fusion: no depth samples in any frame")
-    grid_mb = max(16.0, (budget_mb - _rss_mb()) * 0.6)
-    tiles, max_blocks = plan_tiles((keys + 0.5) * bs, voxel, trunc, grid_mb)
+    layout = store.layout() if store is not None else None
+    first = 0
+    if layout is not None:  # a resumed fusion: the layout of the one that was cut short
+        boxes, tiles, max_blocks, grid_mb = layout
+    else:
+        boxes, keys = _surface_extent(frames, n, bs, progress)
+        first = n
+        if len(keys) == 0:
+            raise ValueError("TSDF fusion: no depth samples in any frame")
+        grid_mb = max(16.0, (budget_mb - _rss_mb()) * 0.6)
+        tiles, max_blocks = plan_tiles((keys + 0.5) * bs, voxel, trunc, grid_mb)
+        if store is not None:
+            store.save_layout(boxes, tiles, max_blocks, grid_mb)
     margin = trunc + 2 * bs
     parts, renders = [], 0
     for k, (a, b, need) in enumerate(tiles):
-        near = np.nonzero(
-            (boxes[:, 0] <= b[0] + margin)
-            & (boxes[:, 2] >= a[0] - margin)
-            & (boxes[:, 1] <= b[1] + margin)
-            & (boxes[:, 3] >= a[1] - margin)
-        )[0]
-        renders += len([i for i in near if int(i) not in frames.kept])
-        blocks = max(1024, min(max_blocks, int(need * 1.5) + 1024))
-        part, _ = fuse_tile((frames(int(i)) for i in near), a, b, voxel, trunc, blocks, depth_max, min_weight)
+        done, part = store.get(k) if store is not None else (False, None)
+        if not done:
+            near = np.nonzero(
+                (boxes[:, 0] <= b[0] + margin)
+                & (boxes[:, 2] >= a[0] - margin)
+                & (boxes[:, 1] <= b[1] + margin)
+                & (boxes[:, 3] >= a[1] - margin)
+            )[0]
+            renders += len([i for i in near if int(i) not in frames.kept])
+            blocks = max(1024, min(max_blocks, int(need * 1.5) + 1024))
+            part, _ = fuse_tile((frames(int(i)) for i in near), a, b, voxel, trunc, blocks, depth_max, min_weight)
+            if store is not None:
+                store.put(k, part)
         if part is not None and len(part[1]):
             parts.append(part)
         if progress:
@@ -293,7 +311,73 @@ def fuse_stream(
     if len(mesh.triangles) == 0:
         log.warning("TSDF fusion produced no surface (too little opaque depth: train longer?)")
     stats = {"tiles": len(tiles), "max_blocks_per_tile": max_blocks, "voxel": voxel, "trunc": trunc}
-    return mesh, {**stats, "grid_budget_mb": grid_mb, "frames": n, "frame_renders": n + renders}
+    kept = store.kept if store is not None else 0
+    return mesh, {**stats, "grid_budget_mb": grid_mb, "frames": n, "frame_renders": first + renders, "tiles_kept": kept}
+
+
+class TileStore:
+    """The finished tiles of one fusion on disk (each its own file, written atomically), so a
+    merge that is killed keeps them and its rerun fuses only the missing ones. `identity` names
+    what they belong to (the merge settings and the block results): a store of another identity
+    is emptied first. The tile layout and the frames' ground boxes are kept too, so a resumed
+    fusion does not render every frame again to find them."""
+
+    def __init__(self, folder: Path, identity: str):
+        from core.atomic import write_json
+
+        self.folder = Path(folder)
+        tag = self.folder / "identity.json"
+        try:
+            same = json.loads(tag.read_text()).get("identity") == identity
+        except (OSError, ValueError):
+            same = False
+        if not same:
+            shutil.rmtree(self.folder, ignore_errors=True)
+            self.folder.mkdir(parents=True)
+            write_json(tag, {"identity": identity})
+        self.kept = 0
+
+    def _save(self, name: str, **arrays) -> None:
+        from core.atomic import write_bytes
+
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        write_bytes(self.folder / name, buf.getvalue())
+
+    def _load(self, name: str) -> Optional[dict]:
+        try:
+            with np.load(self.folder / name) as z:
+                return {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError):  # missing, or cut short by a kill: not kept
+            return None
+
+    def layout(self):
+        z = self._load("layout.npz")
+        if z is None:
+            return None
+        tiles = [(a, b, int(n)) for a, b, n in zip(z["a"], z["b"], z["need"])]
+        return z["boxes"], tiles, int(z["max_blocks"]), float(z["grid_mb"])
+
+    def save_layout(self, boxes, tiles, max_blocks: int, grid_mb: float) -> None:
+        a = np.array([t[0] for t in tiles]).reshape(-1, 2)
+        b = np.array([t[1] for t in tiles]).reshape(-1, 2)
+        need = np.array([t[2] for t in tiles], np.int64)
+        self._save("layout.npz", boxes=boxes, a=a, b=b, need=need, max_blocks=max_blocks, grid_mb=grid_mb)
+
+    def get(self, k: int):
+        """(True, part or None) for a finished tile, (False, None) for one still to fuse."""
+        z = self._load(f"tile_{k:05d}.npz")
+        if z is None:
+            return False, None
+        self.kept += 1
+        return True, (None if z["V"].size == 0 and z["F"].size == 0 else (z["V"], z["F"], z["C"]))
+
+    def put(self, k: int, part) -> None:
+        V, F, C = part if part is not None else (np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3)))
+        self._save(f"tile_{k:05d}.npz", V=V, F=F, C=C)
+
+    def remove(self) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
 
 
 def raycast_depth(rs, K: np.ndarray, viewmat: np.ndarray, width: int, height: int):

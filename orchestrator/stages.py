@@ -3,6 +3,7 @@ were made from the same config (hash of the sections it depends on) is skipped."
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import time
@@ -142,7 +143,7 @@ def stage_merge(
     from merger.export import write_splats
     from merger.merge import MergeError, diverged_blocks, save_merged, stitch
     from merger.mesh import fuse_merged, write_mesh
-    from merger.tsdf import clean
+    from merger.tsdf import TileStore, clean
 
     run_dir = Path(run_dir)
     out = run_dir / "merged"
@@ -163,6 +164,8 @@ def stage_merge(
         log.warning("block %s: %s; merged anyway (--accept-diverged)", k, why)
     t0 = time.perf_counter()
     merged = stitch(run_dir, cfg, plan, scene)
+    # finished TSDF tiles outlive a killed merge: the rerun of the same merge fuses only the rest
+    store = TileStore(run_dir / "merged.tiles", hashlib.sha256(json.dumps([h, sources]).encode()).hexdigest())
     with atomic_dir(out) as tmp:
         save_merged(tmp / "model.pt", merged, plan)
         merged.to(driver_device(cfg))
@@ -176,7 +179,10 @@ def stage_merge(
                 plan,
                 cfg,
                 progress=lambda i, n, what: prog.update(task, description=what, completed=i, total=n),
+                store=store,
             )
+        if st.get("tiles_kept"):
+            log.info("meshing: kept %d of %d TSDF tiles from an interrupted merge", st["tiles_kept"], st["tiles"])
         write_mesh(tmp / "mesh.ply", mesh)
         cm = clean(mesh, cfg.merge.min_component_fraction)
         write_mesh(tmp / "mesh_clean.ply", cm)
@@ -202,6 +208,7 @@ def stage_merge(
         if plan.georef is not None:  # what the PLY and the meshes are in, beside them
             write_json(tmp / "georef.json", plan.georef.model_dump())
         write_json(tmp / "merge.json", info)
+    store.remove()
     return out
 
 

@@ -2,6 +2,7 @@
 to the single-grid result, and bad inputs that leave the old merge intact."""
 
 import dataclasses
+import json
 import shutil
 
 import numpy as np
@@ -299,3 +300,76 @@ def test_background_setting_re_merges_only(trained, tmp_path):
     p.write_text("scene: {colmap: a, images: b, background: [1.5, 0, 0]}\n")
     with pytest.raises(ConfigError, match="scene.background"):
         load_config(p)
+
+
+def test_a_killed_fusion_keeps_its_tiles_and_the_rerun_fuses_only_the_rest(tiny_scene, tmp_path, monkeypatch):
+    import hashlib
+
+    import merger.tsdf as tsdf
+
+    frames, _ = gt_frames(tiny_scene)
+    voxel, trunc = 0.25, 1.0
+    one, s1 = tsdf.fuse(frames, voxel, trunc, budget_mb=40, depth_max=80)
+    assert s1["tiles"] >= 4  # the test means something: several tiles
+    calls = []
+    real = tsdf.fuse_tile
+
+    def dies_at_the_third(*a, **kw):
+        calls.append(a[1])
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # as a kill between two tiles
+        return real(*a, **kw)
+
+    monkeypatch.setattr(tsdf, "fuse_tile", dies_at_the_third)
+    store = tsdf.TileStore(tmp_path / "tiles", "merge-1")
+    with pytest.raises(KeyboardInterrupt):
+        tsdf.fuse_stream(lambda i: frames[i], len(frames), voxel, trunc, 40, 80, store=store)
+    done = sorted((tmp_path / "tiles").glob("tile_*.npz"))
+    assert len(done) == 2
+    digest = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in done}
+    calls.clear()
+    monkeypatch.setattr(tsdf, "fuse_tile", lambda *a, **kw: (calls.append(a[1]), real(*a, **kw))[1])
+    store = tsdf.TileStore(tmp_path / "tiles", "merge-1")
+    again, s2 = tsdf.fuse_stream(lambda i: frames[i], len(frames), voxel, trunc, 40, 80, store=store)
+    assert s2["tiles_kept"] == 2 and len(calls) == s1["tiles"] - 2  # only the rest was fused
+    assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in done} == digest  # kept as they were
+    assert s2["frame_renders"] <= s1["frame_renders"]  # the surface pass is not redone
+    assert len(again.vertices) == len(one.vertices) and len(again.triangles) == len(one.triangles)
+    assert np.allclose(again.get_min_bound(), one.get_min_bound(), atol=voxel)
+    assert np.allclose(again.get_max_bound(), one.get_max_bound(), atol=voxel)
+    # another merge's store is emptied, not reused
+    other = tsdf.TileStore(tmp_path / "tiles", "merge-2")
+    assert other.layout() is None and not list((tmp_path / "tiles").glob("tile_*.npz"))
+
+
+def test_a_killed_merge_stage_resumes_its_tsdf_tiles(trained, monkeypatch, caplog):
+    import logging
+
+    import merger.tsdf as tsdf
+    from merger.tsdf import _rss_mb
+    from orchestrator.stages import stage_merge
+
+    cfg, scene, plan = trained
+    c = cfg.model_copy(deep=True)
+    c.merge.memory_budget_mb = int(_rss_mb() + 1000)  # several tiles (about 8 here), not hundreds
+    run = cfg.output
+    real = tsdf.fuse_tile
+    n = [0]
+
+    def dies_at_the_second(*a, **kw):
+        n[0] += 1
+        if n[0] == 2:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(tsdf, "fuse_tile", dies_at_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        stage_merge(c, scene, plan, run, force=True, quiet=True)
+    assert len(list((run / "merged.tiles").glob("tile_*.npz"))) == 1
+    monkeypatch.setattr(tsdf, "fuse_tile", real)
+    with caplog.at_level(logging.INFO, logger="orchestrator.stages"):
+        stage_merge(c, scene, plan, run, force=True, quiet=True)
+    info = json.loads((run / "merged" / "merge.json").read_text())
+    assert info["tsdf"]["tiles_kept"] == 1 and info["tsdf"]["tiles"] >= 3
+    assert "kept 1 of" in caplog.text
+    assert not (run / "merged.tiles").exists()  # done: the kept tiles are gone with the merge

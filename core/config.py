@@ -333,6 +333,11 @@ class MergeCfg(Strict):
         "depth (coarser pixels fragment the fused surface), at most this many pixels on "
         "their long side (meshing time grows with it); null = no cap",
     )
+    ray_tasks: bool = Field(
+        True,
+        description="under `run` / `submit`, the TSDF tiles are fused as Ray tasks on the cluster's "
+        "CPU slots (cluster.cpus_per_worker each), the driver only schedules and welds; false: in the driver",
+    )
     min_component_fraction: Float = Field(0.01, ge=0, le=1, description="cleaned mesh drops smaller components")
     sh_degree: Int = Field(
         3,
@@ -470,6 +475,7 @@ NO_RESULT_KEYS = frozenset(
         "merge.min_block_psnr",
         "merge.block_psnr_margin",
         "merge.memory_budget_mb",
+        "merge.ray_tasks",
     }
 )
 

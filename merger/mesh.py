@@ -64,11 +64,12 @@ def camera_tuples(views) -> list[tuple]:
     ]
 
 
-def fuse_merged(merged, scene, plan, cfg, progress: Optional[Callable] = None, store=None):
+def fuse_merged(merged, scene, plan, cfg, progress: Optional[Callable] = None, store=None, pool_for=None):
     """The TSDF mesh of `merged` (on its device) from every camera pose (depth is rendered from
     the model, so no image is needed), in the outputs' frame (`Plan.world`) with vertex normals; returns
     (mesh, fusion stats, frame scale). `progress(i, n, what)` follows the fusion; `store`
-    (`merger.tsdf.TileStore`) keeps finished tiles for a rerun."""
+    (`merger.tsdf.TileStore`) keeps finished tiles for a rerun; `pool_for(frame scale)` gives a
+    pool that fuses tiles elsewhere (Ray tasks, `orchestrator.merge_tasks`)."""
     idx = list(range(len(scene.cameras)))
     voxel = default_voxel(plan, cfg)
     trunc = cfg.merge.trunc_voxels * voxel
@@ -86,6 +87,7 @@ def fuse_merged(merged, scene, plan, cfg, progress: Optional[Callable] = None, s
         min_weight=cfg.merge.min_weight,
         progress=progress,
         store=store,
+        pool=None if pool_for is None else pool_for(scale),
     )
     mesh.transform(plan.out_from_aligned())
     mesh.compute_vertex_normals()

@@ -265,13 +265,16 @@ def fuse_stream(
     progress=None,
     min_weight: float = 3.0,
     store: Optional[TileStore] = None,
+    pool: Optional[Callable] = None,
 ):
     """-> (Open3D mesh in the aligned frame, stats). Frames are made on demand (`frame(i)`, a
     render) and never all held: a first pass keeps only each frame's ground box and the set of
     voxel blocks the surface touches (which grows with the surface, not with the number of
     frames); each tile then re-makes just the frames whose box reaches it. `budget_mb` bounds the
     whole process: a tile's grid gets what the process does not already use. With a `store`,
-    finished tiles are kept on disk and a rerun with the same store fuses only the rest."""
+    finished tiles are kept on disk and a rerun with the same store fuses only the rest. With a
+    `pool` (`orchestrator.merge_tasks.ray_pool`), the tiles still to fuse go to it as jobs and
+    come back as (k, part, node) when done, in any order."""
     bs = voxel * BLOCK_RES
     frames = _FrameCache(frame, budget_mb)
     layout = store.layout() if store is not None else None
@@ -288,31 +291,53 @@ def fuse_stream(
         if store is not None:
             store.save_layout(boxes, tiles, max_blocks, grid_mb)
     margin = trunc + 2 * bs
-    parts, renders = [], 0
+    results, renders, todo, nodes, finished = {}, 0, [], {}, 0
     for k, (a, b, need) in enumerate(tiles):
         done, part = store.get(k) if store is not None else (False, None)
-        if not done:
-            near = np.nonzero(
-                (boxes[:, 0] <= b[0] + margin)
-                & (boxes[:, 2] >= a[0] - margin)
-                & (boxes[:, 1] <= b[1] + margin)
-                & (boxes[:, 3] >= a[1] - margin)
-            )[0]
-            renders += len([i for i in near if int(i) not in frames.kept])
-            blocks = max(1024, min(max_blocks, int(need * 1.5) + 1024))
-            part, _ = fuse_tile((frames(int(i)) for i in near), a, b, voxel, trunc, blocks, depth_max, min_weight)
+        if done:
+            results[k] = part
+            finished += 1
+            continue
+        near = np.nonzero(
+            (boxes[:, 0] <= b[0] + margin)
+            & (boxes[:, 2] >= a[0] - margin)
+            & (boxes[:, 1] <= b[1] + margin)
+            & (boxes[:, 3] >= a[1] - margin)
+        )[0]
+        blocks = max(1024, min(max_blocks, int(need * 1.5) + 1024))
+        if pool is not None:  # fused elsewhere (Ray tasks): the frames are rendered there
+            job = {"k": k, "near": [int(i) for i in near], "a": a, "b": b, "blocks": blocks, "voxel": voxel}
+            todo.append({**job, "trunc": trunc, "depth_max": depth_max, "min_weight": min_weight})
+            continue
+        renders += len([i for i in near if int(i) not in frames.kept])
+        part, _ = fuse_tile((frames(int(i)) for i in near), a, b, voxel, trunc, blocks, depth_max, min_weight)
+        if store is not None:
+            store.put(k, part)
+        results[k] = part
+        finished += 1
+        if progress:
+            progress(finished, len(tiles), "meshing: TSDF tiles")
+    if todo:
+        near_of = {j["k"]: len(j["near"]) for j in todo}
+        for k, part, node in pool(todo):
             if store is not None:
                 store.put(k, part)
-        if part is not None and len(part[1]):
-            parts.append(part)
-        if progress:
-            progress(k + 1, len(tiles), "meshing: TSDF tiles")
+            results[k] = part
+            renders += near_of[k]
+            nodes[node] = nodes.get(node, 0) + 1
+            finished += 1
+            if progress:
+                progress(finished, len(tiles), "meshing: TSDF tiles")
+    parts = [results[k] for k in sorted(results) if results[k] is not None and len(results[k][1])]
     mesh = weld(parts, voxel)
     if len(mesh.triangles) == 0:
         log.warning("TSDF fusion produced no surface (too little opaque depth: train longer?)")
     stats = {"tiles": len(tiles), "max_blocks_per_tile": max_blocks, "voxel": voxel, "trunc": trunc}
     kept = store.kept if store is not None else 0
-    return mesh, {**stats, "grid_budget_mb": grid_mb, "frames": n, "frame_renders": first + renders, "tiles_kept": kept}
+    stats |= {"grid_budget_mb": grid_mb, "frames": n, "frame_renders": first + renders, "tiles_kept": kept}
+    if nodes:
+        stats["tile_nodes"] = nodes  # tiles fused per node (Ray tasks)
+    return mesh, stats
 
 
 class TileStore:

@@ -180,6 +180,7 @@ def stage_merge(
                 cfg,
                 progress=lambda i, n, what: prog.update(task, description=what, completed=i, total=n),
                 store=store,
+                pool_for=_tile_pool(merged, cfg, plan),
             )
         if st.get("tiles_kept"):
             log.info("meshing: kept %d of %d TSDF tiles from an interrupted merge", st["tiles_kept"], st["tiles"])
@@ -210,6 +211,18 @@ def stage_merge(
         write_json(tmp / "merge.json", info)
     store.remove()
     return out
+
+
+def _tile_pool(merged, cfg, plan):
+    """Ray tasks for the TSDF tiles when this process is a Ray driver (`run`, `submit`) and
+    `merge.ray_tasks` is on; else None (the driver fuses them)."""
+    import ray
+
+    if not (cfg.merge.ray_tasks and ray.is_initialized()):
+        return None
+    from .merge_tasks import ray_pool
+
+    return lambda scale: ray_pool(merged, cfg, plan, scale)
 
 
 def _merge_up_to_date(out: Path, h: str, sources: dict) -> bool:

@@ -373,3 +373,70 @@ def test_a_killed_merge_stage_resumes_its_tsdf_tiles(trained, monkeypatch, caplo
     assert info["tsdf"]["tiles_kept"] == 1 and info["tsdf"]["tiles"] >= 3
     assert "kept 1 of" in caplog.text
     assert not (run / "merged.tiles").exists()  # done: the kept tiles are gone with the merge
+
+
+TWO_NODE_MERGE = r"""
+import json, sys
+import ray
+from ray.cluster_utils import Cluster
+cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0})
+nodes = [cluster.add_node(num_cpus=1) for _ in range(2)]
+cluster.wait_for_nodes()
+ray.init(address=cluster.address, log_to_driver=False)
+from core.config import load_config
+from core.scene import scene_from_config
+from merger.tsdf import _rss_mb
+from orchestrator.stages import stage_merge
+from planner.plan import load_plan
+cfg = load_config(sys.argv[1])
+cfg.merge.memory_budget_mb = int(_rss_mb() + 1000)
+stage_merge(cfg, scene_from_config(cfg), load_plan(cfg.output), cfg.output, force=True, quiet=True)
+info = json.load(open(cfg.output / "merged" / "merge.json"))
+print(json.dumps({"tsdf": info["tsdf"], "triangles": info["mesh_triangles"], "nodes": [n.node_id for n in nodes]}))
+ray.shutdown()
+cluster.shutdown()
+"""
+
+
+@pytest.mark.slow
+def test_tsdf_tiles_run_as_ray_tasks_on_both_nodes_of_a_two_node_cluster(trained, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    import yaml
+    from conftest import ROOT
+
+    from merger.tsdf import _rss_mb
+    from orchestrator.stages import stage_merge
+
+    cfg, scene, plan = trained
+    run = tmp_path / "run"
+    for d in ("plan", "blocks"):
+        shutil.copytree(cfg.output / d, run / d)
+    c = yaml.safe_load((cfg.output.parent / "s.yaml").read_text())
+    c["output"] = str(run)
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(c))
+    script = tmp_path / "merge2.py"
+    script.write_text(TWO_NODE_MERGE)
+    r = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "s.yaml")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env={**os.environ, "RAY_AUTH_MODE": "token"},
+    )
+    assert r.returncode == 0, r.stderr[-4000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    per_node = out["tsdf"]["tile_nodes"]
+    assert set(per_node) == set(out["nodes"]) and min(per_node.values()) >= 1  # both nodes fused tiles
+    assert sum(per_node.values()) == out["tsdf"]["tiles"] >= 4
+    # the same mesh as the driver fuses alone
+    local = cfg.model_copy(deep=True)
+    local.merge.memory_budget_mb = int(_rss_mb() + 1000)
+    one = tmp_path / "local"
+    for d in ("plan", "blocks"):
+        shutil.copytree(cfg.output / d, one / d)
+    stage_merge(local, scene, plan, one, force=True, quiet=True)
+    assert json.loads((one / "merged" / "merge.json").read_text())["mesh_triangles"] == out["triangles"]

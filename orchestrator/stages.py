@@ -268,12 +268,24 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False, extra=None)
     merged = load_merged(run_dir / "merged" / "model.pt", cfg).to(dev)
     test = scene.held_out(cfg.scene)
     views = plan_views(scene, plan, test, dev)
+    ply_path = run_dir / "merged" / "gaussians.ply"
+    tasks = _tile_pool(merged, cfg, plan) is not None and len(test) > 1
     with atomic_dir(run_dir / "eval") as tmp:
         (tmp / "renders").mkdir()
-        per = ev.test_view_metrics(merged, scene, views, dev, tmp / "renders")
+        if tasks:  # spread over the cluster: renders written by the tasks (the run folder is shared)
+            from .merge_tasks import eval_views
+
+            per, ply, nodes = eval_views(merged, cfg, plan, test, tmp / "renders", ply_path)
+            per = {scene.cameras[i].name: per[scene.cameras[i].name] for i in test}
+            merged.to(dev)
+        else:
+            per = ev.test_view_metrics(merged, scene, views, dev, tmp / "renders")
     m: dict = {"views": per}
+    if tasks:
+        m["eval_nodes"] = nodes  # held-out views rendered per node (Ray tasks)
     if per:
-        ply = ev.ply_metrics(run_dir / "merged" / "gaussians.ply", scene, test, dev, plan.tone(), plan.world)
+        if not tasks:
+            ply = ev.ply_metrics(ply_path, scene, test, dev, plan.tone(), plan.world)
         m.update(psnr=ev.mean_of(per, "psnr"), ssim=ev.mean_of(per, "ssim"))
         m.update(ply_psnr=ev.mean_of(ply, "psnr"), ply_ssim=ev.mean_of(ply, "ssim"))
         m["seam"] = ev.seam_metrics(per, views, plan)

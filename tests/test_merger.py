@@ -386,20 +386,23 @@ ray.init(address=cluster.address, log_to_driver=False)
 from core.config import load_config
 from core.scene import scene_from_config
 from merger.tsdf import _rss_mb
-from orchestrator.stages import stage_merge
+from orchestrator.stages import stage_eval, stage_merge
 from planner.plan import load_plan
 cfg = load_config(sys.argv[1])
 cfg.merge.memory_budget_mb = int(_rss_mb() + 1000)
-stage_merge(cfg, scene_from_config(cfg), load_plan(cfg.output), cfg.output, force=True, quiet=True)
+scene, plan = scene_from_config(cfg), load_plan(cfg.output)
+stage_merge(cfg, scene, plan, cfg.output, force=True, quiet=True)
+m = stage_eval(cfg, scene, plan, cfg.output, quiet=True)
 info = json.load(open(cfg.output / "merged" / "merge.json"))
-print(json.dumps({"tsdf": info["tsdf"], "triangles": info["mesh_triangles"], "nodes": [n.node_id for n in nodes]}))
+print(json.dumps({"tsdf": info["tsdf"], "triangles": info["mesh_triangles"], "nodes": [n.node_id for n in nodes],
+                  "eval_nodes": m["eval_nodes"], "views": m["views"], "ply_psnr": m["ply_psnr"]}))
 ray.shutdown()
 cluster.shutdown()
 """
 
 
 @pytest.mark.slow
-def test_tsdf_tiles_run_as_ray_tasks_on_both_nodes_of_a_two_node_cluster(trained, tmp_path):
+def test_tsdf_tiles_and_eval_run_as_ray_tasks_on_both_nodes_of_a_two_node_cluster(trained, tmp_path):
     import os
     import subprocess
     import sys
@@ -408,7 +411,7 @@ def test_tsdf_tiles_run_as_ray_tasks_on_both_nodes_of_a_two_node_cluster(trained
     from conftest import ROOT
 
     from merger.tsdf import _rss_mb
-    from orchestrator.stages import stage_merge
+    from orchestrator.stages import stage_eval, stage_merge
 
     cfg, scene, plan = trained
     run = tmp_path / "run"
@@ -440,3 +443,14 @@ def test_tsdf_tiles_run_as_ray_tasks_on_both_nodes_of_a_two_node_cluster(trained
         shutil.copytree(cfg.output / d, one / d)
     stage_merge(local, scene, plan, one, force=True, quiet=True)
     assert json.loads((one / "merged" / "merge.json").read_text())["mesh_triangles"] == out["triangles"]
+    # the held-out views too: on both nodes, the same numbers as the driver's, every render written
+    assert set(out["eval_nodes"]) == set(out["nodes"]), (out["eval_nodes"], out["nodes"], len(out["views"]))
+    assert sum(out["eval_nodes"].values()) == len(out["views"]) > 1
+    m = stage_eval(local, scene, plan, one, quiet=True)
+    assert list(m["views"]) == list(out["views"])
+    for k, v in m["views"].items():
+        assert abs(v["psnr"] - out["views"][k]["psnr"]) < 1e-3, k
+    assert abs(m["ply_psnr"] - out["ply_psnr"]) < 1e-3
+    assert sorted(p.name for p in (run / "eval" / "renders").rglob("*.png")) == sorted(
+        p.name for p in (one / "eval" / "renders").rglob("*.png")
+    )

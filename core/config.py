@@ -335,9 +335,9 @@ class MergeCfg(Strict):
     )
     ray_tasks: bool = Field(
         True,
-        description="under `run` / `submit`, the TSDF tiles are fused and the held-out views rendered as "
-        "Ray tasks on the cluster's CPU slots (cluster.cpus_per_worker each), the driver only schedules "
-        "and joins; false: all in the driver",
+        description="under `run` / `submit` on a Ray cluster of two or more nodes, the TSDF tiles are "
+        "fused and the held-out views rendered as Ray tasks on its CPU slots (cluster.cpus_per_worker "
+        "each), the driver only schedules and joins; on one node, or false: all in the driver",
     )
     min_component_fraction: Float = Field(0.01, ge=0, le=1, description="cleaned mesh drops smaller components")
     sh_degree: Int = Field(

@@ -214,11 +214,14 @@ def stage_merge(
 
 
 def _tile_pool(merged, cfg, plan):
-    """Ray tasks for the TSDF tiles when this process is a Ray driver (`run`, `submit`) and
-    `merge.ray_tasks` is on; else None (the driver fuses them)."""
+    """Ray tasks for the TSDF tiles when this process drives a Ray cluster of more than one node
+    (`run`, `submit`) and `merge.ray_tasks` is on; else None: the driver fuses them (on one
+    machine its Open3D and torch threads use it already, and tasks would only add their start)."""
     import ray
 
     if not (cfg.merge.ray_tasks and ray.is_initialized()):
+        return None
+    if sum(1 for n in ray.nodes() if n.get("Alive") and n["Resources"].get("CPU", 0) > 0) < 2:
         return None
     from .merge_tasks import ray_pool
 

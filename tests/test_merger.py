@@ -352,6 +352,7 @@ def test_a_killed_merge_stage_resumes_its_tsdf_tiles(trained, monkeypatch, caplo
     cfg, scene, plan = trained
     c = cfg.model_copy(deep=True)
     c.merge.memory_budget_mb = int(_rss_mb() + 1000)  # several tiles (about 8 here), not hundreds
+    c.merge.ray_tasks = False  # the driver's own loop (a Ray session of other tests may be up)
     run = cfg.output
     real = tsdf.fuse_tile
     n = [0]

@@ -158,6 +158,14 @@ def cameras_of(views) -> list[Camera]:
     return [Camera(v.center, v.viewmat, v.K, v.width, v.height) for v in views]
 
 
+def training_cameras(scene, plan, cfg, device=None) -> list[Camera]:
+    """The training cameras in the plan's frame: what the SH fit and the levels of detail of
+    every export are taken over."""
+    from worker.views import plan_views
+
+    return cameras_of(plan_views(scene, plan, scene.training_indices(cfg.scene), device))
+
+
 def render_splats(g: dict, viewmat: np.ndarray, K: np.ndarray, width: int, height: int, device="cpu", background=None):
     """A plain 3DGS render of PLY splats (`merger.ply.read_ply`): SH colour for the direction from
     the camera centre, sigmoid opacities and exp scales as the file stores them, no decoder; over
@@ -190,11 +198,9 @@ def write_splats(
     """The merged model as a standard 3DGS PLY in the outputs' frame (`Plan.world`: east-north-up
     metres with a georeference, else the input's): SH fitted over the training cameras, the
     levels of detail they render; `crop` on the plan's ground plane."""
-    from worker.views import plan_views
-
     from .ply import to_world, write_ply
 
-    cams = cameras_of(plan_views(scene, plan, scene.training_indices(cfg.scene), merged.device))
+    cams = training_cameras(scene, plan, cfg, merged.device)
     M = plan.out_from_aligned()
     splats = export_merged(merged, cams, M, sh_degree, lod, crop)
     return write_ply(path, {**to_world(splats, M), "background": merged.background}, durable=durable)

@@ -196,11 +196,10 @@ class Tiler:
         x0, y0, x1, y1 = rect
         if len(here) > self.cap and depth < MAX_DEPTH and (x1 - x0) > 0:
             xm, ym = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
-            kids = []
+            kids, xy = [], self.xy[sel]
             for k, (qx0, qy0, qx1, qy1) in enumerate(
                 [(x0, y0, xm, ym), (xm, y0, x1, ym), (x0, ym, xm, y1), (xm, ym, x1, y1)]
             ):
-                xy = self.xy[sel]
                 m = (xy[:, 0] >= qx0) & (xy[:, 1] >= qy0)
                 m &= (xy[:, 0] < qx1) if k % 2 == 0 else (xy[:, 0] <= qx1)
                 m &= (xy[:, 1] < qy1) if k < 2 else (xy[:, 1] <= qy1)
@@ -364,11 +363,10 @@ def ply_cells(ply: Path, plan) -> Iterator[tuple[int, dict, np.ndarray, np.ndarr
 
     g = read_ply(ply)
     A = plan.aligned_from_out()
-    aligned = to_world(g, A)  # positions and sizes in the plan's frame
+    aligned = to_world(g, A)  # positions and sizes in the plan's frame (SH as they were)
     xy = aligned["means"][:, :2]
-    if plan.georef is None:
-        g = aligned
-        g["sh"] = rotate_sh(read_ply(ply)["sh"], decompose(A)[1])
+    if plan.georef is None:  # the tileset frame is the aligned one: SH turned there too
+        g = {**aligned, "sh": rotate_sh(g["sh"], decompose(A)[1])}
     lv = plan.lv()
     ratio = lv.v0 / np.maximum(aligned["scales"].max(1), 1e-12)
     level = np.clip(np.round(np.log(ratio) / np.log(lv.fork)), 0, lv.K - 1).astype(np.int64)
@@ -441,13 +439,11 @@ def export_run(
     model = run_dir / "merged" / "model.pt"
     ply = run_dir / "merged" / "gaussians.ply"
     if model.is_file():
-        from worker.views import plan_views
-
-        from .export import cameras_of
+        from .export import training_cameras
         from .merge import load_merged
 
         merged = load_merged(model, cfg).to(device)
-        cams = cameras_of(plan_views(scene, plan, scene.training_indices(cfg.scene), merged.device))
+        cams = training_cameras(scene, plan, cfg, merged.device)
         parts, source = model_cells(merged, cams, plan, sh_degree), str(model)
     elif ply.is_file():
         parts, source = ply_cells(ply, plan), str(ply)
@@ -608,6 +604,11 @@ def read_tiles(folder: Path) -> dict:
     each tile's transform below the root): means, quats (w x y z), scales, opacities, sh: what a
     viewer of the tiles draws with every tile loaded (for checks and tools)."""
     import pygltflib as gl
+    import torch
+
+    from worker.render import quat_to_rotmat
+
+    from .ply import _rotmat_to_quat
 
     ts = json.loads((folder / "tileset.json").read_text())
     meta = folder / "viewer.json"  # the tileset frame's own place (the root's adds an offset)
@@ -625,12 +626,6 @@ def read_tiles(folder: Path) -> dict:
         local = np.linalg.inv(root) @ T  # the tile's frame in the tileset's (a translation)
         C = GLTF_FROM_TILE
         q = s["quats_xyzw"][:, [3, 0, 1, 2]]
-        import torch
-
-        from worker.render import quat_to_rotmat
-
-        from .ply import _rotmat_to_quat
-
         R = quat_to_rotmat(torch.as_tensor(q)).numpy()
         parts.append(
             {

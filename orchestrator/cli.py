@@ -731,12 +731,11 @@ def _write_in_crs(run_dir, out, merged, scene, cfg, plan, sh_degree, lod, crop, 
 
     from core.atomic import write_json
     from merger.crs import mesh_to_crs, offset_of, splats_to_crs
-    from merger.export import cameras_of, export_merged
+    from merger.export import export_merged, training_cameras
     from merger.mesh import write_mesh
     from merger.ply import to_world, write_ply
-    from worker.views import plan_views
 
-    cams = cameras_of(plan_views(scene, plan, scene.training_indices(cfg.scene), merged.device))
+    cams = training_cameras(scene, plan, cfg, merged.device)
     M = plan.out_from_aligned()
     g = splats_to_crs(to_world(export_merged(merged, cams, M, sh_degree, lod, crop), M), plan, crs)
     offset = offset_of(g["means"])

@@ -165,12 +165,11 @@ def test_tileset_follows_the_models_levels_and_cells(merged_run, tileset):
     from core.config import load_config
     from core.geodesy import ecef_from_enu
     from core.scene import scene_from_config
-    from merger.export import cameras_of, export_merged
+    from merger.export import export_merged, training_cameras
     from merger.merge import load_merged
     from merger.spz import unpack
     from merger.tiles import GLTF_FROM_TILE, json_matrix, walk
     from planner.plan import load_plan
-    from worker.views import plan_views
 
     cfgp, run = merged_run
     cfg = load_config(cfgp)
@@ -186,7 +185,7 @@ def test_tileset_follows_the_models_levels_and_cells(merged_run, tileset):
     # every Gaussian of every level once, each level where the model has it
     merged = load_merged(run / "merged" / "model.pt", cfg)
     scene = scene_from_config(cfg, check_images=False)
-    cams = cameras_of(plan_views(scene, plan, scene.training_indices(cfg.scene)))
+    cams = training_cameras(scene, plan, cfg)
     want = export_merged(merged, cams, plan.out_from_aligned(), 3, "finest")
     lv_want = np.bincount(want["level"].numpy(), minlength=plan.lv().K)
     lv_got = np.zeros_like(lv_want)
@@ -446,19 +445,18 @@ def test_cesium_renders_a_trained_models_levels_and_sh_as_our_renderer_does(merg
     Gaussians (`export_merged`, every level) at a held-out pose."""
     from core.config import load_config
     from core.scene import scene_from_config
-    from merger.export import cameras_of
+    from merger.export import training_cameras
     from merger.merge import load_merged
     from merger.tiles import model_splats
     from orchestrator.tiles_view import read_meta
     from planner.plan import load_plan
-    from worker.views import plan_views
 
     cfgp, run = merged_run
     cfg = load_config(cfgp)
     plan = load_plan(run)
     sc = scene_from_config(cfg, check_images=False)
     merged = load_merged(run / "merged" / "model.pt", cfg)
-    g = model_splats(merged, cameras_of(plan_views(sc, plan, sc.training_indices(cfg.scene))), plan, 3)
+    g = model_splats(merged, training_cameras(sc, plan, cfg), plan, 3)
     cam = read_meta(tileset)["cameras"][sc.held_out(cfg.scene)[0]]
     psnr, covered, errors = cesium_vs_ours(tileset, cam, g, 4, tmp_path)
     print(f"CesiumJS vs our render of {cam['name']} (trained): {psnr:.1f} dB, {covered:.1f} where covered ({tmp_path})")

@@ -168,7 +168,7 @@ def appearance_gains(cfg, scene, plan, run: Path) -> dict | None:
         idx = [names[n] for n in b.cameras]
         train = [i for i in idx if i not in test] or idx
         app = Appearance(len(train), cfg.train.appearance_dim)
-        app.load_state_dict(ck["appearance"])
+        app.load_state(ck["appearance"])
         with torch.no_grad():
             for slot, v in enumerate(plan_views(scene, plan, train)):
                 _, o = render_view(model, v, level_fn(plan.lv()))

@@ -6,6 +6,11 @@ actors report theirs, with their image cache hit rate).
     .venv/bin/python -m bench.scale 2000            # makes bench/.scale/2000 on first use
     .venv/bin/python -m bench.scale 250 --iterations 200
     .venv/bin/python -m bench.scale 2000 --resume   # after a stop: blocks go on from their checkpoints
+    .venv/bin/python -m bench.scale 400 --iterations 100 --threads 1 --merge-nodes 0 2
+
+`--merge-nodes` then does the merge and eval again (`bench.merge_spread`): by the driver alone
+(0) and as Ray tasks on N one-core nodes, every process at one thread (`--threads 1` holds the
+training actors to one too: `cluster.cpus_per_worker`).
 
 Prints one JSON line per stage and a table with the targets next to the figures."""
 
@@ -66,6 +71,8 @@ def main():
     ap.add_argument("--iterations", type=int, default=300)
     ap.add_argument("--cells", default="4,2", help="partition cells (8 blocks)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=None, help="cluster.cpus_per_worker (default: the config's)")
+    ap.add_argument("--merge-nodes", type=int, nargs="*", default=[], help="bench.merge_spread cases afterwards")
     ap.add_argument("--downscale", type=int, default=4)
     ap.add_argument("--cache-mb", type=int, default=512)
     ap.add_argument("--budget-mb", type=int, default=1500, help="merge.memory_budget_mb")
@@ -123,7 +130,7 @@ def main():
                 "partition": {"cells": [m, n]},
                 "train": {"iterations": a.iterations, "log_every": 50},
                 "merge": {"memory_budget_mb": a.budget_mb},
-                "cluster": {"workers": a.workers},
+                "cluster": {"workers": a.workers, **({"cpus_per_worker": a.threads} if a.threads else {})},
                 "output": str(run),
             }
         )
@@ -175,6 +182,12 @@ def main():
             f"{'met' if peak <= bound else 'NOT met'}",
         )
     emit("eval psnr", 0.0, float("nan"), psnr=mt.get("psnr"), fscore=(mt.get("mesh") or {}).get("fscore@tau"))
+    from .merge_spread import case
+
+    for nodes in a.merge_nodes:
+        r = case(cfg, nodes)
+        where = "the driver alone" if nodes == 0 else f"tasks on {nodes} one-core node(s)"
+        emit(f"merge + eval, {where}", r.pop("merge_eval_s"), r.pop("driver_peak_rss_mb"), **r)
     print(f"\n{'stage':<42}{'seconds':>10}{'peak MB':>10}  target / notes")
     for r in rows:
         extra = ", ".join(

@@ -309,7 +309,21 @@ class TrainCfg(Strict):
 
 
 class MergeCfg(Strict):
-    voxel: Optional[PosFloat] = Field(None, description="TSDF voxel size; default from the scene")
+    voxel: Optional[PosFloat] = Field(
+        None,
+        description="TSDF voxel size; default: merge.voxel_gsd ground sampling distances of the "
+        "training images, no finer than merge.max_triangles allows",
+    )
+    voxel_gsd: PosFloat = Field(
+        0.5,
+        description="default TSDF voxel in nadir ground sampling distances of the training images "
+        "(one voxel per half pixel: the mesh can then resolve what the photos do)",
+    )
+    max_triangles: PosInt = Field(
+        8_000_000,
+        description="the default voxel is coarsened until the mesh's estimated size (from the "
+        "area the SfM points cover) stays under this many triangles: the driver holds the whole mesh",
+    )
     trunc_voxels: PosFloat = Field(
         10.0,
         description="TSDF truncation in voxels: a wider band fuses walls that depth renders place a little off",

@@ -17,12 +17,35 @@ from worker.views import plan_views
 from .tsdf import Frame, frame_scale, fuse_stream, pixel_footprint
 
 
-def default_voxel(plan, cfg) -> float:
-    """The TSDF voxel in the training frame's units: `merge.voxel` (metres with a georeference),
-    else half the finest anchor level's voxel."""
+def default_voxel(plan, cfg, scene=None) -> float:
+    """The TSDF voxel in the training frame's units: `merge.voxel` (metres with a georeference);
+    else `merge.voxel_gsd` nadir ground sampling distances of the training images (surveys judge a
+    mesh in GSDs, and a survey's scale then changes nothing of its mesh's accuracy), coarsened to
+    keep the mesh under `merge.max_triangles` (`mesh_voxel_floor`); without a scene or a nadir
+    photo, half the finest anchor level's voxel."""
     if cfg.merge.voxel:
         return cfg.merge.voxel * plan.metre
-    return float(plan.levels.v0 / plan.levels.fork ** max(0, plan.levels.K - 1)) * 0.5
+    finest = float(plan.levels.v0 / plan.levels.fork ** max(0, plan.levels.K - 1))
+    if scene is None:
+        return finest * 0.5
+    from planner.gsd import nadir_gsd
+
+    try:
+        gsd = nadir_gsd(scene, plan, training=True)
+    except ValueError:  # no photo looks down: no survey GSD
+        return finest * 0.5
+    pts = apply(plan.T, scene.points)
+    return max(cfg.merge.voxel_gsd * gsd, mesh_voxel_floor(pts, finest, cfg.merge.max_triangles))
+
+
+def mesh_voxel_floor(points: np.ndarray, cell: float, max_triangles: int) -> float:
+    """The finest voxel whose mesh stays under `max_triangles`: the surface's area estimated as the
+    3D cells of size `cell` the points occupy, a marching-cubes surface holding about two
+    triangles per voxel face of it."""
+    if len(points) == 0:
+        return 0.0
+    area = len(np.unique(np.floor(points / cell).astype(np.int64), axis=0)) * cell**2
+    return float(np.sqrt(2.0 * area / max_triangles))
 
 
 def render_frames(merged, scene, plan, indices, max_side: int | None = None, scale: float = 1.0):
@@ -71,7 +94,7 @@ def fuse_merged(merged, scene, plan, cfg, progress: Optional[Callable] = None, s
     (`merger.tsdf.TileStore`) keeps finished tiles for a rerun; `pool_for(frame scale)` gives a
     pool that fuses tiles elsewhere (Ray tasks, `orchestrator.merge_tasks`)."""
     idx = list(range(len(scene.cameras)))
-    voxel = default_voxel(plan, cfg)
+    voxel = default_voxel(plan, cfg, scene)
     trunc = cfg.merge.trunc_voxels * voxel
     depth_max = cfg.merge.max_depth * plan.metre if cfg.merge.max_depth else plan.levels.d_max * 1.5
     cams = camera_tuples(plan_views(scene, plan, idx))

@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 import torch
 
+from merger.mesh import default_voxel, mesh_voxel_floor
+
 
 @pytest.mark.parametrize("degree", [0, 1, 2, 3])
 def test_sh_basis_matches_gsplat_reference(degree):
@@ -147,7 +149,8 @@ def test_mesh_metrics_score_walls_and_roofs_apart():
 
 def test_nadir_gsd_is_the_photos_height_over_their_focal(tiny_scene, tmp_path):
     """The tiny demo's nadir grid flies 28 m over ground near z = 0 with a 50 px focal: 0.56 m,
-    whatever the SfM frame's tilt; obliques are left out; a downscale changes nothing."""
+    whatever the SfM frame's tilt; obliques are left out; a downscale changes nothing of the
+    photos' GSD and doubles the training images'."""
     from conftest import write_config
 
     from core.config import load_config
@@ -162,6 +165,36 @@ def test_nadir_gsd_is_the_photos_height_over_their_focal(tiny_scene, tmp_path):
         scene = scene_from_config(cfg)
         plan = stage_plan(cfg, scene, cfg.output, quiet=True)
         assert plan.georef is None and abs(nadir_gsd(scene, plan) - 28.0 / 50.0) < 0.02 * 0.56
+        # a training pixel is `down` stored ones: the default TSDF voxel follows it
+        train_gsd = nadir_gsd(scene, plan, training=True)
+        assert abs(train_gsd - down * 28.0 / 50.0) < 0.02 * 0.56 * down
+        assert abs(default_voxel(plan, cfg, scene) - cfg.merge.voxel_gsd * train_gsd) < 1e-9
+        cfg.merge.voxel = 0.3  # set: taken as it is
+        assert default_voxel(plan, cfg, scene) == 0.3
+
+
+def test_the_default_voxel_keeps_the_mesh_under_max_triangles(tiny_scene, tmp_path):
+    """The triangle floor: a flat 100 x 100 m ground of points is 10,000 m^2; 2 triangles per
+    voxel^2 under 20,000 triangles means a voxel of at least 1 m; the GSD rule wins when finer
+    voxels fit."""
+    from conftest import write_config
+
+    from core.config import load_config
+    from core.scene import scene_from_config
+    from orchestrator.stages import stage_plan
+    from planner.gsd import nadir_gsd
+
+    xy = np.stack(np.meshgrid(np.arange(0, 100, 0.25), np.arange(0, 100, 0.25)), -1).reshape(-1, 2)
+    flat = np.c_[xy, np.zeros(len(xy))]
+    assert abs(mesh_voxel_floor(flat, 0.5, 20_000) - 1.0) < 0.01
+    assert abs(mesh_voxel_floor(flat, 0.5, 80_000) - 0.5) < 0.01
+    cfg = load_config(write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "r"))
+    scene = scene_from_config(cfg)
+    plan = stage_plan(cfg, scene, cfg.output, quiet=True)
+    gsd = cfg.merge.voxel_gsd * nadir_gsd(scene, plan, training=True)
+    assert default_voxel(plan, cfg, scene) == gsd  # the tiny scene's mesh is small
+    cfg.merge.max_triangles = 50
+    assert default_voxel(plan, cfg, scene) > 2 * gsd
 
 
 def test_a_mesh_past_the_ground_truth_scores_as_the_mesh_cropped_to_it(tiny_scene, tmp_path):

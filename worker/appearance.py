@@ -28,6 +28,35 @@ class Appearance(nn.Module):
         nn.init.zeros_(self.net[-1].bias)
         # each photo's last mean log gain per channel: what `drift` averages over the photos
         self.register_buffer("mean_log_gain", torch.zeros(n_images, 3))
+        # each photo's last small render (the net's input), so `drift` can ask the net as it is now
+        # for other photos' gains; `turn` rotates which ones (no RNG: resumes stay exact)
+        self.register_buffer("small", torch.zeros(n_images, 3, 1, 1))
+        self.register_buffer("cached", torch.zeros(n_images, dtype=torch.bool))
+        self.register_buffer("turn", torch.zeros((), dtype=torch.long))
+
+    def load_state(self, state: dict) -> None:
+        """A checkpoint's state; one written before the render cache starts with nothing cached."""
+        state = dict(state)
+        if "small" in state:
+            self.small = torch.zeros_like(state["small"]).to(self.small.device)
+        else:
+            state.update(small=self.small, cached=self.cached, turn=self.turn)
+        self.load_state_dict(state)
+
+    def _bounded(self, small: Tensor, index: Tensor) -> Tensor:
+        """small renders [k,3,h,w] of photos `index` [k] -> their log gains [k,3,h,w]."""
+        e = self.embedding.weight[index][:, :, None, None].expand(-1, -1, *small.shape[-2:])
+        raw = self.net(torch.cat([small, e], 1))
+        return self.max_log_gain * torch.tanh(raw / self.max_log_gain)
+
+    def _remember(self, small: Tensor, index: int) -> None:
+        with torch.no_grad():
+            if not bool(self.cached.any()) and self.small.shape[-2:] != small.shape[-2:]:
+                self.small = small.new_zeros(len(self.small), 3, *small.shape[-2:])
+            if small.shape[-2:] != self.small.shape[-2:]:  # a photo of another size: the net sees it resized
+                small = F.interpolate(small, size=tuple(self.small.shape[-2:]), mode="area")
+            self.small[index] = small[0].detach()
+            self.cached[index] = True
 
     def log_gain(self, image: Tensor, index: int) -> Tensor:
         """image [H,W,3] -> log of the multiplier [1,3,h,w] at 1/down. Starts at 0 (identity) and
@@ -36,9 +65,9 @@ class Appearance(nn.Module):
         H, W, _ = image.shape
         x = image.permute(2, 0, 1)[None]
         small = F.interpolate(x, size=(max(1, H // self.down), max(1, W // self.down)), mode="area")
-        e = self.embedding.weight[index][None, :, None, None].expand(1, -1, *small.shape[-2:])
-        raw = self.net(torch.cat([small, e], 1))
-        return self.max_log_gain * torch.tanh(raw / self.max_log_gain)
+        if self.training and torch.is_grad_enabled():
+            self._remember(small, index)
+        return self._bounded(small, torch.tensor([index], device=small.device))
 
     @staticmethod
     def apply(image: Tensor, log_gain: Tensor) -> Tensor:
@@ -50,15 +79,32 @@ class Appearance(nn.Module):
         """image [H,W,3] -> I_a [H,W,3]."""
         return self.apply(image, self.log_gain(image, index))
 
-    def drift(self, log_gain: Tensor, index: int) -> Tensor:
-        """Squared mean log gain over all photos (this one's with its gradient, the others' as last
-        seen), times the number of photos so that this photo's gradient does not shrink with it.
-        The scene's colours and the gains are only defined up to a common factor; left free, a
-        block's colours drifted about 8 % brighter than its photos (and the next block's 4 %),
-        which is what test views and the merged model, rendered without appearance, show."""
+    def drift(self, log_gain: Tensor, index: int, fresh: int = 31) -> Tensor:
+        """Squared mean log gain over all photos, times the number of photos so that this photo's
+        gradient does not shrink with it. The scene's colours and the gains are only defined up
+        to a common factor; left free, a block's colours drifted about 8 % brighter than its
+        photos (and the next block's 4 %), which is what test views and the merged model,
+        rendered without appearance, show. The mean takes this photo's gain and `fresh` others
+        from the net as it is now (their last renders, in turn), the rest as last seen: with only
+        stale gains (each photo's from its last visit, up to a block's photo count of steps
+        before) the pin corrected what it had already corrected, and on a block of 72 photos
+        its term swung from 0.1 to 61 and the training PSNR with it (a held-out city scene)."""
         g = log_gain.mean((0, 2, 3))
         n = len(self.mean_log_gain)
-        mean = (self.mean_log_gain.sum(0) - self.mean_log_gain[index] + g) / n
+        cached = torch.nonzero(self.cached, as_tuple=True)[0]
+        cached = cached[cached != index]
+        k = min(fresh, len(cached))
+        if k:
+            start = int(self.turn) % len(cached)
+            pick = torch.cat([cached[start:], cached[:start]])[:k]
+            now = self._bounded(self.small[pick], pick).mean((2, 3))  # [k,3], with its gradient
         with torch.no_grad():
             self.mean_log_gain[index] = g.detach()
+            if k:
+                self.mean_log_gain[pick] = now.detach()
+                self.turn += k
+            rest = self.mean_log_gain.sum(0) - self.mean_log_gain[index]
+            if k:
+                rest = rest - self.mean_log_gain[pick].sum(0)
+        mean = (rest + g + (now.sum(0) if k else 0.0)) / n
         return n * (mean**2).sum()

@@ -191,7 +191,7 @@ class BlockTrainer:
         self.model = AnchorModel.from_state(ck["model"], tc.feat_dim, tc.n_offsets).to(dev)
         self.app = self._new_appearance()
         if self.app is not None:
-            self.app.load_state_dict(ck["appearance"])
+            self.app.load_state(ck["appearance"])
         self.opt = make_optimizer(self.model, self.app)
         self.opt.load_state_dict(ck["optimizer"])  # moves the moments to the params' device
         self.stats = DensifyStats.from_state(ck["stats"]).to(dev)

@@ -5,6 +5,7 @@ line per block; a block whose loss ever rose 10x above its running minimum is fl
 
     .venv/bin/python -m bench.divergence                                  # the sweep (hours)
     .venv/bin/python -m bench.divergence --scenes demo --cells 2x1 --seeds 1 --iterations 1000
+    .venv/bin/python -m bench.divergence --scenes city72 --cells 2x1 --seeds 0 --iterations 1000
     .venv/bin/python -m bench.divergence --score runs/demo                # a finished run folder"""
 
 from __future__ import annotations
@@ -17,6 +18,37 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = {"demo": ROOT / "configs" / "demo.yaml", "brighton": ROOT / "configs" / "brighton_beach.yaml"}
+# a scene like the one the blocks diverged on: 72 photos of 320x240 over the second synthetic
+# district (`core.demo_scene.CITY`: tall buildings, narrow streets, a slope); made under --out
+CITY72 = dict(width=320, height=240, focal=250.0, grid=6, n_oblique=36)
+
+
+def config_for(scene: str, out: Path) -> Path:
+    """The config of a scene of the sweep (city72 made once under `out`)."""
+    if scene in CONFIGS:
+        return CONFIGS[scene]
+    from core.demo_scene import CITY, DemoSpec, write_demo_scene
+
+    d = out / "scene_city72"
+    out.mkdir(parents=True, exist_ok=True)
+    if not (d / "demo.json").is_file():
+        write_demo_scene(d, DemoSpec(**{**CITY, **CITY72}))
+    cfg = out / "city72.yaml"
+    cfg.write_text(
+        json.dumps(
+            {
+                "scene": {
+                    k: str(d / v) for k, v in (("colmap", "sparse/0"), ("images", "images"), ("gt_mesh", "gt_mesh.ply"))
+                }
+                | {"test_every": 6},
+                "partition": {"cells": [2, 1]},
+                "train": {"iterations": 1000},
+                "cluster": {"workers": 2},
+                "output": str(out / "city72_run"),
+            }
+        )
+    )
+    return cfg
 
 
 def score(run: Path, **tags) -> list[dict]:
@@ -55,7 +87,7 @@ def score(run: Path, **tags) -> list[dict]:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", nargs="+", default=["demo", "brighton"], choices=sorted(CONFIGS))
+    ap.add_argument("--scenes", nargs="+", default=["demo", "brighton"], choices=sorted([*CONFIGS, "city72"]))
     ap.add_argument("--cells", nargs="+", default=["2x1", "2x2", "3x1"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--iterations", nargs="+", type=int, default=[1000, 3000])
@@ -78,7 +110,7 @@ def main(argv=None) -> None:
                         "-m",
                         "orchestrator.cli",
                         "run",
-                        str(CONFIGS[scene]),
+                        str(config_for(scene, args.out)),
                         "--out",
                         str(run),
                         "-q",

@@ -49,7 +49,7 @@ def ray_pool(merged, cfg, plan, scale: float):
     import ray
 
     per = max(1, int(cfg.cluster.cpus_per_worker))
-    task = ray.remote(num_cpus=per, max_retries=cfg.cluster.max_retries)(_fuse)
+    task = ray.remote(**_resources(cfg))(_fuse)
     ref = ray.put(merged.to("cpu"))
 
     def pool(jobs: list[dict]) -> Iterator[tuple[int, object, str]]:
@@ -90,6 +90,16 @@ def _ply(path: str, cfg, plan, idx: list[int], threads: int):
     return ply_metrics(Path(path), scene, idx, "cpu", plan.tone(), plan.world), ray.get_runtime_context().get_node_id()
 
 
+def _resources(cfg) -> dict:
+    """A task's claim: `cluster.cpus_per_worker` CPUs and `merge.memory_budget_mb` of memory (the
+    budget a TSDF tile is sized to, the process included), so a node runs only as many as fit."""
+    return {
+        "num_cpus": max(1, int(cfg.cluster.cpus_per_worker)),
+        "memory": int(cfg.merge.memory_budget_mb) * 2**20,
+        "max_retries": cfg.cluster.max_retries,
+    }
+
+
 def _placer(per: int):
     """place(k): the scheduling strategy of the k-th task: round robin over the alive nodes with
     `per` CPUs (soft: Ray may still move it), so the work spreads over every node."""
@@ -117,8 +127,8 @@ def eval_views(merged, cfg, plan, indices: list[int], renders: Path, ply: Path) 
     import ray
 
     per = max(1, int(cfg.cluster.cpus_per_worker))
-    views = ray.remote(num_cpus=per, max_retries=cfg.cluster.max_retries)(_views)
-    plys = ray.remote(num_cpus=per, max_retries=cfg.cluster.max_retries)(_ply)
+    views = ray.remote(**_resources(cfg))(_views)
+    plys = ray.remote(**_resources(cfg))(_ply)
     ref = ray.put(merged.to("cpu"))
     chunks = _chunks(list(indices), per)
     place = _placer(per)

@@ -28,9 +28,10 @@ class Appearance(nn.Module):
         nn.init.zeros_(self.net[-1].bias)
         # each photo's last mean log gain per channel: what `drift` averages over the photos
         self.register_buffer("mean_log_gain", torch.zeros(n_images, 3))
-        # each photo's last small render (the net's input), so `drift` can ask the net as it is now
-        # for other photos' gains; `turn` rotates which ones (no RNG: resumes stay exact)
-        self.register_buffer("small", torch.zeros(n_images, 3, 1, 1))
+        # each photo's last small render (the net's input, in half precision: a block of 300 photos
+        # of 1000x750 holds 5 MB), so `drift` can ask the net as it is now for other photos' gains;
+        # `turn` rotates which ones (no RNG: resumes stay exact)
+        self.register_buffer("small", torch.zeros(n_images, 3, 1, 1, dtype=torch.float16))
         self.register_buffer("cached", torch.zeros(n_images, dtype=torch.bool))
         self.register_buffer("turn", torch.zeros((), dtype=torch.long))
 
@@ -52,7 +53,7 @@ class Appearance(nn.Module):
     def _remember(self, small: Tensor, index: int) -> None:
         with torch.no_grad():
             if not bool(self.cached.any()) and self.small.shape[-2:] != small.shape[-2:]:
-                self.small = small.new_zeros(len(self.small), 3, *small.shape[-2:])
+                self.small = small.new_zeros(len(self.small), 3, *small.shape[-2:], dtype=torch.float16)
             if small.shape[-2:] != self.small.shape[-2:]:  # a photo of another size: the net sees it resized
                 small = F.interpolate(small, size=tuple(self.small.shape[-2:]), mode="area")
             self.small[index] = small[0].detach()
@@ -97,7 +98,7 @@ class Appearance(nn.Module):
         if k:
             start = int(self.turn) % len(cached)
             pick = torch.cat([cached[start:], cached[:start]])[:k]
-            now = self._bounded(self.small[pick], pick).mean((2, 3))  # [k,3], with its gradient
+            now = self._bounded(self.small[pick].float(), pick).mean((2, 3))  # [k,3], with its gradient
         with torch.no_grad():
             self.mean_log_gain[index] = g.detach()
             if k:

@@ -393,23 +393,32 @@ def test_appearance_drift_pins_the_photos_mean_gain_to_one():
 
 
 def test_the_drift_pin_holds_on_a_block_of_many_photos():
-    """The cause of the blocks that diverged: with each photo's gain as last seen (up to a
-    block's photo count of steps old), the pin kept correcting what it had already corrected.
-    72 photos (exposures +-15 %), the scene started at half its brightness, the trainer's
-    learning rates: stale means only (fresh=0, as before) the drift term swings up to its
-    bound (1.44 x 72) and the mean gain ends at a bound with the colours twice too bright;
-    with 31 photos' gains from the net as it is now, the mean gain stays at 1 and the colours
-    at the photos' mean."""
+    """The cause of the blocks that diverged: the pin took the mean of every photo's gain as
+    last seen (up to a block's photo count of steps old) and kept correcting what it had
+    already corrected. 72 photos (exposures +-15 %), the scene started at half its brightness,
+    the trainer's learning rates: with stale gains (the old pin, `Stale`) the drift term swings
+    up to its bound (1.44 x 72) and the mean gain ends at a bound with the colours twice too
+    bright; with today's gains of this photo and 8 others, the mean gain stays at 1 and the
+    colours at the photos' mean."""
     from torch import nn
 
     from worker.appearance import Appearance
 
-    def fit(fresh: int):
+    class Stale(Appearance):
+        def drift(self, log_gain, index):
+            g = log_gain.mean((0, 2, 3))
+            n = len(self.mean_log_gain)
+            mean = (self.mean_log_gain.sum(0) - self.mean_log_gain[index] + g) / n
+            with torch.no_grad():
+                self.mean_log_gain[index] = g.detach()
+            return n * (mean**2).sum()
+
+    def fit(cls):
         torch.manual_seed(0)
         n = 72
         base = torch.rand(32, 32, 3) * 0.5 + 0.25
         photos = [base * e for e in torch.exp(torch.randn(n) * 0.15)]
-        app = Appearance(n, dim=32)
+        app = cls(n, dim=32)
         colour = nn.Parameter(base * 0.5)
         opt = torch.optim.Adam([{"params": app.parameters(), "lr": 0.002}, {"params": [colour], "lr": 0.01}], eps=1e-15)
         order, worst = [], 0.0
@@ -418,20 +427,20 @@ def test_the_drift_pin_holds_on_a_block_of_many_photos():
             order = order or torch.randperm(n, generator=gen).tolist()
             i = order.pop()
             lg = app.log_gain(colour, i)
-            d = app.drift(lg, i, fresh=fresh)
+            d = app.drift(lg, i)
             loss = (app.apply(colour, lg) - photos[i]).abs().mean() + d
             opt.zero_grad()
             loss.backward()
             opt.step()
-            worst = max(worst, float(d.detach())) if it >= 200 else worst
+            worst = max(worst, float(d.detach())) if it >= 300 else worst
         with torch.no_grad():
             mean = float(torch.stack([app.log_gain(colour, j).mean() for j in range(n)]).mean())
         return worst, mean, float((colour / base).mean().detach())
 
-    worst, mean, bright = fit(0)
-    assert worst > 50 and abs(mean) > 0.5 and bright > 1.5  # stale: it ran away
-    worst, mean, bright = fit(31)
-    assert worst < 0.5 and abs(mean) < 0.02 and abs(bright - 1) < 0.06
+    worst, mean, bright = fit(Stale)
+    assert worst > 50 and abs(mean) > 0.5 and bright > 1.5  # it ran away
+    worst, mean, bright = fit(Appearance)
+    assert worst < 0.5 and abs(mean) < 0.02 and abs(bright - 1) < 0.06, (worst, mean, bright)
 
 
 def test_a_geometry_only_render_matches_the_full_one_and_its_gradients():

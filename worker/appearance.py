@@ -80,32 +80,29 @@ class Appearance(nn.Module):
         """image [H,W,3] -> I_a [H,W,3]."""
         return self.apply(image, self.log_gain(image, index))
 
-    def drift(self, log_gain: Tensor, index: int, fresh: int = 31) -> Tensor:
-        """Squared mean log gain over all photos, times the number of photos so that this photo's
-        gradient does not shrink with it. The scene's colours and the gains are only defined up
-        to a common factor; left free, a block's colours drifted about 8 % brighter than its
-        photos (and the next block's 4 %), which is what test views and the merged model,
-        rendered without appearance, show. The mean takes this photo's gain and `fresh` others
-        from the net as it is now (their last renders, in turn), the rest as last seen: with only
-        stale gains (each photo's from its last visit, up to a block's photo count of steps
-        before) the pin corrected what it had already corrected, and on a block of 72 photos
-        its term swung from 0.1 to 61 and the training PSNR with it (a held-out city scene)."""
+    def drift(self, log_gain: Tensor, index: int, fresh: int = 8) -> Tensor:
+        """The squared mean log gain of this photo and `fresh` others spread over the block (their
+        last small renders through the net as it is now; a different set each step), times their
+        number. The scene's colours and the gains are only defined up to a common factor; left
+        free, a block's colours drifted about 8 % brighter than its photos (and the next block's
+        4 %), which is what test views and the merged model, rendered without appearance, show.
+        Every gain in the mean is today's: the mean of all photos' gains as each was last seen
+        (up to a block's photo count of steps old) made the pin correct what it had already
+        corrected, and on a block of 72 photos its term swung from 0.1 to 61 and the training
+        PSNR with it (a held-out city scene). A sample's mean holds the pin at any block size;
+        the spread of the photos' own gains adds a constant to the term, not a pull."""
         g = log_gain.mean((0, 2, 3))
-        n = len(self.mean_log_gain)
-        cached = torch.nonzero(self.cached, as_tuple=True)[0]
-        cached = cached[cached != index]
-        k = min(fresh, len(cached))
-        if k:
-            start = int(self.turn) % len(cached)
-            pick = torch.cat([cached[start:], cached[:start]])[:k]
-            now = self._bounded(self.small[pick].float(), pick).mean((2, 3))  # [k,3], with its gradient
         with torch.no_grad():
-            self.mean_log_gain[index] = g.detach()
-            if k:
-                self.mean_log_gain[pick] = now.detach()
-                self.turn += k
-            rest = self.mean_log_gain.sum(0) - self.mean_log_gain[index]
-            if k:
-                rest = rest - self.mean_log_gain[pick].sum(0)
-        mean = (rest + g + (now.sum(0) if k else 0.0)) / n
-        return n * (mean**2).sum()
+            self.mean_log_gain[index] = g.detach()  # a record of each photo's last gain
+        others = torch.nonzero(self.cached, as_tuple=True)[0]
+        others = others[others != index]
+        k = min(fresh, len(others))
+        gains = [g[None]]
+        if k:
+            stride = len(others) // k
+            pick = others[(int(self.turn) + stride * torch.arange(k, device=others.device)) % len(others)]
+            gains.append(self._bounded(self.small[pick].float(), pick).mean((2, 3)))  # with their gradient
+            with torch.no_grad():
+                self.turn += 1
+        mean = torch.cat(gains).mean(0)
+        return (k + 1) * (mean**2).sum()

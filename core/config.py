@@ -320,9 +320,10 @@ class MergeCfg(Strict):
         "(one voxel per half pixel: the mesh can then resolve what the photos do)",
     )
     max_triangles: PosInt = Field(
-        8_000_000,
+        3_000_000,
         description="the default voxel is coarsened until the mesh's estimated size (from the "
-        "area the SfM points cover) stays under this many triangles: the driver holds the whole mesh",
+        "area the SfM points cover) stays under this many triangles: the driver holds the whole mesh "
+        "(2.3 million took it to 2.1 GB)",
     )
     trunc_voxels: PosFloat = Field(
         10.0,

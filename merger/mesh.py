@@ -38,14 +38,19 @@ def default_voxel(plan, cfg, scene=None) -> float:
     return max(cfg.merge.voxel_gsd * gsd, mesh_voxel_floor(pts, finest, cfg.merge.max_triangles))
 
 
+# triangles per voxel^2 of the area the SfM points occupy: a marching-cubes plane makes 2, and a
+# fused survey adds walls, both faces of thin parts and the ground past the points (measured: the
+# 400-photo survey's 0.36 m mesh had 2.3M triangles over 67,000 m^2 of occupied cells)
+TRIANGLES_PER_VOXEL2 = 4.5
+
+
 def mesh_voxel_floor(points: np.ndarray, cell: float, max_triangles: int) -> float:
     """The finest voxel whose mesh stays under `max_triangles`: the surface's area estimated as the
-    3D cells of size `cell` the points occupy, a marching-cubes surface holding about two
-    triangles per voxel face of it."""
+    3D cells of size `cell` the points occupy, `TRIANGLES_PER_VOXEL2` triangles per voxel^2 of it."""
     if len(points) == 0:
         return 0.0
     area = len(np.unique(np.floor(points / cell).astype(np.int64), axis=0)) * cell**2
-    return float(np.sqrt(2.0 * area / max_triangles))
+    return float(np.sqrt(TRIANGLES_PER_VOXEL2 * area / max_triangles))
 
 
 def render_frames(merged, scene, plan, indices, max_side: int | None = None, scale: float = 1.0):

@@ -174,8 +174,8 @@ def test_nadir_gsd_is_the_photos_height_over_their_focal(tiny_scene, tmp_path):
 
 
 def test_the_default_voxel_keeps_the_mesh_under_max_triangles(tiny_scene, tmp_path):
-    """The triangle floor: a flat 100 x 100 m ground of points is 10,000 m^2; 2 triangles per
-    voxel^2 under 20,000 triangles means a voxel of at least 1 m; the GSD rule wins when finer
+    """The triangle floor: a flat 100 x 100 m ground of points is 10,000 m^2; 4.5 triangles per
+    voxel^2 under 45,000 triangles means a voxel of at least 1 m; the GSD rule wins when finer
     voxels fit."""
     from conftest import write_config
 
@@ -186,8 +186,8 @@ def test_the_default_voxel_keeps_the_mesh_under_max_triangles(tiny_scene, tmp_pa
 
     xy = np.stack(np.meshgrid(np.arange(0, 100, 0.25), np.arange(0, 100, 0.25)), -1).reshape(-1, 2)
     flat = np.c_[xy, np.zeros(len(xy))]
-    assert abs(mesh_voxel_floor(flat, 0.5, 20_000) - 1.0) < 0.01
-    assert abs(mesh_voxel_floor(flat, 0.5, 80_000) - 0.5) < 0.01
+    assert abs(mesh_voxel_floor(flat, 0.5, 45_000) - 1.0) < 0.01
+    assert abs(mesh_voxel_floor(flat, 0.5, 180_000) - 0.5) < 0.01
     cfg = load_config(write_config(tmp_path / "s.yaml", tiny_scene, tmp_path / "r"))
     scene = scene_from_config(cfg)
     plan = stage_plan(cfg, scene, cfg.output, quiet=True)

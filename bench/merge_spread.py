@@ -61,6 +61,8 @@ workers = []
 if nodes:
     import psutil
     for p in psutil.process_iter(["name", "cmdline"]):
+        if p.pid == os.getpid():  # (this script's own text names the worker script)
+            continue
         if (p.info["name"] or "").startswith("ray::") or "default_worker.py" in " ".join(p.info["cmdline"] or []):
             try:
                 hwm = [l for l in open(f"/proc/{p.pid}/status") if l.startswith("VmHWM")][0]
@@ -73,7 +75,7 @@ mesh = m.get("mesh") or {}
 print("CASE", json.dumps({
     "merge_s": round(t1 - t0, 2), "eval_s": round(t2 - t1, 2), "merge_eval_s": round(t2 - t0, 2),
     "driver_peak_rss_mb": round(peak_rss_mb(), 1), "worker_peak_rss_mb": max(workers, default=None),
-    "workers": len(workers), "tiles": info["tsdf"].get("tiles"), "tile_nodes": info["tsdf"].get("tile_nodes"),
+    "workers": len(workers), "tiles": info["tsdf"].get("tiles"), "frame_renders": info["tsdf"].get("frame_renders"), "tile_nodes": info["tsdf"].get("tile_nodes"),
     "eval_nodes": m.get("eval_nodes"), "voxel": info["tsdf"].get("voxel"), "frame_scale": info["tsdf"].get("frame_scale"),
     "triangles": info.get("mesh_triangles"), "psnr": m.get("psnr"), "fscore_tau": mesh.get("fscore@tau"),
     "fscore_1gsd": mesh.get("fscore@1gsd")}), flush=True)

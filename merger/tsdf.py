@@ -236,22 +236,22 @@ class _FrameCache:
         return f
 
 
-def _surface_extent(frame, n: int, bs: float, progress) -> tuple[np.ndarray, np.ndarray]:
-    """The first pass: each frame's ground box [n, 4] (NaN where it has no depth) and the voxel
-    blocks (of side `bs`) the surface touches."""
+def frames_extent(frame: Callable[[int], Frame], indices, bs: float, progress=None) -> tuple[np.ndarray, np.ndarray]:
+    """The first pass over frames `indices`: each one's ground box [len, 4] (NaN where it has no
+    depth) and the voxel blocks (of side `bs`) the surface touches."""
     keys = np.zeros((0, 3), np.int64)
-    boxes = np.full((n, 4), np.nan)
+    boxes = np.full((len(indices), 4), np.nan)
     pending = []
-    for i in range(n):
-        p = _points(frame(i), step=2)
+    for j, i in enumerate(indices):
+        p = _points(frame(int(i)), step=2)
         if len(p):
-            boxes[i] = [*p[:, :2].min(0), *p[:, :2].max(0)]
+            boxes[j] = [*p[:, :2].min(0), *p[:, :2].max(0)]
             pending.append(np.unique(np.floor(p / bs).astype(np.int64), axis=0))
-        if len(pending) >= 32 or (i == n - 1 and pending):
+        if len(pending) >= 32 or (j == len(indices) - 1 and pending):
             keys = np.unique(np.concatenate([keys] + pending), axis=0)
             pending = []
         if progress:
-            progress(i + 1, n, "meshing: surface extent")
+            progress(j + 1, len(indices), "meshing: surface extent")
     return boxes, keys
 
 
@@ -274,7 +274,8 @@ def fuse_stream(
     whole process: a tile's grid gets what the process does not already use. With a `store`,
     finished tiles are kept on disk and a rerun with the same store fuses only the rest. With a
     `pool` (`orchestrator.merge_tasks.ray_pool`), the tiles still to fuse go to it as jobs and
-    come back as (k, part, node) when done, in any order."""
+    come back as (k, part, node, frames rendered) when done, in any order; a pool with an
+    `extent(n, bs, progress)` makes the first pass too."""
     bs = voxel * BLOCK_RES
     frames = _FrameCache(frame, budget_mb)
     layout = store.layout() if store is not None else None
@@ -282,7 +283,8 @@ def fuse_stream(
     if layout is not None:  # a resumed fusion: the layout of the one that was cut short
         boxes, tiles, max_blocks, grid_mb = layout
     else:
-        boxes, keys = _surface_extent(frames, n, bs, progress)
+        extent = getattr(pool, "extent", None)  # the first pass spread too, when the pool can
+        boxes, keys = extent(n, bs, progress) if extent else frames_extent(frames, range(n), bs, progress)
         first = n
         if len(keys) == 0:
             raise ValueError("TSDF fusion: no depth samples in any frame")
@@ -318,12 +320,11 @@ def fuse_stream(
         if progress:
             progress(finished, len(tiles), "meshing: TSDF tiles")
     if todo:
-        near_of = {j["k"]: len(j["near"]) for j in todo}
-        for k, part, node in pool(todo):
+        for k, part, node, rendered in pool(todo):
             if store is not None:
                 store.put(k, part)
             results[k] = part
-            renders += near_of[k]
+            renders += rendered
             nodes[node] = nodes.get(node, 0) + 1
             finished += 1
             if progress:

@@ -8,12 +8,12 @@ node must see, as for training) once per process."""
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 from typing import Iterator
 
 log = logging.getLogger(__name__)
 _SCENES: dict = {}
+_FRAMES: dict = {}  # this worker's frames of the fusion in progress (`_frame`)
 
 
 def _scene(cfg):
@@ -27,43 +27,131 @@ def _scene(cfg):
     return _SCENES[key]
 
 
-def _fuse(merged, cfg, plan, job: dict, threads: int):
+def _frame(merged, cfg, plan, i: int, scale: float, token: str):
+    """-> (frame i, rendered now?). Frames stay in this worker (up to a quarter of
+    `merge.memory_budget_mb`) for the tiles it fuses next: a node renders each frame it needs once."""
+    from merger.mesh import render_frames
+
+    c = _FRAMES
+    if c.get("token") != token:
+        c.clear()
+        c.update(token=token, frames={}, room=cfg.merge.memory_budget_mb * 2**20 / 4)
+    if i in c["frames"]:
+        return c["frames"][i], False
+    f = render_frames(merged, _scene(cfg), plan, [i], cfg.merge.frame_max_side, scale)[0]
+    size = f.depth.nbytes + f.color.nbytes
+    if size <= c["room"]:
+        c["frames"][i] = f
+        c["room"] -= size
+    return f, True
+
+
+def _extent(merged, cfg, plan, idx: list[int], bs: float, scale: float, token: str, threads: int):
+    """The fusion's first pass over frames `idx` (`merger.tsdf.frames_extent`), the frames kept here."""
     import ray
     import torch
 
-    from merger.mesh import render_frames
+    from merger.tsdf import frames_extent
+
+    torch.set_num_threads(threads)
+    boxes, keys = frames_extent(lambda i: _frame(merged, cfg, plan, i, scale, token)[0], idx, bs)
+    return idx, boxes, keys, ray.get_runtime_context().get_node_id()
+
+
+def _fuse(merged, cfg, plan, job: dict, token: str, threads: int):
+    import ray
+    import torch
+
     from merger.tsdf import fuse_tile
 
     torch.set_num_threads(threads)
-    scene = _scene(cfg)
-    frames = (render_frames(merged, scene, plan, [i], cfg.merge.frame_max_side, job["scale"])[0] for i in job["near"])
+    rendered = [0]
+
+    def frames():
+        for i in job["near"]:
+            f, new = _frame(merged, cfg, plan, i, job["scale"], token)
+            rendered[0] += new
+            yield f
+
     part, _ = fuse_tile(
-        frames, job["a"], job["b"], job["voxel"], job["trunc"], job["blocks"], job["depth_max"], job["min_weight"]
+        frames(), job["a"], job["b"], job["voxel"], job["trunc"], job["blocks"], job["depth_max"], job["min_weight"]
     )
-    return job["k"], part, ray.get_runtime_context().get_node_id(), os.getpid()
+    return job["k"], part, ray.get_runtime_context().get_node_id(), rendered[0]
 
 
-def ray_pool(merged, cfg, plan, scale: float):
-    """A `pool` for `merger.tsdf.fuse_stream`: jobs in, (k, part, node) out as tasks finish;
-    frames rendered at `scale` (`merger.tsdf.frame_scale`)."""
-    import ray
+class RayTiles:
+    """A `pool` for `merger.tsdf.fuse_stream` on the cluster's CPU slots: `extent` spreads the
+    first pass over the nodes in runs of consecutive frames (each node keeps what it rendered),
+    and each tile then goes to the node that holds most of its frames (no node more than its
+    share of the tiles), so frames are rendered about once, as the driver alone would."""
 
-    per = max(1, int(cfg.cluster.cpus_per_worker))
-    task = ray.remote(**_resources(cfg))(_fuse)
-    ref = ray.put(merged.to("cpu"))
+    def __init__(self, merged, cfg, plan, scale: float):
+        import uuid
 
-    def pool(jobs: list[dict]) -> Iterator[tuple[int, object, str]]:
-        place = _placer(per)
+        import ray
+
+        self.cfg, self.plan, self.scale = cfg, plan, scale
+        self.per = max(1, int(cfg.cluster.cpus_per_worker))
+        self.ref = ray.put(merged.to("cpu"))
+        self.token = uuid.uuid4().hex
+        self.nodes = _nodes(self.per)
+        self.held: dict[int, str] = {}  # frame -> the node that rendered it in the first pass
+
+    def extent(self, n: int, bs: float, progress=None):
+        import numpy as np
+        import ray
+
+        task = ray.remote(**_resources(self.cfg))(_extent)
+        slots = max(1, len(self.nodes))
+        runs = [list(range(n))[j * n // (2 * slots) : (j + 1) * n // (2 * slots)] for j in range(2 * slots)]
         pending = [
-            task.options(scheduling_strategy=place(k)).remote(ref, cfg, plan, {**j, "scale": scale}, per)
-            for k, j in enumerate(jobs)
+            task.options(scheduling_strategy=_affinity(self.nodes, j * slots // len(runs))).remote(
+                self.ref, self.cfg, self.plan, r, bs, self.scale, self.token, self.per
+            )
+            for j, r in enumerate(runs)
+            if r
         ]
+        boxes, keys, done = np.full((n, 4), np.nan), [np.zeros((0, 3), np.int64)], 0
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            idx, b, k, node = ray.get(ready[0])
+            boxes[idx] = b
+            keys.append(k)
+            self.held.update({i: node for i in idx})
+            done += len(idx)
+            if progress:
+                progress(done, n, "meshing: surface extent")
+        return boxes, np.unique(np.concatenate(keys), axis=0)
+
+    def __call__(self, jobs: list[dict]) -> Iterator[tuple[int, object, str, int]]:
+        import ray
+
+        task = ray.remote(**_resources(self.cfg))(_fuse)
+        share = -(-len(jobs) // max(1, len(self.nodes)))
+        load: dict[str, int] = {}
+        pending = []
+        for j in jobs:
+            votes = {nd: 0 for nd in self.nodes if load.get(nd, 0) < share}
+            for i in j["near"]:
+                if self.held.get(i) in votes:
+                    votes[self.held[i]] += 1
+            node = max(votes, key=lambda nd: (votes[nd], -load.get(nd, 0))) if votes else None
+            load[node] = load.get(node, 0) + 1
+            strategy = _affinity(self.nodes, self.nodes.index(node)) if node else "DEFAULT"
+            pending.append(
+                task.options(scheduling_strategy=strategy).remote(
+                    self.ref, self.cfg, self.plan, {**j, "scale": self.scale}, self.token, self.per
+                )
+            )
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
-            k, part, node, _ = ray.get(done[0])
-            yield k, part, node
+            yield ray.get(done[0])
 
-    return pool
+
+def ray_pool(merged, cfg, plan, scale: float) -> RayTiles:
+    """A `pool` for `merger.tsdf.fuse_stream`: jobs in, (k, part, node, frames rendered) out as
+    tasks finish; frames rendered at `scale` (`merger.tsdf.frame_scale`)."""
+    return RayTiles(merged, cfg, plan, scale)
 
 
 def _views(merged, cfg, plan, idx: list[int], renders: str, threads: int):
@@ -100,16 +188,25 @@ def _resources(cfg) -> dict:
     }
 
 
+def _nodes(per: int) -> list[str]:
+    """The alive nodes with `per` CPUs, in a fixed order."""
+    import ray
+
+    return sorted(n["NodeID"] for n in ray.nodes() if n.get("Alive") and n["Resources"].get("CPU", 0) >= per)
+
+
+def _affinity(nodes: list[str], k: int):
+    """Node `k % len(nodes)`, softly (Ray may still move the task)."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    return NodeAffinitySchedulingStrategy(nodes[k % len(nodes)], soft=True) if nodes else "DEFAULT"
+
+
 def _placer(per: int):
     """place(k): the scheduling strategy of the k-th task: round robin over the alive nodes with
     `per` CPUs (soft: Ray may still move it), so the work spreads over every node."""
-    import ray
-    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
-
-    nodes = sorted(n["NodeID"] for n in ray.nodes() if n.get("Alive") and n["Resources"].get("CPU", 0) >= per)
-    if not nodes:
-        return lambda k: "DEFAULT"
-    return lambda k: NodeAffinitySchedulingStrategy(nodes[k % len(nodes)], soft=True)
+    nodes = _nodes(per)
+    return lambda k: _affinity(nodes, k)
 
 
 def _chunks(idx: list[int], per: int) -> list[list[int]]:

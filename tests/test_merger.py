@@ -352,6 +352,7 @@ def test_a_killed_merge_stage_resumes_its_tsdf_tiles(trained, monkeypatch, caplo
     cfg, scene, plan = trained
     c = cfg.model_copy(deep=True)
     c.merge.memory_budget_mb = int(_rss_mb() + 1000)  # several tiles (about 8 here), not hundreds
+    c.merge.voxel = 0.09  # (a sixth of the tiny scene's GSD: at the default half GSD one tile holds it)
     c.merge.ray_tasks = False  # the driver's own loop (a Ray session of other tests may be up)
     run = cfg.output
     real = tsdf.fuse_tile
@@ -391,6 +392,7 @@ from orchestrator.stages import stage_eval, stage_merge
 from planner.plan import load_plan
 cfg = load_config(sys.argv[1])
 cfg.merge.memory_budget_mb = int(_rss_mb() + 1000)
+cfg.merge.voxel = 0.09  # several tiles on the tiny scene
 scene, plan = scene_from_config(cfg), load_plan(cfg.output)
 stage_merge(cfg, scene, plan, cfg.output, force=True, quiet=True)
 m = stage_eval(cfg, scene, plan, cfg.output, quiet=True)
@@ -436,9 +438,14 @@ def test_tsdf_tiles_and_eval_run_as_ray_tasks_on_both_nodes_of_a_two_node_cluste
     per_node = out["tsdf"]["tile_nodes"]
     assert set(per_node) == set(out["nodes"]) and min(per_node.values()) >= 1  # both nodes fused tiles
     assert sum(per_node.values()) == out["tsdf"]["tiles"] >= 4
+    # the first pass is spread over the nodes and each keeps its frames for the tiles it fuses:
+    # a frame is rendered at most once more, by the other node (one go in tasks rendered every
+    # frame again for every tile it reaches)
+    assert out["tsdf"]["frame_renders"] <= 2 * out["tsdf"]["frames"], out["tsdf"]
     # the same mesh as the driver fuses alone
     local = cfg.model_copy(deep=True)
     local.merge.memory_budget_mb = int(_rss_mb() + 1000)
+    local.merge.voxel = 0.09
     one = tmp_path / "local"
     for d in ("plan", "blocks"):
         shutil.copytree(cfg.output / d, one / d)

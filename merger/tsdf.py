@@ -273,7 +273,7 @@ def fuse_stream(
     frames); each tile then re-makes just the frames whose box reaches it. `budget_mb` bounds the
     whole process: a tile's grid gets what the process does not already use. With a `store`,
     finished tiles are kept on disk and a rerun with the same store fuses only the rest. With a
-    `pool` (`orchestrator.merge_tasks.ray_pool`), the tiles still to fuse go to it as jobs and
+    `pool` (`orchestrator.merge_tasks.RayTiles`), the tiles still to fuse go to it as jobs and
     come back as (k, part, node, frames rendered) when done, in any order; a pool with an
     `extent(n, bs, progress)` makes the first pass too."""
     bs = voxel * BLOCK_RES

@@ -28,22 +28,19 @@ def _scene(cfg):
 
 
 def _frame(merged, cfg, plan, i: int, scale: float, token: str):
-    """-> (frame i, rendered now?). Frames stay in this worker (up to a quarter of
+    """-> (frame i, rendered now?). This worker keeps its frames of the fusion `token` in a
+    `merger.tsdf._FrameCache` (the driver's rule: all of them if they fit a quarter of
     `merge.memory_budget_mb`) for the tiles it fuses next: a node renders each frame it needs once."""
     from merger.mesh import render_frames
+    from merger.tsdf import _FrameCache
 
-    c = _FRAMES
-    if c.get("token") != token:
-        c.clear()
-        c.update(token=token, frames={}, room=cfg.merge.memory_budget_mb * 2**20 / 4)
-    if i in c["frames"]:
-        return c["frames"][i], False
-    f = render_frames(merged, _scene(cfg), plan, [i], cfg.merge.frame_max_side, scale)[0]
-    size = f.depth.nbytes + f.color.nbytes
-    if size <= c["room"]:
-        c["frames"][i] = f
-        c["room"] -= size
-    return f, True
+    if _FRAMES.get("token") != token:
+        make = lambda j: render_frames(merged, _scene(cfg), plan, [j], cfg.merge.frame_max_side, scale)[0]  # noqa: E731
+        _FRAMES.clear()
+        _FRAMES.update(token=token, cache=_FrameCache(make, cfg.merge.memory_budget_mb))
+    cache = _FRAMES["cache"]
+    new = i not in cache.kept
+    return cache(i), new
 
 
 def _extent(merged, cfg, plan, idx: list[int], bs: float, scale: float, token: str, threads: int):
@@ -146,12 +143,6 @@ class RayTiles:
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             yield ray.get(done[0])
-
-
-def ray_pool(merged, cfg, plan, scale: float) -> RayTiles:
-    """A `pool` for `merger.tsdf.fuse_stream`: jobs in, (k, part, node, frames rendered) out as
-    tasks finish; frames rendered at `scale` (`merger.tsdf.frame_scale`)."""
-    return RayTiles(merged, cfg, plan, scale)
 
 
 def _views(merged, cfg, plan, idx: list[int], renders: str, threads: int):

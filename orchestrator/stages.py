@@ -223,9 +223,9 @@ def _tile_pool(merged, cfg, plan):
         return None
     if sum(1 for n in ray.nodes() if n.get("Alive") and n["Resources"].get("CPU", 0) > 0) < 2:
         return None
-    from .merge_tasks import ray_pool
+    from .merge_tasks import RayTiles
 
-    return lambda scale: ray_pool(merged, cfg, plan, scale)
+    return lambda scale: RayTiles(merged, cfg, plan, scale)
 
 
 def _merge_up_to_date(out: Path, h: str, sources: dict) -> bool:

@@ -405,6 +405,10 @@ def test_the_drift_pin_holds_on_a_block_of_many_photos():
     from worker.appearance import Appearance
 
     class Stale(Appearance):
+        def __init__(self, n, **kw):
+            super().__init__(n, **kw)
+            self.register_buffer("mean_log_gain", torch.zeros(n, 3))  # each photo's gain as last seen
+
         def drift(self, log_gain, index):
             g = log_gain.mean((0, 2, 3))
             n = len(self.mean_log_gain)
@@ -441,6 +445,21 @@ def test_the_drift_pin_holds_on_a_block_of_many_photos():
     assert worst > 50 and abs(mean) > 0.5 and bright > 1.5  # it ran away
     worst, mean, bright = fit(Appearance)
     assert worst < 0.5 and abs(mean) < 0.02 and abs(bright - 1) < 0.06, (worst, mean, bright)
+
+
+def test_an_appearance_state_from_before_the_render_cache_loads():
+    """A checkpoint of the old pin (its `mean_log_gain`, no render cache) resumes with the same
+    net and embeddings and nothing cached."""
+    from worker.appearance import Appearance
+
+    torch.manual_seed(0)
+    old = Appearance(4, dim=4)
+    st = {k: v for k, v in old.state_dict().items() if k not in ("small", "cached", "turn")}
+    st["mean_log_gain"] = torch.zeros(4, 3)
+    new = Appearance(4, dim=4)
+    new.load_state(st)
+    assert not new.cached.any()
+    assert all(torch.equal(a, b) for a, b in zip(old.parameters(), new.parameters()))
 
 
 def test_a_geometry_only_render_matches_the_full_one_and_its_gradients():

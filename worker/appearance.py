@@ -26,8 +26,6 @@ class Appearance(nn.Module):
         )
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
-        # each photo's last mean log gain per channel: what `drift` averages over the photos
-        self.register_buffer("mean_log_gain", torch.zeros(n_images, 3))
         # each photo's last small render (the net's input, in half precision: a block of 300 photos
         # of 1000x750 holds 5 MB), so `drift` can ask the net as it is now for other photos' gains;
         # `turn` rotates which ones (no RNG: resumes stay exact)
@@ -36,8 +34,10 @@ class Appearance(nn.Module):
         self.register_buffer("turn", torch.zeros((), dtype=torch.long))
 
     def load_state(self, state: dict) -> None:
-        """A checkpoint's state; one written before the render cache starts with nothing cached."""
+        """A checkpoint's state; one written before the render cache (with the old pin's
+        `mean_log_gain` instead) starts with nothing cached."""
         state = dict(state)
+        state.pop("mean_log_gain", None)
         if "small" in state:
             self.small = torch.zeros_like(state["small"]).to(self.small.device)
         else:
@@ -92,8 +92,6 @@ class Appearance(nn.Module):
         PSNR with it (a held-out city scene). A sample's mean holds the pin at any block size;
         the spread of the photos' own gains adds a constant to the term, not a pull."""
         g = log_gain.mean((0, 2, 3))
-        with torch.no_grad():
-            self.mean_log_gain[index] = g.detach()  # a record of each photo's last gain
         others = torch.nonzero(self.cached, as_tuple=True)[0]
         others = others[others != index]
         k = min(fresh, len(others))

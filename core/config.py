@@ -322,8 +322,8 @@ class MergeCfg(Strict):
     max_triangles: PosInt = Field(
         3_000_000,
         description="the default voxel is coarsened until the mesh's estimated size (from the "
-        "area the SfM points cover) stays under this many triangles: the driver holds the whole mesh "
-        "(2.3 million took it to 2.1 GB)",
+        "area the SfM points cover) stays under this many triangles: the merge writes the mesh a tile "
+        "at a time, but eval's mesh metrics, the 3D Tiles export and viewers read mesh_clean.ply whole",
     )
     trunc_voxels: PosFloat = Field(
         10.0,

@@ -94,9 +94,10 @@ def camera_tuples(views) -> list[tuple]:
 
 def fuse_merged(merged, scene, plan, cfg, progress: Optional[Callable] = None, store=None, pool_for=None):
     """The TSDF mesh of `merged` (on its device) from every camera pose (depth is rendered from
-    the model, so no image is needed), in the outputs' frame (`Plan.world`) with vertex normals; returns
-    (mesh, fusion stats, frame scale). `progress(i, n, what)` follows the fusion; `store`
-    (`merger.tsdf.TileStore`) keeps finished tiles for a rerun; `pool_for(frame scale)` gives a
+    the model, so no image is needed): -> (its tiles, `merger.tsdf.TileParts` in the aligned
+    frame, for `merger.meshfile.write_tile_mesh`; fusion stats; frame scale). `progress(i, n,
+    what)` follows the fusion; `store` (`merger.tsdf.TileStore`) keeps finished tiles for a rerun
+    (and the tiles for writing: the driver never holds them all); `pool_for(frame scale)` gives a
     pool that fuses tiles elsewhere (Ray tasks, `orchestrator.merge_tasks`)."""
     idx = list(range(len(scene.cameras)))
     voxel = default_voxel(plan, cfg, scene)
@@ -105,7 +106,7 @@ def fuse_merged(merged, scene, plan, cfg, progress: Optional[Callable] = None, s
     cams = camera_tuples(plan_views(scene, plan, idx))
     scale = frame_scale(pixel_footprint(apply(plan.T, scene.points), cams), voxel)
     # frames are rendered when fusion asks for them, one at a time (bounded memory)
-    mesh, st = fuse_stream(
+    parts, st = fuse_stream(
         lambda i: render_frames(merged, scene, plan, [idx[i]], cfg.merge.frame_max_side, scale)[0],
         len(idx),
         voxel,
@@ -117,9 +118,7 @@ def fuse_merged(merged, scene, plan, cfg, progress: Optional[Callable] = None, s
         store=store,
         pool=None if pool_for is None else pool_for(scale),
     )
-    mesh.transform(plan.out_from_aligned())
-    mesh.compute_vertex_normals()
-    return mesh, st, scale
+    return parts, st, scale
 
 
 EMPTY_PLY = (

@@ -195,6 +195,25 @@ def weld(parts, voxel):
     return mesh
 
 
+class TileParts:
+    """The fused tiles' meshes (V, F, C in the aligned frame; None for a tile with no triangle),
+    read one at a time in tile order, from a `TileStore` (a survey: the driver never holds them
+    all) or held in memory (no store)."""
+
+    def __init__(self, tiles, voxel: float, held: Optional[dict] = None, store: Optional["TileStore"] = None):
+        self.boxes = [(np.asarray(a), np.asarray(b)) for a, b, _ in tiles]
+        self.voxel, self.held, self.store = voxel, held, store
+
+    def __call__(self):
+        for k in range(len(self.boxes)):
+            part = self.held.get(k) if self.held is not None else self.store.part(k)
+            yield part if part is not None and len(part[1]) else None
+
+    def weld(self):
+        """The whole mesh in memory (`weld`): tests and small scenes."""
+        return weld([p for p in self() if p is not None], self.voxel)
+
+
 def _rss_mb() -> float:
     import psutil
 
@@ -210,8 +229,9 @@ def fuse(
     progress=None,
     min_weight: float = 3.0,
 ):
-    """`fuse_stream` over frames already in memory (tests, small scenes)."""
-    return fuse_stream(lambda i: frames[i], len(frames), voxel, trunc, budget_mb, depth_max, progress, min_weight)
+    """`fuse_stream` over frames already in memory, welded (tests, small scenes)."""
+    parts, st = fuse_stream(lambda i: frames[i], len(frames), voxel, trunc, budget_mb, depth_max, progress, min_weight)
+    return parts.weld(), st
 
 
 class _FrameCache:
@@ -293,11 +313,19 @@ def fuse_stream(
         if store is not None:
             store.save_layout(boxes, tiles, max_blocks, grid_mb)
     margin = trunc + 2 * bs
-    results, renders, todo, nodes, finished = {}, 0, [], {}, 0
+    results, renders, todo, nodes, finished, triangles = {}, 0, [], {}, 0, 0
+
+    def keep(k: int, part) -> int:
+        """Hold a finished tile without a store (with one, it is read back from disk when the
+        mesh is written: the driver never holds them all); -> its triangle count."""
+        if store is None:
+            results[k] = part
+        return 0 if part is None else len(part[1])
+
     for k, (a, b, need) in enumerate(tiles):
         done, part = store.get(k) if store is not None else (False, None)
         if done:
-            results[k] = part
+            triangles += keep(k, part)
             finished += 1
             continue
         near = np.nonzero(
@@ -315,7 +343,7 @@ def fuse_stream(
         part, _ = fuse_tile((frames(int(i)) for i in near), a, b, voxel, trunc, blocks, depth_max, min_weight)
         if store is not None:
             store.put(k, part)
-        results[k] = part
+        triangles += keep(k, part)
         finished += 1
         if progress:
             progress(finished, len(tiles), "meshing: TSDF tiles")
@@ -323,22 +351,20 @@ def fuse_stream(
         for k, part, node, rendered in pool(todo):
             if store is not None:
                 store.put(k, part)
-            results[k] = part
+            triangles += keep(k, part)
             renders += rendered
             nodes[node] = nodes.get(node, 0) + 1
             finished += 1
             if progress:
                 progress(finished, len(tiles), "meshing: TSDF tiles")
-    parts = [results[k] for k in sorted(results) if results[k] is not None and len(results[k][1])]
-    mesh = weld(parts, voxel)
-    if len(mesh.triangles) == 0:
+    if triangles == 0:
         log.warning("TSDF fusion produced no surface (too little opaque depth: train longer?)")
     stats = {"tiles": len(tiles), "max_blocks_per_tile": max_blocks, "voxel": voxel, "trunc": trunc}
     kept = store.kept if store is not None else 0
     stats |= {"grid_budget_mb": grid_mb, "frames": n, "frame_renders": first + renders, "tiles_kept": kept}
     if nodes:
         stats["tile_nodes"] = nodes  # tiles fused per node (Ray tasks)
-    return mesh, stats
+    return TileParts(tiles, voxel, held=None if store is not None else results, store=store), stats
 
 
 class TileStore:
@@ -397,6 +423,11 @@ class TileStore:
             return False, None
         self.kept += 1
         return True, (None if z["V"].size == 0 and z["F"].size == 0 else (z["V"], z["F"], z["C"]))
+
+    def part(self, k: int):
+        """Tile k's mesh as `fuse_tile` gave it (None: no triangle, or not fused)."""
+        z = self._load(f"tile_{k:05d}.npz")
+        return None if z is None or z["F"].size == 0 else (z["V"], z["F"], z["C"])
 
     def put(self, k: int, part) -> None:
         V, F, C = part if part is not None else (np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3)))

@@ -142,8 +142,9 @@ def stage_merge(
     `accept_diverged`."""
     from merger.export import write_splats
     from merger.merge import MergeError, diverged_blocks, save_merged, stitch
-    from merger.mesh import fuse_merged, write_mesh
-    from merger.tsdf import TileStore, clean
+    from merger.mesh import fuse_merged
+    from merger.meshfile import write_tile_mesh
+    from merger.tsdf import TileStore
 
     run_dir = Path(run_dir)
     out = run_dir / "merged"
@@ -173,7 +174,7 @@ def stage_merge(
         t1 = time.perf_counter()
         with Progress(transient=True, disable=quiet) as prog:
             task = prog.add_task("meshing: surface extent", total=len(scene.cameras))
-            mesh, st, scale = fuse_merged(
+            parts, st, scale = fuse_merged(
                 merged,
                 scene,
                 plan,
@@ -184,17 +185,18 @@ def stage_merge(
             )
         if st.get("tiles_kept"):
             log.info("meshing: kept %d of %d TSDF tiles from an interrupted merge", st["tiles_kept"], st["tiles"])
-        write_mesh(tmp / "mesh.ply", mesh)
-        cm = clean(mesh, cfg.merge.min_component_fraction)
-        write_mesh(tmp / "mesh_clean.ply", cm)
+        # welded, cleaned and written tile by tile (the whole mesh is never in memory)
+        mesh = write_tile_mesh(
+            parts, plan.out_from_aligned(), tmp / "mesh.ply", tmp / "mesh_clean.ply", cfg.merge.min_component_fraction
+        )
         info = {
             "hash": h,
             "sources": sources,
             "anchors": merged.num_anchors,
             "gaussians": n_ply,
             "anchors_per_block": {str(i): m.num_anchors for i, m in merged.blocks},
-            "mesh_triangles": len(mesh.triangles),
-            "clean_triangles": len(cm.triangles),
+            "mesh_triangles": mesh["triangles"],
+            "clean_triangles": mesh["clean_triangles"],
             "sh_degree": cfg.merge.sh_degree,
             "lod": cfg.merge.lod,
             "tsdf": {**st, "frame_scale": scale},

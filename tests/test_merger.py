@@ -330,7 +330,8 @@ def test_a_killed_fusion_keeps_its_tiles_and_the_rerun_fuses_only_the_rest(tiny_
     calls.clear()
     monkeypatch.setattr(tsdf, "fuse_tile", lambda *a, **kw: (calls.append(a[1]), real(*a, **kw))[1])
     store = tsdf.TileStore(tmp_path / "tiles", "merge-1")
-    again, s2 = tsdf.fuse_stream(lambda i: frames[i], len(frames), voxel, trunc, 40, 80, store=store)
+    parts, s2 = tsdf.fuse_stream(lambda i: frames[i], len(frames), voxel, trunc, 40, 80, store=store)
+    again = parts.weld()
     assert s2["tiles_kept"] == 2 and len(calls) == s1["tiles"] - 2  # only the rest was fused
     assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in done} == digest  # kept as they were
     assert s2["frame_renders"] <= s1["frame_renders"]  # the surface pass is not redone
@@ -462,3 +463,43 @@ def test_tsdf_tiles_and_eval_run_as_ray_tasks_on_both_nodes_of_a_two_node_cluste
     assert sorted(p.name for p in (run / "eval" / "renders").rglob("*.png")) == sorted(
         p.name for p in (one / "eval" / "renders").rglob("*.png")
     )
+
+
+def test_the_mesh_written_tile_by_tile_is_the_welded_cleaned_mesh(tiny_scene, tmp_path):
+    """`write_tile_mesh` (the merge's: one tile in memory at a time) against the whole mesh welded,
+    moved, given Open3D's vertex normals and cleaned in memory: the same vertices (within the weld
+    tolerance), triangles, normals and, with a component threshold above one tile's share of the
+    surface, the same clean mesh (components joined across tiles)."""
+    import open3d as o3d
+
+    from merger.meshfile import write_tile_mesh
+    from merger.tsdf import clean, fuse_stream
+
+    frames, _ = gt_frames(tiny_scene)
+    voxel = 0.25
+    parts, st = fuse_stream(lambda i: frames[i], len(frames), voxel, 1.0, 40, 80)
+    assert st["tiles"] >= 4
+    T = np.eye(4)
+    T[:3, :3] = 1.7 * np.array([[np.cos(0.3), -np.sin(0.3), 0], [np.sin(0.3), np.cos(0.3), 0], [0, 0, 1]])
+    T[:3, 3] = [5, -3, 2]
+    whole = parts.weld()
+    whole.transform(T)
+    whole.compute_vertex_normals()
+    for frac in (0.01, 0.3):
+        counts = write_tile_mesh(parts, T, tmp_path / "m.ply", tmp_path / "c.ply", frac)
+        for ref, name in ((whole, "m.ply"), (clean(whole, frac), "c.ply")):
+            got = o3d.io.read_triangle_mesh(str(tmp_path / name))
+            assert len(got.vertices) == len(ref.vertices) and len(got.triangles) == len(ref.triangles)
+            kd = o3d.geometry.KDTreeFlann(got)
+            nn = np.array([kd.search_knn_vector_3d(p, 1)[1][0] for p in np.asarray(ref.vertices)])
+            assert len(np.unique(nn)) == len(nn)  # one to one
+            d = np.linalg.norm(np.asarray(ref.vertices) - np.asarray(got.vertices)[nn], axis=1)
+            assert d.max() < 1.7 * 2e-3 * voxel
+            same = lambda F: np.unique(np.sort(F, axis=1), axis=0)  # noqa: E731
+            assert np.array_equal(same(nn[np.asarray(ref.triangles)]), same(np.asarray(got.triangles)))
+            dn = np.abs(np.asarray(ref.vertex_normals) - np.asarray(got.vertex_normals)[nn]).max(1)
+            assert np.quantile(dn, 0.99) < 1e-3
+            # colours as 8 bits; a vertex on a border has its owning tile's (weld: any tile's)
+            assert np.abs(np.asarray(ref.vertex_colors) - np.asarray(got.vertex_colors)[nn]).max() < 3 / 255
+        assert counts["clean_triangles"] == len(clean(whole, frac).triangles)
+    assert counts["clean_triangles"] > 0.5 * counts["triangles"]  # the surface spans tiles: kept at 0.3

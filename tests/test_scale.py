@@ -103,7 +103,8 @@ def frame(i):
 reset_peak()
 base = peak_rss_mb()
 budget = base + float(sys.argv[3])          # the budget bounds the whole process: start from what it holds
-mesh, st = fuse_stream(frame, n, 0.25, 1.0, budget, 80.0)
+parts, st = fuse_stream(frame, n, 0.25, 1.0, budget, 80.0)
+mesh = parts.weld()
 print(json.dumps({"base": base, "budget": budget, "peak": peak_rss_mb(), "triangles": len(mesh.triangles), **st}))
 """
 

@@ -12,6 +12,9 @@ partition:
   cells: [2, 1]
 train:
   iterations: 3000
+  # on here: the forest and grass are where it was added, and the figures in docs/benchmarks.md
+  # were measured with it (not measured off)
+  random_background: true
 cluster:
   workers: 2
 output: ../runs/brighton_beach

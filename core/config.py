@@ -221,7 +221,11 @@ class TrainCfg(Strict):
     lambda_geo: Float = Field(
         0.03, description="weight of the multi-view geometric term: forward-backward reprojection error"
     )
-    multiview_from: Float = Field(0.35, description="fraction of iterations where the multi-view losses start")
+    multiview_from: Float = Field(
+        0.1,
+        description="fraction of iterations where the multi-view losses start (before them the "
+        "photos alone leave the ground to sink below the truth)",
+    )
     multiview_every: PosInt = Field(2, description="multi-view losses every k-th iteration")
     multiview_pixels: PosInt = Field(2048, description="reference pixels sampled for the multi-view losses")
     coverage: Bool = Field(
@@ -255,9 +259,11 @@ class TrainCfg(Strict):
         "sky by direction). Off by default: meant for oblique flights, not nadir surveys",
     )
     random_background: Bool = Field(
-        True,
+        False,
         description="composite training renders over a random colour so "
-        "that surfaces become opaque (the photos have no holes)",
+        "that surfaces become opaque (the photos have no holes); it also keeps semi-transparent "
+        "layers under the visible surface, which pull the depth, and the mesh, below it: off by "
+        "default, on for flights with see-through cover (forest, water)",
     )
     densify_from: Float = Field(0.05, description="fraction of iterations where anchor growth and pruning start")
     densify_until: Float = Field(0.8, description="fraction of iterations where anchor growth and pruning end")

@@ -47,7 +47,7 @@ def _spiky(trainer, start: int, stop: int, factor: float, once: bool = True):
 
 
 def test_a_synthetic_divergence_trips_the_guard_and_the_block_recovers(tiny_run, tmp_path):
-    """The learning rates jump 3000x for ten iterations mid-run: without the guards the block
+    """The learning rates jump 30,000x for ten iterations mid-run: without the guards the block
     dies on NaN; with them it goes back to a state from before iteration 30 with halved learning
     rates and learns on from there (its PSNR over its training views rises well above that
     state's; at half the learning rate it stays below the run without the jump)."""
@@ -60,13 +60,13 @@ def test_a_synthetic_divergence_trips_the_guard_and_the_block_recovers(tiny_run,
     clean = clean_t.train()
     cfg.train.guard = False
     t = BlockTrainer(run / "plan", 0, scene, cfg, tmp_path / "unguarded")
-    _spiky(t, 30, 40, 3e3)
+    _spiky(t, 30, 40, 3e4)
     with pytest.raises(NonFiniteError):
         t.train()
     cfg.train.guard = True
     events = []
     t = BlockTrainer(run / "plan", 0, scene, cfg, tmp_path / "b", progress=events.append)
-    _spiky(t, 30, 40, 3e3)
+    _spiky(t, 30, 40, 3e4)
     res = t.train()
     trips = [e for e in events if e["event"] == "guard_trip"]
     assert trips and all(e["restored_to"] <= 30 for e in trips), trips

@@ -1,6 +1,6 @@
 """The fused mesh written to PLY one TSDF tile at a time, so the driver never holds the whole
-mesh (a survey's is millions of triangles; welding, cleaning and writing it whole took the driver
-past 2 GB).
+mesh (a survey's is millions of triangles; welding, cleaning and writing 1.5 million of them
+whole took a process to 1.3 GB, `bench.mesh_write`).
 
 What `merger.tsdf.weld` + Open3D's `compute_vertex_normals` + `merger.tsdf.clean` do to the
 whole mesh is done here tile by tile, with only what tiles share in memory: a vertex can be
@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from core.atomic import TMP_SUFFIX, atomic_path
+
+from .tsdf import weld_key
 
 VERTEX = np.dtype([("p", "<f8", 3), ("n", "<f8", 3), ("c", "u1", 3)])  # Open3D's PLY vertex
 FACE = np.dtype([("k", "u1"), ("i", "<u4", 3)])
@@ -67,7 +69,7 @@ class _Border:
     """The border vertices of all tiles, welded by their key (`merger.tsdf.weld`'s rounding)."""
 
     def __init__(self, keys: np.ndarray):
-        self.keys = np.unique(keys, axis=0) if len(keys) else np.zeros((0, 3), np.int64)
+        self.keys = keys[unique_rows(keys)[0]] if len(keys) else np.zeros((0, 3), np.int64)
 
     def index(self, keys: np.ndarray) -> np.ndarray:
         if len(self.keys) == 0 or len(keys) == 0:
@@ -106,7 +108,7 @@ def _distinct(part, box, voxel: float):
     """A tile's distinct vertices (`merger.tsdf.weld`'s rounding) that its faces use: -> (V, F,
     C, their keys, which lie near the tile's border)."""
     V, F, C = part
-    key = np.round(V / (voxel * 1e-3)).astype(np.int64)
+    key = weld_key(V, voxel)
     first, inv = unique_rows(key)
     F = inv[F]
     F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])]
@@ -170,7 +172,11 @@ def write_tile_mesh(parts, transform: np.ndarray, path: Path, clean_path: Path, 
     tile and the border vertices at a time."""
     boxes, voxel = parts.boxes, parts.voxel
     # pass 1: the border vertices; pass 2: what each tile's components join; 3: both files
-    keys = [d[3][d[4]] for part, box in zip(parts(), boxes) if part is not None for d in [_distinct(part, box, voxel)]]
+    keys = []
+    for part, box in zip(parts(), boxes):
+        if part is not None:
+            _, _, _, k, near = _distinct(part, box, voxel)
+            keys.append(k[near])
     border = _Border(np.concatenate(keys) if keys else np.zeros((0, 3), np.int64))
     nb = len(border.keys)
     bP, bC, bN, seen = np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros(nb, bool)

@@ -167,6 +167,11 @@ def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max, min_weight: fl
     return (V, F[keep], C), used
 
 
+def weld_key(V: np.ndarray, voxel: float) -> np.ndarray:
+    """Integer keys [N,3] of vertices: equal for vertices closer than 1e-3 voxel (one vertex)."""
+    return np.round(V / (voxel * 1e-3)).astype(np.int64)
+
+
 def weld(parts, voxel):
     """Join tile meshes; vertices closer than 1e-3 voxel are one vertex."""
     import open3d as o3d
@@ -182,7 +187,7 @@ def weld(parts, voxel):
     V = np.concatenate(Vs)
     F = np.concatenate(Fs)
     C = np.concatenate(Cs)
-    key = np.round(V / (voxel * 1e-3)).astype(np.int64)
+    key = weld_key(V, voxel)
     _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
     inv = inv.reshape(-1)
     F = inv[F]

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Iterator, Literal, Optional
 
 import numpy as np
 import torch
@@ -55,6 +55,12 @@ def _median_level(hist: Tensor) -> Tensor:
     return torch.where(n[:, 0] > 0, med, torch.full_like(med, -1))
 
 
+# anchors exported at a time: the SH fit's normal equations take about 6 KB an anchor (its
+# [B, B] and [offsets, B, 3] sums and one camera's terms), so a chunk stays near 200 MB whatever
+# the size of the block; every anchor's splats depend on that anchor alone, so chunks change nothing
+EXPORT_CHUNK = 32768
+
+
 @torch.no_grad()
 def export_block(
     model,
@@ -69,8 +75,37 @@ def export_block(
 ) -> dict:
     """Splats of one block's anchor model: means, quats, scales, opacities in the model's frame,
     `sh` [N, (d+1)^2, 3] on world-frame directions (`R_world` turns model-frame directions into
-    the world's). `crop`: (xmin, ymin, xmax, ymax) on the model's ground plane."""
-    xyz = model.xyz
+    the world's). `crop`: (xmin, ymin, xmax, ymax) on the model's ground plane. All of
+    `export_chunks` in one dict."""
+    parts = list(export_chunks(model, cams, level_of, levels_K, R_world, sh_degree, lod, crop, ridge))
+    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+
+@torch.no_grad()
+def export_chunks(
+    model,
+    cams: list[Camera],
+    level_of,
+    levels_K: int,
+    R_world: Tensor,
+    sh_degree: int = 3,
+    lod: Lod = "auto",
+    crop: Optional[tuple[float, float, float, float]] = None,
+    ridge: float = 1.0,
+    chunk: Optional[int] = None,
+) -> Iterator[dict]:
+    """`export_block`'s splats `chunk` anchors at a time, in anchor order (at least one dict, maybe
+    empty): the memory of an export is one chunk's, not the block's."""
+    A, dev, chunk = len(model.xyz), model.xyz.device, chunk or EXPORT_CHUNK
+    for s in range(0, max(A, 1), chunk):
+        yield _export_anchors(
+            model, torch.arange(s, min(A, s + chunk), device=dev), cams, level_of, levels_K, R_world, sh_degree, lod,
+            crop, ridge,
+        )  # fmt: skip
+
+
+def _export_anchors(model, sel: Tensor, cams, level_of, levels_K, R_world, sh_degree, lod, crop, ridge) -> dict:
+    xyz = model.xyz[sel]
     A, dev = len(xyz), xyz.device
     hist = torch.zeros(A, levels_K, device=dev)
     dir_sum = torch.zeros(A, 3, device=dev)
@@ -82,17 +117,18 @@ def export_block(
         dir_sum.index_add_(0, s, d / dist[:, None])
     seen = hist.sum(1) > 0
     if lod == "auto":
-        keep = model.level <= _median_level(hist).clamp_min(0)  # unseen anchors: the coarsest level
+        keep = model.level[sel] <= _median_level(hist).clamp_min(0)  # unseen anchors: the coarsest level
     else:
         keep = torch.ones(A, dtype=torch.bool, device=dev)
     if crop is not None:
         x0, y0, x1, y1 = crop
         keep &= (xyz[:, 0] >= x0) & (xyz[:, 0] <= x1) & (xyz[:, 1] >= y0) & (xyz[:, 1] <= y1)
-    idx = torch.nonzero(keep)[:, 0]
+    local = torch.nonzero(keep)[:, 0]
+    idx = sel[local]
     down = xyz.new_tensor([0.0, 0.0, -1.0]).expand(len(idx), 3)  # unseen: as from straight above
-    mean_dir = torch.where(seen[idx, None], dir_sum[idx], down)
+    mean_dir = torch.where(seen[local, None], dir_sum[local], down)
     mean_dir = mean_dir / mean_dir.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-    dec = model.decode(idx, xyz[idx] - mean_dir)  # geometry and opacity
+    dec = model.decode(idx, model.xyz[idx] - mean_dir)  # geometry and opacity
     sh = fit_sh(model, idx, cams, mean_dir, R_world, sh_degree, ridge)  # [a, n, B, 3]
     return {
         "means": dec.means,
@@ -192,15 +228,33 @@ def render_splats(g: dict, viewmat: np.ndarray, K: np.ndarray, width: int, heigh
     )
 
 
+def block_rows(model, cams: list[Camera], levels, M: np.ndarray, sh_degree: int, lod: Lod, crop=None) -> Iterator:
+    """The PLY rows (`merger.ply.ply_rows`) of one block's splats in the outputs' frame (`M`:
+    `Plan.out_from_aligned`), an `export_chunks` chunk at a time."""
+    from core.similarity import decompose
+    from worker.views import level_fn
+
+    from .ply import ply_rows, to_world
+
+    R_world = torch.as_tensor(decompose(M)[1], dtype=torch.float32, device=model.xyz.device)
+    for e in export_chunks(model, cams, level_fn(levels), levels.K, R_world, sh_degree, lod, crop):
+        yield ply_rows(to_world(e, M))
+
+
 def write_splats(
-    path: Path, merged, scene, cfg, plan, sh_degree: int, lod: str, crop=None, durable: bool = False
+    path: Path, merged, scene, cfg, plan, sh_degree: int, lod: str, crop=None, durable: bool = False, pool=None
 ) -> int:
     """The merged model as a standard 3DGS PLY in the outputs' frame (`Plan.world`: east-north-up
     metres with a georeference, else the input's): SH fitted over the training cameras, the
-    levels of detail they render; `crop` on the plan's ground plane."""
-    from .ply import to_world, write_ply
+    levels of detail they render; `crop` on the plan's ground plane. Written a chunk of anchors
+    at a time (`merger.ply.write_ply_parts`); `pool(sh_degree, lod, crop)`, where given, yields
+    the blocks' rows from elsewhere (Ray tasks, `orchestrator.merge_tasks.RaySplats`), in any order."""
+    from .ply import write_ply_parts
 
-    cams = training_cameras(scene, plan, cfg, merged.device)
-    M = plan.out_from_aligned()
-    splats = export_merged(merged, cams, M, sh_degree, lod, crop)
-    return write_ply(path, {**to_world(splats, M), "background": merged.background}, durable=durable)
+    if pool is not None:
+        parts = pool(sh_degree, lod, crop)
+    else:
+        cams = training_cameras(scene, plan, cfg, merged.device)
+        M = plan.out_from_aligned()
+        parts = (r for _, m in merged.blocks for r in block_rows(m, cams, merged.levels, M, sh_degree, lod, crop))
+    return write_ply_parts(path, parts, 3 * (n_coeffs(sh_degree) - 1), merged.background, durable)

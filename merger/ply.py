@@ -70,15 +70,13 @@ def to_world(g: dict, M: np.ndarray) -> dict:
     return out
 
 
-def write_ply(path: Path, g: dict, durable: bool = False) -> int:
-    """`g`: means, quats, scales, opacities and either `sh` [N, B, 3] or `colors` [N, 3] (DC only);
-    an optional `background` (RGB 0-1) goes into a header comment that PLY readers skip, so a
-    user can set a viewer's background to what the eval renders over."""
+def ply_rows(g: dict) -> np.ndarray:
+    """[N, fields] float32 rows of the PLY for `g`: means, quats, scales, opacities and either `sh`
+    [N, B, 3] or `colors` [N, 3] (DC only)."""
     n = len(g["means"])
     sh = g["sh"] if "sh" in g else ((np.asarray(g["colors"]) - 0.5) / SH_C0)[:, None, :]
     n_rest = 3 * (sh.shape[1] - 1)
-    names = fields(n_rest)
-    arr = np.zeros((n, len(names)), np.float32)
+    arr = np.zeros((n, len(fields(n_rest))), np.float32)
     arr[:, 0:3] = g["means"]
     arr[:, 6:9] = sh[:, 0]
     arr[:, 9 : 9 + n_rest] = np.transpose(sh[:, 1:], (0, 2, 1)).reshape(n, n_rest)  # channel-major
@@ -86,18 +84,70 @@ def write_ply(path: Path, g: dict, durable: bool = False) -> int:
     arr[:, 9 + n_rest] = np.log(op / (1 - op))
     arr[:, 10 + n_rest : 13 + n_rest] = np.log(np.maximum(g["scales"], 1e-12))
     arr[:, 13 + n_rest : 17 + n_rest] = g["quats"]
+    return arr
+
+
+def ply_header(n: int, n_rest: int, background=None) -> bytes:
+    """The header of `n` Gaussians with `n_rest` f_rest properties; a `background` (RGB 0-1) goes
+    into a comment that PLY readers skip, so a user can set a viewer's background to what the
+    eval renders over."""
     header = "ply\nformat binary_little_endian 1.0\n"
-    if g.get("background") is not None:
+    if background is not None:
         header += "comment background %s (RGB 0-1 behind the model, giga-orchestrate)\n" % " ".join(
-            f"{float(x):.4f}" for x in g["background"]
+            f"{float(x):.4f}" for x in background
         )
     header += "element vertex %d\n" % n
-    header += "".join(f"property float {f}\n" for f in names) + "end_header\n"
+    return (header + "".join(f"property float {f}\n" for f in fields(n_rest)) + "end_header\n").encode()
+
+
+def write_ply(path: Path, g: dict, durable: bool = False) -> int:
+    """`g` (as `ply_rows` takes it) with an optional `background` as one PLY, atomically."""
     from core.atomic import write_bytes
 
+    arr = ply_rows(g)
+    header = ply_header(len(arr), arr.shape[1] - 17, g.get("background"))
     # atomic either way; not fsynced by default, as it is written inside an atomic_dir that is
-    write_bytes(path, [header.encode(), np.ascontiguousarray(arr, "<f4")], durable=durable)
+    write_bytes(path, [header, np.ascontiguousarray(arr, "<f4")], durable=durable)
+    return len(arr)
+
+
+def write_ply_parts(path: Path, parts, n_rest: int, background=None, durable: bool = False) -> int:
+    """One PLY of the Gaussians of `parts` (an iterable of `ply_rows` arrays, [n, 17 + n_rest]),
+    which are never all in memory: the rows go to an unnamed scratch file beside `path` as they
+    come, and the header (which needs their count) and the rows into the file, atomically."""
+    import os
+    import tempfile
+
+    from core.atomic import atomic_path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    n = 0
+    with tempfile.TemporaryFile(dir=path.parent) as spool:  # gone with the process, whatever happens
+        for rows in parts:
+            if rows.shape[1] != 17 + n_rest:
+                raise ValueError(f"{path}: a part has {rows.shape[1] - 17} f_rest properties, not {n_rest}")
+            _write_all(spool.fileno(), np.ascontiguousarray(rows, "<f4"))
+            n += len(rows)
+        os.lseek(spool.fileno(), 0, os.SEEK_SET)
+        with atomic_path(path, durable) as tmp:  # fsynced there when durable
+            fd = os.open(tmp, os.O_WRONLY | os.O_TRUNC)
+            try:
+                _write_all(fd, ply_header(n, n_rest, background))
+                while buf := os.read(spool.fileno(), 16 << 20):
+                    _write_all(fd, buf)
+            finally:
+                os.close(fd)
     return n
+
+
+def _write_all(fd: int, data) -> None:
+    """Plain os.write calls (a full disk raises OSError at once), as `core.atomic.write_bytes`."""
+    import os
+
+    view = memoryview(data).cast("B")
+    while view:
+        view = view[os.write(fd, view[: 1 << 30]) :]
 
 
 def read_ply(path: Path, max_points: int | None = None) -> dict:

@@ -35,7 +35,9 @@ def _frame(merged, cfg, plan, i: int, scale: float, token: str):
     from merger.tsdf import _FrameCache
 
     if _FRAMES.get("token") != token:
-        make = lambda j: render_frames(merged, _scene(cfg), plan, [j], cfg.merge.frame_max_side, scale)[0]  # noqa: E731
+        make = lambda j: render_frames(  # noqa: E731
+            merged, _scene(cfg), plan, [j], cfg.merge.frame_max_side, scale, cfg.merge.depth
+        )[0]
         _FRAMES.clear()
         _FRAMES.update(token=token, cache=_FrameCache(make, cfg.merge.memory_budget_mb))
     cache = _FRAMES["cache"]
@@ -143,6 +145,50 @@ class RayTiles:
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             yield ray.get(done[0])
+
+
+def _splats(model, cfg, plan, levels, sh_degree: int, lod: str, crop, threads: int):
+    """One block's PLY rows (`merger.export.block_rows`), fitted over the training cameras."""
+    import numpy as np
+    import ray
+    import torch
+
+    from merger.export import block_rows, training_cameras
+
+    torch.set_num_threads(threads)
+    cams = training_cameras(_scene(cfg), plan, cfg)
+    rows = list(block_rows(model, cams, levels, plan.out_from_aligned(), sh_degree, lod, crop))
+    return np.concatenate(rows), ray.get_runtime_context().get_node_id()
+
+
+class RaySplats:
+    """A `pool` for `merger.export.write_splats`: each block's SH fit and rows as a task on the
+    cluster's CPU slots (the largest first, round robin over the nodes), the rows yielded as each block finishes, so
+    the driver holds one block's rows at a time."""
+
+    def __init__(self, merged, cfg, plan):
+        self.merged, self.cfg, self.plan = merged, cfg, plan
+        self.nodes: dict[str, int] = {}  # node -> blocks exported there
+
+    def __call__(self, sh_degree: int, lod: str, crop=None) -> Iterator:
+        import ray
+
+        per = max(1, int(self.cfg.cluster.cpus_per_worker))
+        task = ray.remote(**_resources(self.cfg))(_splats)
+        place = _placer(per)
+        largest_first = sorted((m for _, m in self.merged.blocks), key=lambda m: -m.num_anchors)
+        pending = [
+            task.options(scheduling_strategy=place(k)).remote(
+                ray.put(m.to("cpu")), self.cfg, self.plan, self.merged.levels, sh_degree, lod, crop, per
+            )
+            for k, m in enumerate(largest_first)
+        ]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            rows, node = ray.get(done[0])
+            self.nodes[node] = self.nodes.get(node, 0) + 1
+            yield rows
+            del rows
 
 
 def _views(merged, cfg, plan, idx: list[int], renders: str, threads: int):

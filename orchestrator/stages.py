@@ -170,7 +170,10 @@ def stage_merge(
     with atomic_dir(out) as tmp:
         save_merged(tmp / "model.pt", merged, plan)
         merged.to(driver_device(cfg))
-        n_ply = write_splats(tmp / "gaussians.ply", merged, scene, cfg, plan, cfg.merge.sh_degree, cfg.merge.lod)
+        splat_pool = _splat_pool(merged, cfg, plan)
+        n_ply = write_splats(
+            tmp / "gaussians.ply", merged, scene, cfg, plan, cfg.merge.sh_degree, cfg.merge.lod, pool=splat_pool
+        )
         t1 = time.perf_counter()
         with Progress(transient=True, disable=quiet) as prog:
             task = prog.add_task("meshing: surface extent", total=len(scene.cameras))
@@ -208,6 +211,8 @@ def stage_merge(
                 else "input world frame (the COLMAP model's)"
             ),
         }
+        if splat_pool is not None:
+            info["ply_nodes"] = splat_pool.nodes  # blocks fitted per node (Ray tasks)
         if plan.georef is not None:  # what the PLY and the meshes are in, beside them
             write_json(tmp / "georef.json", plan.georef.model_dump())
         write_json(tmp / "merge.json", info)
@@ -215,19 +220,33 @@ def stage_merge(
     return out
 
 
-def _tile_pool(merged, cfg, plan):
-    """Ray tasks for the TSDF tiles when this process drives a Ray cluster of more than one node
-    (`run`, `submit`) and `merge.ray_tasks` is on; else None: the driver fuses them (on one
+def _on_cluster(cfg) -> bool:
+    """Whether the merge's work goes out as Ray tasks: this process drives a Ray cluster of more
+    than one node (`run`, `submit`) and `merge.ray_tasks` is on; else the driver does it (on one
     machine its Open3D and torch threads use it already, and tasks would only add their start)."""
     import ray
 
     if not (cfg.merge.ray_tasks and ray.is_initialized()):
-        return None
-    if sum(1 for n in ray.nodes() if n.get("Alive") and n["Resources"].get("CPU", 0) > 0) < 2:
+        return False
+    return sum(1 for n in ray.nodes() if n.get("Alive") and n["Resources"].get("CPU", 0) > 0) >= 2
+
+
+def _tile_pool(merged, cfg, plan):
+    """Ray tasks for the TSDF tiles on a cluster (`_on_cluster`), else None."""
+    if not _on_cluster(cfg):
         return None
     from .merge_tasks import RayTiles
 
     return lambda scale: RayTiles(merged, cfg, plan, scale)
+
+
+def _splat_pool(merged, cfg, plan):
+    """Ray tasks for the PLY's blocks on a cluster (`_on_cluster`), else None."""
+    if not _on_cluster(cfg):
+        return None
+    from .merge_tasks import RaySplats
+
+    return RaySplats(merged, cfg, plan)
 
 
 def _merge_up_to_date(out: Path, h: str, sources: dict) -> bool:
@@ -274,7 +293,7 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False, extra=None)
     test = scene.held_out(cfg.scene)
     views = plan_views(scene, plan, test, dev)
     ply_path = run_dir / "merged" / "gaussians.ply"
-    tasks = _tile_pool(merged, cfg, plan) is not None and len(test) > 1
+    tasks = _on_cluster(cfg) and len(test) > 1
     with atomic_dir(run_dir / "eval") as tmp:
         (tmp / "renders").mkdir()
         if tasks:  # spread over the cluster: renders written by the tasks (the run folder is shared)

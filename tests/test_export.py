@@ -124,6 +124,51 @@ def test_sh_fit_recovers_a_view_dependent_colour():
         assert torch.allclose(got, want, atol=1e-3), (got, want)
 
 
+def test_the_ply_written_a_chunk_of_anchors_at_a_time_is_the_whole_blocks(tmp_path, monkeypatch):
+    """The export's memory is one chunk of anchors': a block exported 37 anchors at a time, its
+    rows streamed through the scratch file, reads back as the block exported whole (every level
+    of detail decided per anchor, every SH fit per anchor), in the same order, with its count."""
+    import merger.export as ex
+    from merger.ply import read_ply, to_world, write_ply, write_ply_parts
+    from planner.anchors import Levels
+    from worker.model import AnchorModel
+    from worker.views import level_fn
+
+    g = torch.Generator().manual_seed(3)
+    A = 200
+    xyz = torch.rand(A, 3, generator=g) * torch.tensor([20.0, 20.0, 2.0])
+    level = torch.randint(0, 3, (A,), generator=g)
+    m = AnchorModel(xyz, level, 0.5 / 2.0**level, feat_dim=8, n_offsets=4)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * 0.3)
+    cams = []
+    for k in range(12):  # a ring of cameras looking down on the block from 15 to 40 m away
+        c = torch.tensor([10 + 18 * np.cos(k), 10 + 18 * np.sin(k), 12.0 + 2 * k], dtype=torch.float32)
+        R = torch.tensor([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])  # looking straight down
+        vm = torch.eye(4)
+        vm[:3, :3], vm[:3, 3] = R, -R @ c
+        cams.append(ex.Camera(c, vm, torch.tensor([[40.0, 0, 32], [0, 40, 24], [0, 0, 1]]), 64, 48))
+    lv = Levels(v0=0.5, fork=2, K=3, d_min=10.0, d_max=40.0)
+    M = np.diag([2.0, 2.0, 2.0, 1.0])
+    M[:3, 3] = [100.0, -50.0, 3.0]
+    R_world = torch.eye(3)
+    whole = ex.export_block(m, cams, level_fn(lv), lv.K, R_world, 3, "auto")
+    assert 0 < len(whole["means"]) < A * 4  # the levels of detail dropped some
+    write_ply(tmp_path / "whole.ply", to_world(whole, M))
+    monkeypatch.setattr(ex, "EXPORT_CHUNK", 37)
+    assert len(list(ex.export_chunks(m, cams, level_fn(lv), lv.K, R_world, 3, "auto"))) == -(-A // 37)
+    n = write_ply_parts(tmp_path / "parts.ply", ex.block_rows(m, cams, lv, M, 3, "auto"), 45)
+    a, b = read_ply(tmp_path / "whole.ply"), read_ply(tmp_path / "parts.ply")
+    assert n == len(whole["means"]) == len(b["means"])
+    for k in ("means", "quats", "scales", "opacities", "sh"):
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-5, err_msg=k)
+    assert not [p for p in tmp_path.iterdir() if p.name not in ("whole.ply", "parts.ply")]  # no scratch left
+    with pytest.raises(ValueError, match="f_rest"):  # parts of another SH degree
+        write_ply_parts(tmp_path / "bad.ply", ex.block_rows(m, cams, lv, M, 1, "auto"), 45)
+    assert not (tmp_path / "bad.ply").exists()
+
+
 def test_mesh_metrics_score_walls_and_roofs_apart():
     """A box on the ground as ground truth; a reconstruction with roof and ground but no walls:
     the flat faces are recalled, the walls are not, and the overall figure hides it."""

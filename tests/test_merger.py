@@ -399,6 +399,7 @@ stage_merge(cfg, scene, plan, cfg.output, force=True, quiet=True)
 m = stage_eval(cfg, scene, plan, cfg.output, quiet=True)
 info = json.load(open(cfg.output / "merged" / "merge.json"))
 print(json.dumps({"tsdf": info["tsdf"], "triangles": info["mesh_triangles"], "nodes": [n.node_id for n in nodes],
+                  "ply_nodes": info["ply_nodes"],
                   "eval_nodes": m["eval_nodes"], "views": m["views"], "ply_psnr": m["ply_psnr"]}))
 ray.shutdown()
 cluster.shutdown()
@@ -452,6 +453,14 @@ def test_tsdf_tiles_and_eval_run_as_ray_tasks_on_both_nodes_of_a_two_node_cluste
         shutil.copytree(cfg.output / d, one / d)
     stage_merge(local, scene, plan, one, force=True, quiet=True)
     assert json.loads((one / "merged" / "merge.json").read_text())["mesh_triangles"] == out["triangles"]
+    # the PLY's blocks fitted on both nodes: the same Gaussians as the driver's (in block order there)
+    assert set(out["ply_nodes"]) == set(out["nodes"]) and sum(out["ply_nodes"].values()) == len(plan.blocks)
+    from merger.ply import read_ply
+
+    a, b = read_ply(run / "merged" / "gaussians.ply"), read_ply(one / "merged" / "gaussians.ply")
+    oa, ob = np.lexsort(a["means"].T), np.lexsort(b["means"].T)
+    for k in ("means", "sh", "opacities", "scales", "quats"):
+        np.testing.assert_allclose(a[k][oa], b[k][ob], atol=1e-5, err_msg=k)
     # the held-out views too: on both nodes, the same numbers as the driver's, every render written
     assert set(out["eval_nodes"]) == set(out["nodes"]), (out["eval_nodes"], out["nodes"], len(out["views"]))
     assert sum(out["eval_nodes"].values()) == len(out["views"]) > 1

@@ -343,6 +343,13 @@ class MergeCfg(Strict):
         description="the mesh keeps surface that at least this many depth frames "
         "saw (Open3D's default 3 drops a survey's edges)",
     )
+    depth: Literal["median", "blended"] = Field(
+        "median",
+        description="the depth TSDF frames are fused from: median = the plane of the Gaussian where "
+        "each ray's opacity crosses 0.5 (edges stay sharp: nothing of the surface behind is blended "
+        "in); blended = the planar depth blended along the ray, as training renders it (smoother "
+        "on flat ground, by a few hundredths of F-score at a quarter GSD)",
+    )
     memory_budget_mb: PosInt = Field(
         1500,
         description="RAM for merging and TSDF fusion (the process, "
@@ -356,9 +363,10 @@ class MergeCfg(Strict):
     )
     ray_tasks: bool = Field(
         True,
-        description="under `run` / `submit` on a Ray cluster of two or more nodes, the TSDF tiles are "
-        "fused and the held-out views rendered as Ray tasks on its CPU slots (cluster.cpus_per_worker "
-        "each), the driver only schedules and joins; on one node, or false: all in the driver",
+        description="under `run` / `submit` on a Ray cluster of two or more nodes, the PLY's blocks are "
+        "fitted, the TSDF tiles fused and the held-out views rendered as Ray tasks on its CPU slots "
+        "(cluster.cpus_per_worker each), the driver only schedules and joins; on one node, or false: "
+        "all in the driver",
     )
     min_component_fraction: Float = Field(0.01, ge=0, le=1, description="cleaned mesh drops smaller components")
     sh_degree: Int = Field(

@@ -53,9 +53,10 @@ def mesh_voxel_floor(points: np.ndarray, cell: float, max_triangles: int) -> flo
     return float(np.sqrt(TRIANGLES_PER_VOXEL2 * area / max_triangles))
 
 
-def render_frames(merged, scene, plan, indices, max_side: int | None = None, scale: float = 1.0):
+def render_frames(merged, scene, plan, indices, max_side: int | None = None, scale: float = 1.0, mode="median"):
     """Depth + colour frames of the merged model for TSDF fusion, resized by `scale` (at most
-    `max_side` pixels wide), without the pixels the photos' masks leave out."""
+    `max_side` pixels wide), without the pixels the photos' masks leave out; `mode`: the depth
+    `merge.depth` names."""
     frames = []
     for v in plan_views(scene, plan, indices, merged.device):
         s = min(scale, max_side / max(v.width, v.height)) if max_side else scale
@@ -65,7 +66,7 @@ def render_frames(merged, scene, plan, indices, max_side: int | None = None, sca
             K[0] *= w / v.width
             K[1] *= h / v.height
             v = replace(v, K=K, width=w, height=h)
-        out = merged.render(replace(v, gain=1.0))  # the mesh's colours: the survey's exposure
+        out = merged.render(replace(v, gain=1.0), median=mode != "blended")  # colours at the survey's exposure
         depth = out.depth[..., 0].cpu().numpy().astype(np.float32)
         depth[out.alpha[..., 0].cpu().numpy() < 0.5] = 0
         mask = scene.mask_u8(v.index)
@@ -107,7 +108,7 @@ def fuse_merged(merged, scene, plan, cfg, progress: Optional[Callable] = None, s
     scale = frame_scale(pixel_footprint(apply(plan.T, scene.points), cams), voxel)
     # frames are rendered when fusion asks for them, one at a time (bounded memory)
     parts, st = fuse_stream(
-        lambda i: render_frames(merged, scene, plan, [idx[i]], cfg.merge.frame_max_side, scale)[0],
+        lambda i: render_frames(merged, scene, plan, [idx[i]], cfg.merge.frame_max_side, scale, cfg.merge.depth)[0],
         len(idx),
         voxel,
         trunc,

@@ -136,6 +136,70 @@ def test_planar_depth_of_tilted_plane():
     assert torch.allclose(nrm[m], -n.expand(int(m.sum()), 3), atol=1e-6)  # faces the camera
 
 
+def test_median_depth_is_the_plane_where_the_opacity_crosses_one_half():
+    """`median=True`: per pixel, the plane depth of the Gaussian (in depth order, after the
+    kernel's skips) at which the transmittance first drops to 0.5, against a dense reference
+    built on `reference_composite`'s rules; 0 where the pixel stays below 0.5. Two layers, a
+    near half-transparent one above an opaque one: the blended depth lies between them, the median
+    on the one that makes the pixel opaque."""
+    W, H = 40, 32
+    means, quats, scales, opac, feats = random_scene(300, seed=7, spread=1.4)
+    V, K = cam(W, H, f=36.0)
+    med = rasterize(means, quats, scales, opac, feats, V, K, W, H, median=True)
+    blend = rasterize(means, quats, scales, opac, feats, V, K, W, H)
+    assert torch.equal(med.image, blend.image) and torch.equal(med.alpha, blend.alpha)
+    # the reference: each Gaussian's plane (normal n, offset D) and the dense per-pixel weights
+    from worker.render.rasterize import plane_depth
+
+    m2, cn, d, r, pc, _ = project(means, quats, scales, V, K, W, H)
+    nD = torch.cat([med.gaussian_normals, -(med.gaussian_normals * pc).sum(-1, keepdim=True)], -1)
+    order = torch.argsort(d, stable=True)
+    ys, xs = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    px, py = xs.reshape(-1) + 0.5, ys.reshape(-1) + 0.5
+    mm, c, o = m2[order], cn[order], opac[order]
+    tile = 16
+    tmin = torch.floor(mm / tile - r[order] / tile).int()
+    tmax = torch.ceil(mm / tile + r[order] / tile).int()
+    member = (
+        ((xs.reshape(-1) // tile)[:, None] >= tmin[None, :, 0]) & ((xs.reshape(-1) // tile)[:, None] < tmax[None, :, 0])
+        & ((ys.reshape(-1) // tile)[:, None] >= tmin[None, :, 1]) & ((ys.reshape(-1) // tile)[:, None] < tmax[None, :, 1])
+        & (r[order] > 0).all(-1)[None]
+    )  # fmt: skip
+    dx, dy = mm[None, :, 0] - px[:, None], mm[None, :, 1] - py[:, None]
+    sigma = 0.5 * (c[None, :, 0] * dx**2 + c[None, :, 2] * dy**2) + c[None, :, 1] * dx * dy
+    alpha = torch.clamp_max(o[None] * torch.exp(-sigma), 0.999)
+    alpha = torch.where(member & (sigma >= 0) & (alpha >= 1 / 255), alpha, torch.zeros_like(alpha))
+    T_after = torch.cumprod(1 - alpha, 1)  # (the T <= 1e-4 stop comes long after 0.5)
+    crossed = T_after <= 0.5
+    first = crossed.float().argmax(1)
+    has = crossed.any(1)
+    planes = nD[order][first]  # [P, 4]
+    ref = plane_depth(planes[:, :3].reshape(H, W, 3), planes[:, 3:].reshape(H, W, 1), K, W, H)[..., 0]
+    ref = torch.where(has.reshape(H, W), ref, torch.zeros_like(ref))
+    assert has.float().mean() > 0.3 and (~has).any()  # both kinds of pixel
+    assert torch.allclose(med.depth[..., 0], ref, atol=1e-9)
+    assert ((med.depth[..., 0] - blend.depth[..., 0]).abs() > 1e-3).any()  # not the blended depth
+    # two fronto-parallel layers: 0.4 opaque at z = 4 over opaque at z = 6
+    q = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64).repeat(2, 1)
+    s2 = torch.tensor([[3.0, 3.0, 1e-4]], dtype=torch.float64).repeat(2, 1)
+    mu = torch.tensor([[0.0, 0, 4.0], [0.0, 0, 6.0]], dtype=torch.float64)
+    args = (
+        mu,
+        q,
+        s2,
+        torch.tensor([0.4, 0.99], dtype=torch.float64),
+        torch.ones(2, 1, dtype=torch.float64),
+        V,
+        K,
+        W,
+        H,
+    )
+    two_med, two_blend = rasterize(*args, median=True), rasterize(*args)
+    centre = (H // 2, W // 2, 0)
+    assert abs(two_med.depth[centre].item() - 6.0) < 1e-6
+    assert 4.5 < two_blend.depth[centre].item() < 5.9
+
+
 def test_edge_cases():
     V, K = cam(32, 24, dtype=torch.float32)
     empty = rasterize(

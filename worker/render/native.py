@@ -59,7 +59,7 @@ def lib() -> ctypes.CDLL:
         for suf in ("f32", "f64"):
             getattr(L, f"giga_bin_{suf}").argtypes = [I64, P, P, P, I32, I32, I32, P, P, I64, I32]
             getattr(L, f"giga_bin_{suf}").restype = I64
-            getattr(L, f"giga_fwd_{suf}").argtypes = [I64, I32, P, P, P, P, I32, I32, I32, P, P, P, P, P, I32]
+            getattr(L, f"giga_fwd_{suf}").argtypes = [I64, I32, P, P, P, P, I32, I32, I32, P, P, P, P, P, P, I32]
             getattr(L, f"giga_bwd_{suf}").argtypes = [
                 I64,
                 I32,

@@ -115,47 +115,59 @@ def project(means, quats, scales, viewmat, K, width, height, eps2d=EPS2D, near=0
     return means2d, conics, tz, radii, pc, Rc
 
 
+def _native_forward(means2d, conics, opacities, colors, radii, depths, width, height, nthreads, median=False):
+    """The native kernel's forward: (image [H,W,C], alpha [H,W], what backward needs, and with
+    `median` the C values of the Gaussian where each pixel's transmittance first drops to 0.5
+    [H,W,C], else None). Inputs on the CPU."""
+    from . import native
+
+    L = native.lib()
+    dt = means2d.dtype
+    suf = {torch.float32: "f32", torch.float64: "f64"}[dt]
+    m, cn, op, col = (x.detach().contiguous() for x in (means2d, conics, opacities, colors))
+    r, d = radii.contiguous(), depths.detach().contiguous()
+    N, C = col.shape
+    tw, th = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
+    offsets = torch.zeros(tw * th + 1, dtype=torch.int64)
+    p = lambda x: x.data_ptr()
+    total = getattr(L, f"giga_bin_{suf}")(N, p(m), p(r), p(d), width, height, TILE, p(offsets), None, 0, nthreads)
+    ids = torch.empty(max(total, 1), dtype=torch.int32)
+    getattr(L, f"giga_bin_{suf}")(N, p(m), p(r), p(d), width, height, TILE, p(offsets), p(ids), total, nthreads)
+    img = torch.empty(height, width, C, dtype=dt)
+    alpha = torch.empty(height, width, dtype=dt)
+    last = torch.empty(height, width, dtype=torch.int64)
+    med = torch.empty(height, width, C, dtype=dt) if median else None
+    getattr(L, f"giga_fwd_{suf}")(
+        N,
+        C,
+        p(m),
+        p(cn),
+        p(op),
+        p(col),
+        width,
+        height,
+        TILE,
+        p(offsets),
+        p(ids),
+        p(img),
+        p(alpha),
+        p(last),
+        None if med is None else p(med),
+        nthreads,
+    )
+    return img, alpha, (m, cn, op, col, offsets, ids, alpha, last), med
+
+
 class _CompositeCPU(torch.autograd.Function):
     """Native tile compositing; backward is the kernel's analytic gradient."""
 
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colors, radii, depths, width, height, nthreads):
-        from . import native
-
-        L = native.lib()
-        dt = means2d.dtype
-        suf = {torch.float32: "f32", torch.float64: "f64"}[dt]
-        m, cn, op, col = (x.detach().contiguous() for x in (means2d, conics, opacities, colors))
-        r, d = radii.contiguous(), depths.detach().contiguous()
-        N, C = col.shape
-        tw, th = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
-        offsets = torch.zeros(tw * th + 1, dtype=torch.int64)
-        p = lambda x: x.data_ptr()
-        total = getattr(L, f"giga_bin_{suf}")(N, p(m), p(r), p(d), width, height, TILE, p(offsets), None, 0, nthreads)
-        ids = torch.empty(max(total, 1), dtype=torch.int32)
-        getattr(L, f"giga_bin_{suf}")(N, p(m), p(r), p(d), width, height, TILE, p(offsets), p(ids), total, nthreads)
-        img = torch.empty(height, width, C, dtype=dt)
-        alpha = torch.empty(height, width, dtype=dt)
-        last = torch.empty(height, width, dtype=torch.int64)
-        getattr(L, f"giga_fwd_{suf}")(
-            N,
-            C,
-            p(m),
-            p(cn),
-            p(op),
-            p(col),
-            width,
-            height,
-            TILE,
-            p(offsets),
-            p(ids),
-            p(img),
-            p(alpha),
-            p(last),
-            nthreads,
+        img, alpha, saved, _ = _native_forward(
+            means2d, conics, opacities, colors, radii, depths, width, height, nthreads
         )
-        ctx.save_for_backward(m, cn, op, col, offsets, ids, alpha, last)
-        ctx.dims = (width, height, nthreads, suf)
+        ctx.save_for_backward(*saved)
+        ctx.dims = (width, height, nthreads, {torch.float32: "f32", torch.float64: "f64"}[means2d.dtype])
         return img, alpha
 
     @staticmethod
@@ -240,6 +252,23 @@ def _check_finite(**tensors):
             raise NonFiniteError(f"rasterize: {name} has {bad} NaN/Inf value(s)")
 
 
+def plane_depth(Nmap: Tensor, Dmap: Tensor, K: Tensor, width: int, height: int, ortho: bool = False) -> Tensor:
+    """[H,W,1] depth where each pixel's ray meets the plane N . x + D = 0 (`Nmap` [H,W,3], `Dmap`
+    [H,W,1], camera frame): camera z for a pinhole, 0 where the plane is edge-on or faces away."""
+    dt, dev = Dmap.dtype, Dmap.device
+    u = (torch.arange(width, dtype=dt, device=dev) + 0.5 - K[0, 2]) / K[0, 0]
+    v = (torch.arange(height, dtype=dt, device=dev) + 0.5 - K[1, 2]) / K[1, 1]
+    uu, vv = u[None, :].expand(height, width), v[:, None].expand(height, width)
+    if ortho:  # the ray (x, y, t): N . (x, y, t) = -D  ->  t = (D + Nx x + Ny y) / -Nz
+        num = Dmap + (Nmap[..., :2] * torch.stack([uu, vv], -1)).sum(-1, keepdim=True)
+        denom = -Nmap[..., 2:3]
+    else:  # the ray t (u, v, 1): t = D / -(N . r)
+        r = torch.stack([uu, vv, torch.ones(height, width, dtype=dt, device=dev)], -1)
+        num, denom = Dmap, -(Nmap * r).sum(-1, keepdim=True)
+    ok = denom > 1e-6
+    return torch.where(ok, num / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(Dmap))
+
+
 def rasterize(
     means: Tensor,
     quats: Tensor,
@@ -258,11 +287,15 @@ def rasterize(
     planar: bool = True,
     threads: Optional[int] = None,
     ortho: bool = False,
+    median: bool = False,
 ) -> RenderOutput:
     """Render N Gaussians (means [N,3], quats [N,4] wxyz, scales [N,3], opacities [N],
     features [N,C]) with a world-to-camera `viewmat` [4,4] and intrinsics `K` [3,3]. `ortho`: an
     orthographic camera (pixel = K (x_cam, y_cam); the orthophoto and elevation model), whose
-    planar depth is the camera z where the blended plane meets each pixel's ray."""
+    planar depth is the camera z where the blended plane meets each pixel's ray. `median`: the
+    depth is instead that of the plane of the Gaussian where each pixel's opacity crosses 0.5
+    (no blend of the surface with what lies behind or before it; 0 where the pixel stays below
+    0.5), forward only, by the native kernel on any device (the same frames wherever it runs)."""
     _check_finite(means=means, quats=quats, scales=scales, opacities=opacities, features=features, viewmat=viewmat, K=K)
     N, C = features.shape
     dev, dt = means.device, means.dtype
@@ -285,6 +318,13 @@ def rasterize(
     if N == 0:
         img = torch.zeros(height, width, feats.shape[1], dtype=dt, device=dev) + feats.sum() * 0
         alpha = torch.zeros(height, width, dtype=dt, device=dev)
+    elif median and planar:
+        nthreads = threads or torch.get_num_threads()
+        with torch.no_grad():
+            cpu = lambda x: x.detach().cpu()
+            args = (cpu(means2d), cpu(conics), cpu(opacities), cpu(feats), cpu(radii), cpu(depths))
+            img, alpha, _, med = _native_forward(*args, width, height, nthreads, median=True)
+        img, alpha, med = img.to(dev), alpha.to(dev), med.to(dev)
     elif be == "cpu":
         nthreads = threads or torch.get_num_threads()
         img, alpha = _CompositeCPU.apply(means2d, conics, opacities, feats, radii, depths, width, height, nthreads)
@@ -296,17 +336,10 @@ def rasterize(
         color = color + background * (1 - alpha)
     if planar:
         Nmap, Dmap = img[..., C : C + 3], img[..., C + 3 : C + 4]
-        u = (torch.arange(width, dtype=dt, device=dev) + 0.5 - K[0, 2]) / K[0, 0]
-        v = (torch.arange(height, dtype=dt, device=dev) + 0.5 - K[1, 2]) / K[1, 1]
-        uu, vv = u[None, :].expand(height, width), v[:, None].expand(height, width)
-        if ortho:  # the ray (x, y, t): N . (x, y, t) = -D  ->  t = (D + Nx x + Ny y) / -Nz
-            num = Dmap + (Nmap[..., :2] * torch.stack([uu, vv], -1)).sum(-1, keepdim=True)
-            denom = -Nmap[..., 2:3]
-        else:  # the ray t (u, v, 1): t = D / -(N . r)
-            r = torch.stack([uu, vv, torch.ones(height, width, dtype=dt, device=dev)], -1)
-            num, denom = Dmap, -(Nmap * r).sum(-1, keepdim=True)
-        ok = denom > 1e-6
-        depth = torch.where(ok, num / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(Dmap))
+        if median and N > 0:
+            depth = plane_depth(med[..., C : C + 3], med[..., C + 3 : C + 4], K, width, height, ortho)
+        else:
+            depth = plane_depth(Nmap, Dmap, K, width, height, ortho)
     else:
         Nmap = torch.zeros(height, width, 3, dtype=dt, device=dev)
         Dmap = depth = torch.zeros(height, width, 1, dtype=dt, device=dev)

@@ -102,13 +102,17 @@ struct TileCache {
 
 template <typename S>
 void fwd_impl(int64_t N, int C, const S* means2d, const S* conics, const S* opac, const S* colors, int W, int H,
-              int tile, const int64_t* offsets, const int32_t* ids, S* out_img, S* out_alpha, int64_t* last) {
+              int tile, const int64_t* offsets, const int32_t* ids, S* out_img, S* out_alpha, int64_t* last,
+              S* out_median) {
+  // out_median (may be null): per pixel, the C values of the Gaussian at which the transmittance
+  // first drops to 0.5 or below (the median of the pixel's opacity along the ray), 0 where the
+  // pixel never gets that opaque
   const int tw = (W + tile - 1) / tile, th = (H + tile - 1) / tile, nt = tw * th;
 #pragma omp parallel
   {
     TileCache<S> tc;
     std::vector<S> T, acc;
-    std::vector<int64_t> lastj;
+    std::vector<int64_t> lastj, medj;
     std::vector<uint8_t> done;
 #pragma omp for schedule(dynamic, 2)
     for (int t = 0; t < nt; ++t) {
@@ -117,6 +121,7 @@ void fwd_impl(int64_t N, int C, const S* means2d, const S* conics, const S* opac
       const int tws = X1 - X0, np = tws * (Y1 - Y0);
       tc.load(offsets[t], offsets[t + 1], ids, means2d, conics, opac, colors, C, X0, Y0, X1, Y1);
       T.assign(np, S(1)); acc.assign(size_t(np) * C, S(0)); lastj.assign(np, -1); done.assign(np, 0);
+      medj.assign(np, -1);
       int ndone = 0;
       for (int j = 0; j < tc.n && ndone < np; ++j) {
         const S gx = tc.x[j], gy = tc.y[j], A = tc.a[j], B = tc.b[j], Cc = tc.c[j], O = tc.o[j], L = tc.lo[j];
@@ -136,6 +141,7 @@ void fwd_impl(int64_t N, int C, const S* means2d, const S* conics, const S* opac
             const S w = alpha * T[q];
             S* ac = &acc[size_t(q) * C];
             for (int ch = 0; ch < C; ++ch) ac[ch] += w * cc[ch];
+            if (next_T <= S(0.5) && T[q] > S(0.5)) medj[q] = j;
             T[q] = next_T;
             lastj[q] = j;
           }
@@ -148,6 +154,8 @@ void fwd_impl(int64_t N, int C, const S* means2d, const S* conics, const S* opac
           for (int ch = 0; ch < C; ++ch) out_img[pix * C + ch] = acc[size_t(q) * C + ch];
           out_alpha[pix] = 1 - T[q];
           last[pix] = lastj[q];  // index into the tile's filtered list
+          if (out_median)
+            for (int ch = 0; ch < C; ++ch) out_median[pix * C + ch] = medj[q] < 0 ? S(0) : tc.col[size_t(medj[q]) * C + ch];
         }
     }
   }
@@ -259,9 +267,9 @@ extern "C" {
   }                                                                                                            \
   void giga_fwd_##suf(int64_t N, int C, const S* m, const S* cn, const S* o, const S* col, int W, int H,       \
                       int tile, const int64_t* off, const int32_t* ids, S* img, S* alpha, int64_t* last,       \
-                      int nthreads) {                                                                          \
+                      S* median, int nthreads) {                                                               \
     omp_set_num_threads(nthreads);                                                                             \
-    fwd_impl<S>(N, C, m, cn, o, col, W, H, tile, off, ids, img, alpha, last);                                  \
+    fwd_impl<S>(N, C, m, cn, o, col, W, H, tile, off, ids, img, alpha, last, median);                          \
   }                                                                                                            \
   void giga_bwd_##suf(int64_t N, int C, const S* m, const S* cn, const S* o, const S* col, int W, int H,       \
                       int tile, const int64_t* off, const int32_t* ids, const S* alpha, const int64_t* last,   \

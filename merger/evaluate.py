@@ -264,11 +264,13 @@ def seam_metrics(per: dict, views, plan) -> dict:
     }
 
 
-def block_own_metrics(run_dir: Path, cfg, plan, scene, views, merged, per: dict, dev) -> dict:
-    """The same test views rendered by the block that owns them (its core camera), before the
-    prune: what the merge costs (`merged_minus_block_psnr`); {} when no block has one."""
+def block_own_psnrs(run_dir: Path, cfg, plan, scene, views, merged, dev, blocks=None) -> list[tuple[str, float]]:
+    """[(test view name, PSNR)] of the test views rendered by the block that owns them (its core
+    camera), before the prune, over the merged model's background; `blocks`: only these ids."""
     own = []
     for b in plan.blocks:
+        if blocks is not None and b.id not in blocks:
+            continue
         vs = [v for v in views if scene.cameras[v.index].name in set(b.core_cameras)]
         if not vs or not (run_dir / "blocks" / str(b.id) / "ckpt.pt").is_file():
             continue
@@ -278,12 +280,23 @@ def block_own_metrics(run_dir: Path, cfg, plan, scene, views, merged, per: dict,
                 _, o = render_view(bm, v, level_fn(plan.lv()), background=merged.background_for(v))
                 m = image_metrics(o.image, image_to(scene.image_u8(v.index), dev), mask_to(scene.mask_u8(v.index), dev))
                 own.append((scene.cameras[v.index].name, m["psnr"]))
+    return own
+
+
+def block_own_summary(own: list[tuple[str, float]], per: dict) -> dict:
+    """What the merge costs (`merged_minus_block_psnr`: the merged model's PSNR on the views of
+    `block_own_psnrs` less the owning block's); {} when no block has a test view."""
     if not own:
         return {}
     return {
         "block_own_psnr": float(np.mean([p for _, p in own])),
         "merged_minus_block_psnr": float(np.mean([per[n]["psnr"] - p for n, p in own])),
     }
+
+
+def block_own_metrics(run_dir: Path, cfg, plan, scene, views, merged, per: dict, dev) -> dict:
+    """`block_own_summary` of `block_own_psnrs` of every block."""
+    return block_own_summary(block_own_psnrs(run_dir, cfg, plan, scene, views, merged, dev), per)
 
 
 def survey_box(plan, scene) -> tuple[np.ndarray, np.ndarray]:

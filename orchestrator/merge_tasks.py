@@ -254,30 +254,77 @@ def _chunks(idx: list[int], per: int) -> list[list[int]]:
     return [c for c in (idx[i::n] for i in range(n)) if c]
 
 
-def eval_views(merged, cfg, plan, indices: list[int], renders: Path, ply: Path) -> tuple[dict, dict, dict]:
-    """The held-out views of the model (renders written under `renders`) and of the PLY, spread
-    over the cluster's CPU slots as tasks: ({name: metrics} model, {name: metrics} PLY, {node:
-    views rendered there})."""
+def _own(merged, cfg, plan, run_dir: str, test: list[int], block: int, threads: int):
+    import ray
+    import torch
+
+    from merger.evaluate import block_own_psnrs
+    from worker.views import plan_views
+
+    torch.set_num_threads(threads)
+    scene = _scene(cfg)
+    own = block_own_psnrs(Path(run_dir), cfg, plan, scene, plan_views(scene, plan, test, "cpu"), merged, "cpu", {block})
+    return own, ray.get_runtime_context().get_node_id()
+
+
+def _mesh(cfg, plan, gt: str, mesh: str, threads: int):
+    import ray
+    import torch
+
+    from merger.evaluate import gt_mesh_metrics
+
+    torch.set_num_threads(threads)
+    try:
+        return gt_mesh_metrics(Path(gt), Path(mesh), plan, _scene(cfg)), ray.get_runtime_context().get_node_id()
+    except ValueError as e:  # a bad ground truth: the driver raises it as its own one line
+        return str(e), None
+
+
+def eval_views(
+    merged, cfg, plan, indices: list[int], renders: Path, ply: Path, run_dir=None, own=(), mesh=None
+) -> dict:
+    """The evaluation's work as tasks over the cluster's CPU slots, all submitted at once: the
+    held-out views of the model (renders written under `renders`) and of the PLY, the blocks
+    `own` (of the run `run_dir`) each rendering its own test views, with `mesh` (merged/mesh_clean.ply, where
+    `scene.gt_mesh` is set) the mesh metrics. -> {"model": {name: metrics}, "ply": {name:
+    metrics}, "nodes": {node: views rendered there}, "own": [(name, PSNR)], "mesh": metrics or None}."""
     import ray
 
     per = max(1, int(cfg.cluster.cpus_per_worker))
-    views = ray.remote(**_resources(cfg))(_views)
-    plys = ray.remote(**_resources(cfg))(_ply)
+    res = ray.remote(**_resources(cfg))
     ref = ray.put(merged.to("cpu"))
     chunks = _chunks(list(indices), per)
     place = _placer(per)
+    k = iter(range(1 << 30))
+    # the slowest first: the mesh metrics are one task as long as several views
+    m = None
+    if mesh is not None:
+        m = (
+            res(_mesh)
+            .options(scheduling_strategy=place(next(k)))
+            .remote(cfg, plan, str(cfg.scene.gt_mesh), str(mesh), per)
+        )
     a = [
-        views.options(scheduling_strategy=place(k)).remote(ref, cfg, plan, c, str(renders), per)
-        for k, c in enumerate(chunks)
+        res(_views).options(scheduling_strategy=place(next(k))).remote(ref, cfg, plan, c, str(renders), per)
+        for c in chunks
     ]
-    b = [
-        plys.options(scheduling_strategy=place(k + 1)).remote(str(ply), cfg, plan, c, per) for k, c in enumerate(chunks)
+    b = [res(_ply).options(scheduling_strategy=place(next(k))).remote(str(ply), cfg, plan, c, per) for c in chunks]
+    o = [
+        res(_own)
+        .options(scheduling_strategy=place(next(k)))
+        .remote(ref, cfg, plan, str(run_dir), list(indices), b, per)
+        for b in own
     ]
-    model, nodes = {}, {}
-    for (m, node), c in zip(ray.get(a), chunks):
-        model.update(m)
-        nodes[node] = nodes.get(node, 0) + len(c)
-    splats = {}
-    for m, _ in ray.get(b):
-        splats.update(m)
-    return model, splats, nodes
+    out: dict = {"model": {}, "ply": {}, "nodes": {}, "own": [], "mesh": None}
+    for (mv, node), c in zip(ray.get(a), chunks):
+        out["model"].update(mv)
+        out["nodes"][node] = out["nodes"].get(node, 0) + len(c)
+    for mv, _ in ray.get(b):
+        out["ply"].update(mv)
+    for own, _ in ray.get(o):
+        out["own"] += own
+    if m is not None:
+        out["mesh"], ok = ray.get(m)
+        if ok is None:
+            raise ValueError(out["mesh"])
+    return out

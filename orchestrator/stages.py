@@ -294,13 +294,18 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False, extra=None)
     views = plan_views(scene, plan, test, dev)
     ply_path = run_dir / "merged" / "gaussians.ply"
     tasks = _on_cluster(cfg) and len(test) > 1
+    mesh_path = run_dir / "merged" / "mesh_clean.ply"
     with atomic_dir(run_dir / "eval") as tmp:
         (tmp / "renders").mkdir()
         if tasks:  # spread over the cluster: renders written by the tasks (the run folder is shared)
             from .merge_tasks import eval_views
 
-            per, ply, nodes = eval_views(merged, cfg, plan, test, tmp / "renders", ply_path)
-            per = {scene.cameras[i].name: per[scene.cameras[i].name] for i in test}
+            names = {scene.cameras[i].name for i in test}
+            own = [b.id for b in plan.blocks if names & set(b.core_cameras)]
+            gt = mesh_path if cfg.scene.gt_mesh is not None else None
+            done = eval_views(merged, cfg, plan, test, tmp / "renders", ply_path, run_dir, own, gt)
+            per = {scene.cameras[i].name: done["model"][scene.cameras[i].name] for i in test}
+            ply, nodes = done["ply"], done["nodes"]
             merged.to(dev)
         else:
             per = ev.test_view_metrics(merged, scene, views, dev, tmp / "renders")
@@ -318,15 +323,20 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False, extra=None)
     m["anchors"] = merge_info["anchors"]
     blocks = block_results(run_dir, plan)
     m["blocks"] = {k: {f: v.get(f) for f in ("test_psnr", "train_seconds")} for k, v in blocks.items()}
-    m.update(ev.block_own_metrics(run_dir, cfg, plan, scene, views, merged, per, dev))
+    if tasks:
+        m.update(ev.block_own_summary(done["own"], per))
+    else:
+        m.update(ev.block_own_metrics(run_dir, cfg, plan, scene, views, merged, per, dev))
     m["timings"] = {
         "plan_s": sum(plan.timings.values()),
         "merge_s": merge_info["merge_seconds"],
         "mesh_s": merge_info["mesh_seconds"],
         "train_s": {k: v.get("train_seconds") for k, v in blocks.items()},
     }
-    if cfg.scene.gt_mesh is not None:
-        m["mesh"] = ev.gt_mesh_metrics(cfg.scene.gt_mesh, run_dir / "merged" / "mesh_clean.ply", plan, scene)
+    if tasks and done["mesh"] is not None:
+        m["mesh"] = done["mesh"]
+    elif cfg.scene.gt_mesh is not None:
+        m["mesh"] = ev.gt_mesh_metrics(cfg.scene.gt_mesh, mesh_path, plan, scene)
     if extra is not None:
         m.update(extra())
     write_json(run_dir / "metrics.json", m)

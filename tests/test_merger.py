@@ -400,7 +400,8 @@ m = stage_eval(cfg, scene, plan, cfg.output, quiet=True)
 info = json.load(open(cfg.output / "merged" / "merge.json"))
 print(json.dumps({"tsdf": info["tsdf"], "triangles": info["mesh_triangles"], "nodes": [n.node_id for n in nodes],
                   "ply_nodes": info["ply_nodes"],
-                  "eval_nodes": m["eval_nodes"], "views": m["views"], "ply_psnr": m["ply_psnr"]}))
+                  "eval_nodes": m["eval_nodes"], "views": m["views"], "ply_psnr": m["ply_psnr"],
+                  "mesh": m.get("mesh"), "own": m.get("block_own_psnr")}))
 ray.shutdown()
 cluster.shutdown()
 """
@@ -469,6 +470,12 @@ def test_tsdf_tiles_and_eval_run_as_ray_tasks_on_both_nodes_of_a_two_node_cluste
     for k, v in m["views"].items():
         assert abs(v["psnr"] - out["views"][k]["psnr"]) < 1e-3, k
     assert abs(m["ply_psnr"] - out["ply_psnr"]) < 1e-3
+    # each block's own test views and the mesh metrics, done by tasks: the driver's numbers
+    assert m.get("block_own_psnr") is not None and abs(m["block_own_psnr"] - out["own"]) < 1e-3
+    from merger.evaluate import gt_mesh_metrics
+
+    here = gt_mesh_metrics(cfg.scene.gt_mesh, run / "merged" / "mesh_clean.ply", plan, scene)
+    assert out["mesh"]["fscore@tau"] == pytest.approx(here["fscore@tau"], abs=1e-9) and here["n_pred"] > 0
     assert sorted(p.name for p in (run / "eval" / "renders").rglob("*.png")) == sorted(
         p.name for p in (one / "eval" / "renders").rglob("*.png")
     )

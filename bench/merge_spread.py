@@ -50,7 +50,7 @@ from core.scene import scene_from_config
 from orchestrator.stages import stage_eval, stage_merge
 from planner.plan import load_plan
 cfg = load_config(sys.argv[1])
-scene, plan = scene_from_config(cfg), load_plan(cfg.output)
+scene, plan = scene_from_config(cfg, tracks=False), load_plan(cfg.output)  # as `eval` loads it
 t0 = time.perf_counter()
 stage_merge(cfg, scene, plan, cfg.output, force=True, quiet=True)
 t1 = time.perf_counter()

@@ -98,6 +98,13 @@ def unique_rows(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return first, inv
 
 
+def _present(idx: np.ndarray, n: int) -> np.ndarray:
+    """The distinct values of `idx` (integers in [0, n)), sorted: `np.unique` by a mask."""
+    mask = np.zeros(n, bool)
+    mask[idx.reshape(-1)] = True
+    return np.nonzero(mask)[0]
+
+
 def _edges(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The faces' edges as sorted vertex pairs [3F,2] and the face of each."""
     e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
@@ -112,7 +119,7 @@ def _distinct(part, box, voxel: float):
     first, inv = unique_rows(key)
     F = inv[F]
     F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])]
-    used = np.unique(F)
+    used = _present(F, len(first))
     remap = np.full(len(first), -1)
     remap[used] = np.arange(len(used))
     V, C = V[first[used]], C[first[used]]
@@ -127,16 +134,18 @@ def _tile(part, box, voxel: float, transform: np.ndarray, border: _Border) -> _T
     V, F, C, uk, near = _distinct(part, box, voxel)
     P = V @ transform[:3, :3].T + transform[:3, 3]
     tn = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
-    # (Open3D's vertex normals: the faces' cross products summed, i.e. weighted by area)
-    nsum = np.zeros_like(P)
-    for j in range(3):
-        np.add.at(nsum, F[:, j], tn)
+    # (Open3D's vertex normals: the faces' cross products summed, i.e. weighted by area; one
+    # bincount over the corners in the order np.add.at would add them, corner 0 of every face first)
+    corners = F.reshape(-1, order="F")
+    tn3 = np.tile(tn, (3, 1))
+    nsum = np.stack([np.bincount(corners, tn3[:, c], minlength=len(P)) for c in range(3)], 1)
     e, face = _edges(F)
     ue, einv = np.unique(e[:, 0] << 32 | e[:, 1], return_inverse=True)  # tile-local indices < 2^32
     lab = components(len(F) + len(ue), face, len(F) + einv.reshape(-1))[: len(F)]
-    _, comp = np.unique(lab, return_inverse=True)
-    comp = comp.reshape(-1)
-    glob = np.where(near, border.index(uk), -1)
+    roots = _present(lab, len(F))  # (a face's label is a face index: its component's smallest)
+    comp = np.searchsorted(roots, lab)
+    glob = np.full(len(uk), -1)
+    glob[near] = border.index(uk[near])
     return _Tile(P, np.clip(C, 0, 1), F, glob, nsum, comp, int(comp.max()) + 1 if len(comp) else 0)
 
 
@@ -168,8 +177,9 @@ def _faces(F) -> np.ndarray:
 def write_tile_mesh(parts, transform: np.ndarray, path: Path, clean_path: Path, min_fraction: float) -> dict:
     """Write the welded mesh of the tile meshes `parts` (`merger.tsdf.TileParts`, in the aligned
     frame) to `path` and its clean version to `clean_path`, both in the frame `transform` (4x4)
-    maps to; -> their vertex and triangle counts. Reads every tile three times and holds one
-    tile and the border vertices at a time."""
+    maps to; -> their vertex and triangle counts. Reads every tile twice (pass 2 keeps what it
+    made of each tile in a scratch folder beside `path` for pass 3) and holds one tile and the
+    border vertices at a time."""
     boxes, voxel = parts.boxes, parts.voxel
     # pass 1: the border vertices; pass 2: what each tile's components join; 3: both files
     keys = []
@@ -181,10 +191,15 @@ def write_tile_mesh(parts, transform: np.ndarray, path: Path, clean_path: Path, 
     nb = len(border.keys)
     bP, bC, bN, seen = np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros(nb, bool)
     sizes, links_e, links_c, bv_comp_v, bv_comp_c, off = [], [], [], [], [], 0
+    scratch = tempfile.TemporaryDirectory(prefix=".mesh.", suffix=TMP_SUFFIX, dir=Path(path).parent)
+    tmp = scratch.name
+    kept = []  # pass 2's tiles, on disk for pass 3 (as `_Tile` fields)
     for part, box in zip(parts(), boxes):
         if part is None:
             continue
         t = _tile(part, box, voxel, transform, border)
+        kept.append(Path(tmp) / f"t{len(kept)}.npz")
+        np.savez(kept[-1], **{k: v for k, v in vars(t).items() if k != "ncomp"}, ncomp=t.ncomp)
         on = t.border >= 0
         new = on.copy()
         new[on] = ~seen[t.border[on]]  # a vertex as its first tile has it (as `weld`)
@@ -220,14 +235,14 @@ def write_tile_mesh(parts, transform: np.ndarray, path: Path, clean_path: Path, 
     gk = np.cumsum(border_kept) - 1
     counts = {"vertices": int(border_used.sum()), "triangles": 0, "clean_vertices": int(border_kept.sum())}
     counts["clean_triangles"] = 0
-    with tempfile.TemporaryDirectory(prefix=".mesh.", suffix=TMP_SUFFIX, dir=Path(path).parent) as tmp:
+    with scratch:
         files = {n: open(Path(tmp) / n, "wb") for n in ("v", "f", "cv", "cf")}
         nv, nk, off = counts["vertices"], counts["clean_vertices"], 0
         try:
-            for part, box in zip(parts(), boxes):
-                if part is None:
-                    continue
-                t = _tile(part, box, voxel, transform, border)
+            for name in kept:
+                with np.load(name) as z:
+                    t = _Tile(**{k: z[k] for k in z.files if k != "ncomp"}, ncomp=int(z["ncomp"]))
+                name.unlink()
                 on = t.border >= 0
                 own = np.nonzero(~on)[0]
                 idx = np.full(len(t.P), -1, np.int64)

@@ -101,13 +101,15 @@ SET_HELP = (
 )
 
 
-def _load(config: Path, check_images: bool = True, overrides=()):
+def _load(config: Path, check_images: bool = True, overrides=(), tracks: bool = True):
+    """(config, scene); `tracks=False` for the commands that never use the points' observations
+    (eval, export: their memory then does not grow with the survey's observations)."""
     from core.config import ConfigError, load_config
     from core.scene import SceneError, scene_from_config
 
     try:
         cfg = load_config(config, overrides)
-        scene = scene_from_config(cfg, check_images=check_images)
+        scene = scene_from_config(cfg, check_images=check_images, tracks=tracks)
     except (ConfigError, SceneError) as e:
         _fail(str(e))
     return cfg, scene
@@ -595,7 +597,7 @@ def eval_cmd(
 
     if config is None:
         config = run_config(run_dir)
-    cfg, scene = _load(config)
+    cfg, scene = _load(config, tracks=False)
     if not (run_dir / "merged" / "model.pt").is_file():
         _fail(f"{run_dir / 'merged' / 'model.pt'}: no merged model; run `giga-orchestrate run` first")
     from core.lock import RunLock
@@ -685,7 +687,7 @@ def export(
         _fail(f"--gsd: expected a positive pixel size in metres, got {gsd}")
     if config is None:
         config = run_config(run_dir)
-    cfg, scene = _load(config, check_images=False)
+    cfg, scene = _load(config, check_images=False, tracks=False)
     plan = load_plan(run_dir)
     try:
         if fmt == "ortho":

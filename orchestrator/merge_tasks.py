@@ -17,13 +17,14 @@ _FRAMES: dict = {}  # this worker's frames of the fusion in progress (`_frame`)
 
 
 def _scene(cfg):
-    """The scene of `cfg` in this worker process, loaded once (cameras, points, masks)."""
+    """The scene of `cfg` in this worker process, loaded once (cameras, points, masks; not the
+    points' observations, which nothing after training reads)."""
     from core.scene import scene_from_config
 
     key = (str(cfg.scene.colmap), str(cfg.scene.images), cfg.scene.downscale)
     if key not in _SCENES:
         _SCENES.clear()
-        _SCENES[key] = scene_from_config(cfg, check_images=False)
+        _SCENES[key] = scene_from_config(cfg, check_images=False, tracks=False)
     return _SCENES[key]
 
 

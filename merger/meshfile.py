@@ -53,16 +53,27 @@ def components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 @dataclass
 class _Tile:
     """One tile's share of the mesh: its distinct referenced vertices (in the outputs' frame) and
-    faces in them, which of them are border vertices (their global index, else -1), the vertex
-    normals' sums and each face's tile-local component."""
+    faces in them, the vertex normals' sums, each face's tile-local component, the vertices' weld
+    keys and which lie near the tile's border; `border`: the border vertices' global index, else
+    -1 (set once every tile's border keys are known, `_Border.number`)."""
 
     P: np.ndarray
     C: np.ndarray
     F: np.ndarray
-    border: np.ndarray
     nsum: np.ndarray
     comp: np.ndarray
     ncomp: int
+    uk: np.ndarray
+    near: np.ndarray
+    border: np.ndarray | None = None
+
+    def save(self, path: Path) -> None:
+        np.savez(path, **{k: v for k, v in vars(self).items() if k not in ("ncomp", "border")}, ncomp=self.ncomp)
+
+    @staticmethod
+    def load(path: Path) -> "_Tile":
+        with np.load(path) as z:
+            return _Tile(**{k: z[k] for k in z.files if k != "ncomp"}, ncomp=int(z["ncomp"]))
 
 
 class _Border:
@@ -79,6 +90,12 @@ class _Border:
         kk, q = view(self.keys), view(keys)
         i = np.searchsorted(kk, q).clip(0, len(kk) - 1)
         return np.where(kk[i] == q, i, -1)
+
+    def number(self, t: _Tile) -> _Tile:
+        """`t` with its border vertices' global indices."""
+        t.border = np.full(len(t.uk), -1)
+        t.border[t.near] = self.index(t.uk[t.near])
+        return t
 
 
 def unique_rows(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -129,8 +146,8 @@ def _distinct(part, box, voxel: float):
     return V, remap[F], C, key[first[used]], near
 
 
-def _tile(part, box, voxel: float, transform: np.ndarray, border: _Border) -> _Tile:
-    """A tile's share of the mesh in the frame of `transform`, its border vertices numbered by `border`."""
+def _tile(part, box, voxel: float, transform: np.ndarray) -> _Tile:
+    """A tile's share of the mesh in the frame of `transform`."""
     V, F, C, uk, near = _distinct(part, box, voxel)
     P = V @ transform[:3, :3].T + transform[:3, 3]
     tn = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
@@ -144,9 +161,7 @@ def _tile(part, box, voxel: float, transform: np.ndarray, border: _Border) -> _T
     lab = components(len(F) + len(ue), face, len(F) + einv.reshape(-1))[: len(F)]
     roots = _present(lab, len(F))  # (a face's label is a face index: its component's smallest)
     comp = np.searchsorted(roots, lab)
-    glob = np.full(len(uk), -1)
-    glob[near] = border.index(uk[near])
-    return _Tile(P, np.clip(C, 0, 1), F, glob, nsum, comp, int(comp.max()) + 1 if len(comp) else 0)
+    return _Tile(P, np.clip(C, 0, 1), F, nsum, comp, int(comp.max()) + 1 if len(comp) else 0, uk, near)
 
 
 def _ply_header(n_vertices: int, n_faces: int) -> bytes:
@@ -177,29 +192,26 @@ def _faces(F) -> np.ndarray:
 def write_tile_mesh(parts, transform: np.ndarray, path: Path, clean_path: Path, min_fraction: float) -> dict:
     """Write the welded mesh of the tile meshes `parts` (`merger.tsdf.TileParts`, in the aligned
     frame) to `path` and its clean version to `clean_path`, both in the frame `transform` (4x4)
-    maps to; -> their vertex and triangle counts. Reads every tile twice (pass 2 keeps what it
-    made of each tile in a scratch folder beside `path` for pass 3) and holds one tile and the
-    border vertices at a time."""
+    maps to; -> their vertex and triangle counts. Reads every tile once (pass 1 keeps what it
+    made of each tile in a scratch folder beside `path` for passes 2 and 3) and holds one tile
+    and the border vertices at a time."""
     boxes, voxel = parts.boxes, parts.voxel
-    # pass 1: the border vertices; pass 2: what each tile's components join; 3: both files
-    keys = []
+    # pass 1: each tile's share and the border vertices; 2: what each tile's components join; 3: both files
+    scratch = tempfile.TemporaryDirectory(prefix=".mesh.", suffix=TMP_SUFFIX, dir=Path(path).parent)
+    tmp = scratch.name
+    keys, kept = [], []
     for part, box in zip(parts(), boxes):
         if part is not None:
-            _, _, _, k, near = _distinct(part, box, voxel)
-            keys.append(k[near])
+            t = _tile(part, box, voxel, transform)
+            keys.append(t.uk[t.near])
+            kept.append(Path(tmp) / f"t{len(kept)}.npz")
+            t.save(kept[-1])
     border = _Border(np.concatenate(keys) if keys else np.zeros((0, 3), np.int64))
     nb = len(border.keys)
     bP, bC, bN, seen = np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros(nb, bool)
     sizes, links_e, links_c, bv_comp_v, bv_comp_c, off = [], [], [], [], [], 0
-    scratch = tempfile.TemporaryDirectory(prefix=".mesh.", suffix=TMP_SUFFIX, dir=Path(path).parent)
-    tmp = scratch.name
-    kept = []  # pass 2's tiles, on disk for pass 3 (as `_Tile` fields)
-    for part, box in zip(parts(), boxes):
-        if part is None:
-            continue
-        t = _tile(part, box, voxel, transform, border)
-        kept.append(Path(tmp) / f"t{len(kept)}.npz")
-        np.savez(kept[-1], **{k: v for k, v in vars(t).items() if k != "ncomp"}, ncomp=t.ncomp)
+    for name in kept:
+        t = border.number(_Tile.load(name))
         on = t.border >= 0
         new = on.copy()
         new[on] = ~seen[t.border[on]]  # a vertex as its first tile has it (as `weld`)
@@ -240,8 +252,7 @@ def write_tile_mesh(parts, transform: np.ndarray, path: Path, clean_path: Path, 
         nv, nk, off = counts["vertices"], counts["clean_vertices"], 0
         try:
             for name in kept:
-                with np.load(name) as z:
-                    t = _Tile(**{k: z[k] for k in z.files if k != "ncomp"}, ncomp=int(z["ncomp"]))
+                t = border.number(_Tile.load(name))
                 name.unlink()
                 on = t.border >= 0
                 own = np.nonzero(~on)[0]

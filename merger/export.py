@@ -61,23 +61,12 @@ def _median_level(hist: Tensor) -> Tensor:
 EXPORT_CHUNK = 32768
 
 
-@torch.no_grad()
-def export_block(
-    model,
-    cams: list[Camera],
-    level_of,
-    levels_K: int,
-    R_world: Tensor,
-    sh_degree: int = 3,
-    lod: Lod = "auto",
-    crop: Optional[tuple[float, float, float, float]] = None,
-    ridge: float = 1.0,
-) -> dict:
+def export_block(model, cams: list[Camera], level_of, levels_K: int, R_world: Tensor, *args, **kw) -> dict:
     """Splats of one block's anchor model: means, quats, scales, opacities in the model's frame,
     `sh` [N, (d+1)^2, 3] on world-frame directions (`R_world` turns model-frame directions into
-    the world's). `crop`: (xmin, ymin, xmax, ymax) on the model's ground plane. All of
-    `export_chunks` in one dict."""
-    parts = list(export_chunks(model, cams, level_of, levels_K, R_world, sh_degree, lod, crop, ridge))
+    the world's); the options (`sh_degree`, `lod`, `crop`: (xmin, ymin, xmax, ymax) on the
+    model's ground plane, `ridge`) as `export_chunks` takes them, all of its chunks in one dict."""
+    parts = list(export_chunks(model, cams, level_of, levels_K, R_world, *args, **kw))
     return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
 

@@ -71,12 +71,17 @@ def write_bytes(path: str | os.PathLike, data, durable: bool = True, keep_previo
         fd = os.open(tmp, os.O_WRONLY | os.O_TRUNC)
         try:
             for part in parts:
-                view = memoryview(part).cast("B")
-                while view:
-                    n = os.write(fd, view[: 1 << 30])
-                    view = view[n:]
+                write_all(fd, part)
         finally:
             os.close(fd)
+
+
+def write_all(fd: int, data) -> None:
+    """All of `data` (bytes-like) to `fd` with plain os.write calls: a full disk raises OSError at
+    once, never a short file."""
+    view = memoryview(data).cast("B")
+    while view:
+        view = view[os.write(fd, view[: 1 << 30]) :]
 
 
 # what this module's writes leave when cut short: `.NAME.XXXXXXXX.tmp` (tempfile's 8 random

@@ -118,7 +118,7 @@ def write_ply_parts(path: Path, parts, n_rest: int, background=None, durable: bo
     import os
     import tempfile
 
-    from core.atomic import atomic_path
+    from core.atomic import atomic_path, write_all
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -127,27 +127,18 @@ def write_ply_parts(path: Path, parts, n_rest: int, background=None, durable: bo
         for rows in parts:
             if rows.shape[1] != 17 + n_rest:
                 raise ValueError(f"{path}: a part has {rows.shape[1] - 17} f_rest properties, not {n_rest}")
-            _write_all(spool.fileno(), np.ascontiguousarray(rows, "<f4"))
+            write_all(spool.fileno(), np.ascontiguousarray(rows, "<f4"))
             n += len(rows)
         os.lseek(spool.fileno(), 0, os.SEEK_SET)
         with atomic_path(path, durable) as tmp:  # fsynced there when durable
             fd = os.open(tmp, os.O_WRONLY | os.O_TRUNC)
             try:
-                _write_all(fd, ply_header(n, n_rest, background))
+                write_all(fd, ply_header(n, n_rest, background))
                 while buf := os.read(spool.fileno(), 16 << 20):
-                    _write_all(fd, buf)
+                    write_all(fd, buf)
             finally:
                 os.close(fd)
     return n
-
-
-def _write_all(fd: int, data) -> None:
-    """Plain os.write calls (a full disk raises OSError at once), as `core.atomic.write_bytes`."""
-    import os
-
-    view = memoryview(data).cast("B")
-    while view:
-        view = view[os.write(fd, view[: 1 << 30]) :]
 
 
 def read_ply(path: Path, max_points: int | None = None) -> dict:

@@ -289,43 +289,33 @@ def eval_views(
     `own` (of the run `run_dir`) each rendering its own test views, with `mesh` (merged/mesh_clean.ply, where
     `scene.gt_mesh` is set) the mesh metrics. -> {"model": {name: metrics}, "ply": {name:
     metrics}, "nodes": {node: views rendered there}, "own": [(name, PSNR)], "mesh": metrics or None}."""
+    import itertools
+
     import ray
 
     per = max(1, int(cfg.cluster.cpus_per_worker))
-    res = ray.remote(**_resources(cfg))
     ref = ray.put(merged.to("cpu"))
     chunks = _chunks(list(indices), per)
-    place = _placer(per)
-    k = iter(range(1 << 30))
+    place, k = _placer(per), itertools.count()
+
+    def submit(fn, *args):  # each task on the next node, round robin
+        return ray.remote(**_resources(cfg))(fn).options(scheduling_strategy=place(next(k))).remote(*args, per)
+
     # the slowest first: the mesh metrics are one task as long as several views
-    m = None
-    if mesh is not None:
-        m = (
-            res(_mesh)
-            .options(scheduling_strategy=place(next(k)))
-            .remote(cfg, plan, str(cfg.scene.gt_mesh), str(mesh), per)
-        )
-    a = [
-        res(_views).options(scheduling_strategy=place(next(k))).remote(ref, cfg, plan, c, str(renders), per)
-        for c in chunks
-    ]
-    b = [res(_ply).options(scheduling_strategy=place(next(k))).remote(str(ply), cfg, plan, c, per) for c in chunks]
-    o = [
-        res(_own)
-        .options(scheduling_strategy=place(next(k)))
-        .remote(ref, cfg, plan, str(run_dir), list(indices), b, per)
-        for b in own
-    ]
+    mesh_task = None if mesh is None else submit(_mesh, cfg, plan, str(cfg.scene.gt_mesh), str(mesh))
+    model_tasks = [submit(_views, ref, cfg, plan, c, str(renders)) for c in chunks]
+    ply_tasks = [submit(_ply, str(ply), cfg, plan, c) for c in chunks]
+    own_tasks = [submit(_own, ref, cfg, plan, str(run_dir), list(indices), blk) for blk in own]
     out: dict = {"model": {}, "ply": {}, "nodes": {}, "own": [], "mesh": None}
-    for (mv, node), c in zip(ray.get(a), chunks):
-        out["model"].update(mv)
+    for (got, node), c in zip(ray.get(model_tasks), chunks):
+        out["model"].update(got)
         out["nodes"][node] = out["nodes"].get(node, 0) + len(c)
-    for mv, _ in ray.get(b):
-        out["ply"].update(mv)
-    for own, _ in ray.get(o):
-        out["own"] += own
-    if m is not None:
-        out["mesh"], ok = ray.get(m)
+    for got, _ in ray.get(ply_tasks):
+        out["ply"].update(got)
+    for got, _ in ray.get(own_tasks):
+        out["own"] += got
+    if mesh_task is not None:
+        out["mesh"], ok = ray.get(mesh_task)
         if ok is None:
             raise ValueError(out["mesh"])
     return out

@@ -8,7 +8,8 @@ sloping ground, 640x480 photos), each run end to end through the CLI (2x2 blocks
 One JSON line per scene: the merged mesh's precision / recall / F-score against the ground
 truth at 0.25, 0.5 and 1 nadir GSD (cropped to the ground truth's extent, over what a camera
 sees), walls and roofs + ground apart, median accuracy and completeness (m), test PSNR of the
-model and of its PLY, seconds per training iteration. Finished runs are reused from their
+model and of its PLY (plain, and at each photo's exposure: `psnr_matched`), SSIM, seconds per
+training iteration. Finished runs are reused from their
 folders (delete one to train it again)."""
 
 from __future__ import annotations
@@ -50,6 +51,9 @@ def row(name: str, run: Path, wall_s: float) -> dict:
         completeness_median_m=r3(mm.get("completeness_median")),
         psnr=r3(m.get("psnr")),
         ply_psnr=r3(m.get("ply_psnr")),
+        psnr_matched=r3(m.get("psnr_matched")),
+        ply_psnr_matched=r3(m.get("ply_psnr_matched")),
+        ssim=r3(m.get("ssim")),
     )
     res = [json.loads((run / "blocks" / str(b) / "result.json").read_text()) for b in m["blocks"]]
     its = [r.get("iterations") for r in res]

@@ -160,8 +160,16 @@ def mesh_metrics(
 
 
 def image_metrics(render: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor | None = None) -> dict:
-    """PSNR and SSIM, over the unmasked pixels when the photo has a mask."""
-    return {"psnr": psnr(render, gt, mask), "ssim": float(ssim(render.clamp(0, 1), gt, mask))}
+    """PSNR and SSIM, over the unmasked pixels when the photo has a mask, and the PSNR without
+    the photo's own exposure (`merger.photo_metrics.psnr_matched`: right half, left half's gain)."""
+    from .photo_metrics import psnr_matched
+
+    np_ = lambda t: t.detach().float().cpu().numpy()  # noqa: E731
+    return {
+        "psnr": psnr(render, gt, mask),
+        "ssim": float(ssim(render.clamp(0, 1), gt, mask)),
+        "psnr_matched": psnr_matched(np_(render), np_(gt), None if mask is None else np_(mask)[..., 0]),
+    }
 
 
 def border_distance(xy: np.ndarray, plan) -> np.ndarray:
@@ -241,8 +249,10 @@ def ply_metrics(path: Path, scene, indices, dev, response=None, world=None) -> d
     return out
 
 
-def mean_of(per: dict, key: str) -> float:
-    return float(np.mean([x[key] for x in per.values()]))
+def mean_of(per: dict, key: str) -> float | None:
+    """The mean of `key` over the views that have it (None: none has)."""
+    vals = [x[key] for x in per.values() if x.get(key) is not None]
+    return float(np.mean(vals)) if vals else None
 
 
 def seam_metrics(per: dict, views, plan) -> dict:

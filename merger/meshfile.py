@@ -164,6 +164,17 @@ def _tile(part, box, voxel: float, transform: np.ndarray) -> _Tile:
     return _Tile(P, np.clip(C, 0, 1), F, nsum, comp, int(comp.max()) + 1 if len(comp) else 0, uk, near)
 
 
+def tile_share(part, box, voxel: float, transform: np.ndarray, dest: Path) -> np.ndarray | None:
+    """Pass 1 of `write_tile_mesh` for one tile, on its own (a merge task may do it on any node
+    that sees `dest`): the tile's share of the mesh saved to `dest`; -> the weld keys of its
+    vertices near its border (None: a tile with no triangle, nothing saved)."""
+    if part is None:
+        return None
+    t = _tile(part, box, voxel, transform)
+    t.save(dest)
+    return t.uk[t.near]
+
+
 def _ply_header(n_vertices: int, n_faces: int) -> bytes:
     return (
         "ply\nformat binary_little_endian 1.0\ncomment Created by giga-orchestrate\n"
@@ -189,23 +200,25 @@ def _faces(F) -> np.ndarray:
     return out
 
 
-def write_tile_mesh(parts, transform: np.ndarray, path: Path, clean_path: Path, min_fraction: float) -> dict:
+def write_tile_mesh(parts, transform: np.ndarray, path: Path, clean_path: Path, min_fraction: float, pool=None) -> dict:
     """Write the welded mesh of the tile meshes `parts` (`merger.tsdf.TileParts`, in the aligned
     frame) to `path` and its clean version to `clean_path`, both in the frame `transform` (4x4)
     maps to; -> their vertex and triangle counts. Reads every tile once (pass 1 keeps what it
     made of each tile in a scratch folder beside `path` for passes 2 and 3) and holds one tile
-    and the border vertices at a time."""
+    and the border vertices at a time. `pool(parts, transform, jobs)`, given, does pass 1
+    (`tile_share` of each job (tile k, its scratch file)) elsewhere and yields (k, keys) in any
+    order (`orchestrator.merge_tasks.RayShares`: Ray tasks); the files are the same either way."""
     boxes, voxel = parts.boxes, parts.voxel
     # pass 1: each tile's share and the border vertices; 2: what each tile's components join; 3: both files
     scratch = tempfile.TemporaryDirectory(prefix=".mesh.", suffix=TMP_SUFFIX, dir=Path(path).parent)
     tmp = scratch.name
-    keys, kept = [], []
-    for part, box in zip(parts(), boxes):
-        if part is not None:
-            t = _tile(part, box, voxel, transform)
-            keys.append(t.uk[t.near])
-            kept.append(Path(tmp) / f"t{len(kept)}.npz")
-            t.save(kept[-1])
+    jobs = [(k, Path(tmp) / f"t{k}.npz") for k in range(len(boxes))]
+    if pool is None:
+        got = dict((k, tile_share(part, boxes[k], voxel, transform, dest)) for (k, dest), part in zip(jobs, parts()))
+    else:
+        got = dict(pool(parts, transform, jobs))
+    kept = [dest for k, dest in jobs if got.get(k) is not None]  # in tile order: the same bytes
+    keys = [got[k] for k, _ in jobs if got.get(k) is not None]
     border = _Border(np.concatenate(keys) if keys else np.zeros((0, 3), np.int64))
     nb = len(border.keys)
     bP, bC, bN, seen = np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros(nb, bool)

@@ -113,18 +113,36 @@ def psnr_np(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> float | None:
     return float(10 * np.log10(1.0 / max(float(((a[m] - b[m]) ** 2).mean()), 1e-12)))
 
 
+def matched_gain(render: np.ndarray, photo: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """[3] the per-channel gain that maps the render best onto the photo (least squares) over the
+    left half of the image (its unmasked pixels)."""
+    half = render.shape[1] // 2
+    a, b = render[:, :half].reshape(-1, 3), photo[:, :half].reshape(-1, 3)
+    if mask is not None:
+        keep = mask[:, :half].reshape(-1) > 0
+        a, b = a[keep], b[keep]
+    return (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-12)
+
+
+def psnr_matched(render: np.ndarray, photo: np.ndarray, mask: np.ndarray | None = None) -> float | None:
+    """PSNR of the right half of the image after `matched_gain` (fitted on the left half): a
+    held-out view's score without its exposure, which nothing in training tells (renders carry
+    the photos' mean exposure; each photo has its own). Two renders of the same view compare by
+    their detail here, where the plain PSNR moves by dB with a few % of brightness."""
+    half = render.shape[1] // 2
+    gain = matched_gain(render, photo, mask)
+    m = np.ones(render.shape[:2], bool)[:, half:] if mask is None else mask[:, half:] > 0
+    return psnr_np(np.clip(render[:, half:] * gain, 0, 1), photo[:, half:], m)
+
+
 def exposure_matched(render: np.ndarray, photo: np.ndarray) -> dict:
     """How much of a held-out view's error is its exposure? NeRF-W's test protocol cut down to
     exposure: the per-channel gain that maps the render best onto the photo's left half (least
-    squares) is applied to the right half, which is scored with and without it. Renders carry
-    the photos' mean exposure; a held-out photo has its own, which nothing in training tells."""
+    squares) is applied to the right half, which is scored with and without it (`psnr_matched`)."""
     half = render.shape[1] // 2
-    a, b = render[:, :half].reshape(-1, 3), photo[:, :half].reshape(-1, 3)
-    gain = (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-12)
-    r, p = render[:, half:], photo[:, half:]
-    every = np.ones(r.shape[:2], bool)
+    every = np.ones(render.shape[:2], bool)[:, half:]
     return {
-        "gain": [round(float(x), 3) for x in gain],
-        "psnr_right": round(psnr_np(r, p, every), 2),
-        "psnr_right_matched": round(psnr_np(np.clip(r * gain, 0, 1), p, every), 2),
+        "gain": [round(float(x), 3) for x in matched_gain(render, photo)],
+        "psnr_right": round(psnr_np(render[:, half:], photo[:, half:], every), 2),
+        "psnr_right_matched": round(psnr_matched(render, photo), 2),
     }

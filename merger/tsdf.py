@@ -372,6 +372,16 @@ def fuse_stream(
     return TileParts(tiles, voxel, held=None if store is not None else results, store=store), stats
 
 
+def stored_part(folder: Path, k: int):
+    """Tile k's mesh in the `TileStore` folder `folder`, read by any process that sees it (a merge
+    task on another node): (V, F, C), or None (no triangle, not fused, cut short)."""
+    try:
+        with np.load(Path(folder) / f"tile_{k:05d}.npz") as z:
+            return None if z["F"].size == 0 else (z["V"], z["F"], z["C"])
+    except (OSError, ValueError, EOFError):
+        return None
+
+
 class TileStore:
     """The finished tiles of one fusion on disk (each its own file, written atomically), so a
     merge that is killed keeps them and its rerun fuses only the missing ones. `identity` names
@@ -431,8 +441,7 @@ class TileStore:
 
     def part(self, k: int):
         """Tile k's mesh as `fuse_tile` gave it (None: no triangle, or not fused)."""
-        z = self._load(f"tile_{k:05d}.npz")
-        return None if z is None or z["F"].size == 0 else (z["V"], z["F"], z["C"])
+        return stored_part(self.folder, k)
 
     def put(self, k: int, part) -> None:
         V, F, C = part if part is not None else (np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3)))

@@ -342,32 +342,23 @@ def _run_georef(run_dir: Path):
         return None
 
 
-def _summary(out: dict):
-    m = out["metrics"]
-    rd = Path(out["run_dir"])
-    typer.echo(f"\nrun folder      {rd}")
-    typer.echo(f"merged model    {rd / 'merged' / 'model.pt'}")
-    typer.echo(f"Gaussians (PLY) {rd / 'merged' / 'gaussians.ply'}  ({m.get('gaussians')} Gaussians)")
-    typer.echo(f"mesh            {rd / 'merged' / 'mesh_clean.ply'}")
-    g = _run_georef(rd)
-    if g is not None:
-        typer.echo(
-            f"frame           east-north-up metres at {g.origin.lat:.6f}, {g.origin.lon:.6f} ({g.source}, "
-            f"{g.rms_m:.2f} m RMS; {rd / 'merged' / 'georef.json'})"
-        )
-        typer.echo(f"orthophoto, DSM giga-orchestrate export {rd} --format ortho  (GeoTIFFs; --crs for a CRS)")
-    else:
-        typer.echo("frame           the SfM model's (no georeference: scene.georef, scene.gcps)")
-    typer.echo(f"dashboard       {rd / 'run.rrd'}  (giga-orchestrate view {rd})")
+def _scores(m: dict, rd: Path) -> None:
+    """The held-out views' and the mesh's scores from metrics.json, a line each."""
     if m.get("psnr") is not None:
+        matched = lambda k: f", {m[k]:.2f} dB at the photo's exposure" if m.get(k) is not None else ""  # noqa: E731
         typer.echo(
-            f"test views      PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f} "
+            f"test views      PSNR {m['psnr']:.2f} dB{matched('psnr_matched')}, SSIM {m['ssim']:.3f} "
             f"({len(m['views'])} views, renders in {rd / 'eval' / 'renders'})"
         )
         if m.get("ply_psnr") is not None:
             typer.echo(
-                f"exported PLY    PSNR {m['ply_psnr']:.2f} dB, SSIM {m['ply_ssim']:.3f} (the same views "
-                f"through a plain 3DGS render of gaussians.ply, as a splat viewer shows it)"
+                f"exported PLY    PSNR {m['ply_psnr']:.2f} dB{matched('ply_psnr_matched')}, SSIM {m['ply_ssim']:.3f} "
+                "(the same views through a plain 3DGS render of gaussians.ply, as a splat viewer shows it)"
+            )
+        if m.get("psnr_matched") is not None:
+            typer.echo(
+                "                (at the photo's exposure: the right half of each view scored after the gain "
+                "that best matches the left half; a held-out photo's exposure is its own)"
             )
     if "mesh" in m:
         mm = m["mesh"]
@@ -389,6 +380,26 @@ def _summary(out: dict):
                 f"(GSD {mm['gsd'] / mm.get('metre', 1.0):.3g} m; median accuracy {f3(mm.get('accuracy_median'))}, "
                 f"completeness {f3(mm.get('completeness_median'))}; walls F at 1 GSD {f3(mm.get('fscore@1gsd_walls'))})"
             )
+
+
+def _summary(out: dict):
+    m = out["metrics"]
+    rd = Path(out["run_dir"])
+    typer.echo(f"\nrun folder      {rd}")
+    typer.echo(f"merged model    {rd / 'merged' / 'model.pt'}")
+    typer.echo(f"Gaussians (PLY) {rd / 'merged' / 'gaussians.ply'}  ({m.get('gaussians')} Gaussians)")
+    typer.echo(f"mesh            {rd / 'merged' / 'mesh_clean.ply'}")
+    g = _run_georef(rd)
+    if g is not None:
+        typer.echo(
+            f"frame           east-north-up metres at {g.origin.lat:.6f}, {g.origin.lon:.6f} ({g.source}, "
+            f"{g.rms_m:.2f} m RMS; {rd / 'merged' / 'georef.json'})"
+        )
+        typer.echo(f"orthophoto, DSM giga-orchestrate export {rd} --format ortho  (GeoTIFFs; --crs for a CRS)")
+    else:
+        typer.echo("frame           the SfM model's (no georeference: scene.georef, scene.gcps)")
+    typer.echo(f"dashboard       {rd / 'run.rrd'}  (giga-orchestrate view {rd})")
+    _scores(m, rd)
     typer.echo(f"metrics         {rd / 'metrics.json'}")
 
 
@@ -607,7 +618,8 @@ def eval_cmd(
     if as_json:
         typer.echo(json.dumps(m))
     else:
-        typer.echo(f"PSNR {m.get('psnr')}, SSIM {m.get('ssim')}; wrote {run_dir / 'metrics.json'}")
+        _scores(m, run_dir)
+        typer.echo(f"metrics         {run_dir / 'metrics.json'}")
 
 
 @app.command()

@@ -1,9 +1,10 @@
-"""The merge's TSDF tiles and the evaluation's held-out views as Ray tasks: the stitched model goes into the object store once, each
+"""The merge's work as Ray tasks: the stitched model goes into the object store once, each TSDF
 tile is a task on one of the cluster's CPU slots that renders the frames that see the tile and
 fuses them (`merger.tsdf.fuse_tile`), and the driver only schedules, keeps each finished tile
-(`merger.tsdf.TileStore`) and welds; the held-out views go out in chunks the same way
-(`eval_views`). Workers read the scene from the config's paths (which every
-node must see, as for training) once per process."""
+(`merger.tsdf.TileStore`) and writes the mesh from the tiles' shares, also tasks (`RayShares`);
+the PLY's blocks (`RaySplats`) and the evaluation (`eval_views`) go out the same way. Workers
+read the scene from the config's paths (which every node must see, as for training) once per
+process."""
 
 from __future__ import annotations
 
@@ -146,6 +147,51 @@ class RayTiles:
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             yield ray.get(done[0])
+
+
+def _share(folder: str, k: int, box, voxel: float, transform, dest: str):
+    """Pass 1 of the mesh writer for tile k of the `TileStore` in `folder` (`merger.meshfile.tile_share`)."""
+    import ray
+
+    from merger.meshfile import tile_share
+    from merger.tsdf import stored_part
+
+    keys = tile_share(stored_part(Path(folder), k), box, voxel, transform, Path(dest))
+    return k, keys, ray.get_runtime_context().get_node_id()
+
+
+class RayShares:
+    """A `pool` for `merger.meshfile.write_tile_mesh`: each tile's share of the mesh (its vertices
+    welded, moved to the outputs' frame, its normals and components: two thirds of the writer's
+    time) as a task that reads the tile from the merge's `TileStore` and leaves its share in the
+    writer's scratch folder, both in the run folder every node sees; the driver keeps the
+    border vertices' keys and writes the files. Tiles held in memory (no store) stay in the driver."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.nodes: dict[str, int] = {}  # node -> tiles done there
+
+    def __call__(self, parts, transform, jobs) -> Iterator:
+        import ray
+
+        if parts.store is None:
+            from merger.meshfile import tile_share
+
+            for (k, dest), part in zip(jobs, parts()):
+                yield k, tile_share(part, parts.boxes[k], parts.voxel, transform, dest)
+            return
+        task = ray.remote(**_resources(self.cfg))(_share)
+        place = _placer(max(1, int(self.cfg.cluster.cpus_per_worker)))
+        folder = str(parts.store.folder)
+        pending = [
+            task.options(scheduling_strategy=place(k)).remote(folder, k, parts.boxes[k], parts.voxel, transform, str(d))
+            for k, d in jobs
+        ]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            k, keys, node = ray.get(done[0])
+            self.nodes[node] = self.nodes.get(node, 0) + 1
+            yield k, keys
 
 
 def _splats(model, cfg, plan, levels, sh_degree: int, lod: str, crop, threads: int):

@@ -169,11 +169,15 @@ def stage_merge(
     store = TileStore(run_dir / "merged.tiles", hashlib.sha256(json.dumps([h, sources]).encode()).hexdigest())
     with atomic_dir(out) as tmp:
         save_merged(tmp / "model.pt", merged, plan)
-        merged.to(driver_device(cfg))
         splat_pool = _splat_pool(merged, cfg, plan)
-        n_ply = write_splats(
-            tmp / "gaussians.ply", merged, scene, cfg, plan, cfg.merge.sh_degree, cfg.merge.lod, pool=splat_pool
-        )
+        # on a cluster the driver renders nothing (the tasks get CPU copies): it stays on the CPU
+        merged.to(driver_device(cfg) if splat_pool is None else "cpu")
+        ply = (tmp / "gaussians.ply", merged, scene, cfg, plan, cfg.merge.sh_degree, cfg.merge.lod)
+        if splat_pool is None:
+            n_ply = write_splats(*ply)
+            ply_written = lambda: n_ply  # noqa: E731
+        else:  # the PLY's tasks and the TSDF's go out together: no node waits for the last block's fit
+            ply_written = _alongside(write_splats, *ply, pool=splat_pool)
         t1 = time.perf_counter()
         with Progress(transient=True, disable=quiet) as prog:
             task = prog.add_task("meshing: surface extent", total=len(scene.cameras))
@@ -189,9 +193,16 @@ def stage_merge(
         if st.get("tiles_kept"):
             log.info("meshing: kept %d of %d TSDF tiles from an interrupted merge", st["tiles_kept"], st["tiles"])
         # welded, cleaned and written tile by tile (the whole mesh is never in memory)
+        share_pool = _share_pool(cfg)
         mesh = write_tile_mesh(
-            parts, plan.out_from_aligned(), tmp / "mesh.ply", tmp / "mesh_clean.ply", cfg.merge.min_component_fraction
+            parts,
+            plan.out_from_aligned(),
+            tmp / "mesh.ply",
+            tmp / "mesh_clean.ply",
+            cfg.merge.min_component_fraction,
+            pool=share_pool,
         )
+        n_ply = ply_written()
         info = {
             "hash": h,
             "sources": sources,
@@ -213,6 +224,8 @@ def stage_merge(
         }
         if splat_pool is not None:
             info["ply_nodes"] = splat_pool.nodes  # blocks fitted per node (Ray tasks)
+        if share_pool is not None:
+            info["mesh_nodes"] = share_pool.nodes  # tiles' shares of the mesh per node (Ray tasks)
         if plan.georef is not None:  # what the PLY and the meshes are in, beside them
             write_json(tmp / "georef.json", plan.georef.model_dump())
         write_json(tmp / "merge.json", info)
@@ -247,6 +260,41 @@ def _splat_pool(merged, cfg, plan):
     from .merge_tasks import RaySplats
 
     return RaySplats(merged, cfg, plan)
+
+
+def _alongside(fn, *args, **kwargs):
+    """fn(*args, **kwargs) started in a thread of its own (it only waits on Ray tasks and streams
+    their answers to a file); -> wait(): its result, or its exception raised here. A daemon
+    thread: a merge killed meanwhile does not wait for it."""
+    import threading
+
+    out: dict = {}
+
+    def run():
+        try:
+            out["value"] = fn(*args, **kwargs)
+        except BaseException as e:  # noqa: BLE001 - raised again in the caller's thread
+            out["error"] = e
+
+    t = threading.Thread(target=run, name=f"merge-{fn.__name__}", daemon=True)
+    t.start()
+
+    def wait():
+        t.join()
+        if "error" in out:
+            raise out["error"]
+        return out["value"]
+
+    return wait
+
+
+def _share_pool(cfg):
+    """Ray tasks for the mesh writer's tiles on a cluster (`_on_cluster`), else None."""
+    if not _on_cluster(cfg):
+        return None
+    from .merge_tasks import RayShares
+
+    return RayShares(cfg)
 
 
 def _merge_up_to_date(out: Path, h: str, sources: dict) -> bool:
@@ -317,6 +365,8 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False, extra=None)
             ply = ev.ply_metrics(ply_path, scene, test, dev, plan.tone(), plan.world)
         m.update(psnr=ev.mean_of(per, "psnr"), ssim=ev.mean_of(per, "ssim"))
         m.update(ply_psnr=ev.mean_of(ply, "psnr"), ply_ssim=ev.mean_of(ply, "ssim"))
+        # without each held-out photo's own exposure: what tells two trainings apart
+        m.update(psnr_matched=ev.mean_of(per, "psnr_matched"), ply_psnr_matched=ev.mean_of(ply, "psnr_matched"))
         m["seam"] = ev.seam_metrics(per, views, plan)
     merge_info = json.loads((run_dir / "merged" / "merge.json").read_text())
     m["gaussians"] = merge_info["gaussians"]

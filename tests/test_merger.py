@@ -399,7 +399,7 @@ stage_merge(cfg, scene, plan, cfg.output, force=True, quiet=True)
 m = stage_eval(cfg, scene, plan, cfg.output, quiet=True)
 info = json.load(open(cfg.output / "merged" / "merge.json"))
 print(json.dumps({"tsdf": info["tsdf"], "triangles": info["mesh_triangles"], "nodes": [n.node_id for n in nodes],
-                  "ply_nodes": info["ply_nodes"],
+                  "ply_nodes": info["ply_nodes"], "mesh_nodes": info["mesh_nodes"],
                   "eval_nodes": m["eval_nodes"], "views": m["views"], "ply_psnr": m["ply_psnr"],
                   "mesh": m.get("mesh"), "own": m.get("block_own_psnr")}))
 ray.shutdown()
@@ -454,6 +454,8 @@ def test_tsdf_tiles_and_eval_run_as_ray_tasks_on_both_nodes_of_a_two_node_cluste
         shutil.copytree(cfg.output / d, one / d)
     stage_merge(local, scene, plan, one, force=True, quiet=True)
     assert json.loads((one / "merged" / "merge.json").read_text())["mesh_triangles"] == out["triangles"]
+    # the mesh writer's tile shares were tasks on both nodes too
+    assert set(out["mesh_nodes"]) == set(out["nodes"]) and sum(out["mesh_nodes"].values()) == out["tsdf"]["tiles"]
     # the PLY's blocks fitted on both nodes: the same Gaussians as the driver's (in block order there)
     assert set(out["ply_nodes"]) == set(out["nodes"]) and sum(out["ply_nodes"].values()) == len(plan.blocks)
     from merger.ply import read_ply
@@ -519,3 +521,39 @@ def test_the_mesh_written_tile_by_tile_is_the_welded_cleaned_mesh(tiny_scene, tm
             assert np.abs(np.asarray(ref.vertex_colors) - np.asarray(got.vertex_colors)[nn]).max() < 3 / 255
         assert counts["clean_triangles"] == len(clean(whole, frac).triangles)
     assert counts["clean_triangles"] > 0.5 * counts["triangles"]  # the surface spans tiles: kept at 0.3
+
+
+def test_the_tiles_shares_of_the_mesh_made_elsewhere_in_any_order_write_the_same_files(tiny_scene, tmp_path):
+    """Pass 1 of the mesh writer handed to a pool (as the merge's Ray tasks do it: each tile read
+    back from the `TileStore` folder by `stored_part`, its share left in the scratch folder, the
+    answers coming back last tile first) writes byte for byte the files the driver writes alone."""
+    import concurrent.futures as cf
+
+    from merger.meshfile import tile_share, write_tile_mesh
+    from merger.tsdf import TileStore, fuse_stream, stored_part
+
+    frames, _ = gt_frames(tiny_scene)
+    store = TileStore(tmp_path / "tiles", "share-test")
+    parts, st = fuse_stream(lambda i: frames[i], len(frames), 0.25, 1.0, 40, 80, store=store)
+    assert st["tiles"] >= 4
+    T = np.eye(4)
+    T[:3, 3] = [100.0, -20.0, 3.0]
+    alone = write_tile_mesh(parts, T, tmp_path / "a.ply", tmp_path / "ac.ply", 0.3)
+    asked = []
+
+    def pool(p, transform, jobs):
+        asked.extend(k for k, _ in jobs)
+        with cf.ThreadPoolExecutor(2) as ex:
+            futs = [
+                (k, ex.submit(tile_share, stored_part(p.store.folder, k), p.boxes[k], p.voxel, transform, d))
+                for k, d in jobs
+            ]
+            for k, f in reversed(futs):
+                yield k, f.result()
+
+    spread = write_tile_mesh(parts, T, tmp_path / "b.ply", tmp_path / "bc.ply", 0.3, pool=pool)
+    assert asked == list(range(st["tiles"]))
+    assert spread == alone and alone["triangles"] > alone["clean_triangles"] > 0
+    assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
+    assert (tmp_path / "ac.ply").read_bytes() == (tmp_path / "bc.ply").read_bytes()
+    assert not [q for q in tmp_path.iterdir() if q.name.startswith(".mesh.")]  # no scratch left

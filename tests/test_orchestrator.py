@@ -9,6 +9,7 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 from conftest import ROOT, write_config
 
@@ -56,6 +57,10 @@ def test_two_blocks_train_in_parallel(ray_session, tiny_scene, tmp_path):
     assert len(pids) == 2
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["psnr"] > 10 and "mesh" in m and m["gaussians"] > 0
+    # each held-out view also scored at its photo's exposure, and the means of those
+    assert all(v["psnr_matched"] is not None for v in m["views"].values())
+    assert m["psnr_matched"] == pytest.approx(np.mean([v["psnr_matched"] for v in m["views"].values()]))
+    assert m["ply_psnr_matched"] is not None
     from merger.merge import load_merged_state  # the photos' mean colour behind the model, and in the PLY
 
     bg = load_merged_state(tmp_path / "run" / "merged" / "model.pt")["background"]

@@ -94,6 +94,33 @@ def test_exposure_matching_takes_out_a_gain_and_only_a_gain():
     assert abs(o["psnr_right_matched"] - o["psnr_right"]) < 1.0
 
 
+def test_the_held_out_score_at_the_photos_exposure_ranks_detail_not_brightness():
+    """`image_metrics`' psnr_matched (every held-out view in metrics.json): a sharp render 10-14 %
+    too dark loses to a blurred one on the plain PSNR but wins at the photo's exposure; masked
+    pixels (here garbage in the render) are left out of the fit and of the score."""
+    import cv2
+    import torch
+
+    from merger.evaluate import image_metrics
+
+    g = np.random.default_rng(3)
+    photo = np.clip(0.45 + 0.2 * g.standard_normal((48, 64, 3)), 0.05, 0.95).astype(np.float32)
+    photo = cv2.GaussianBlur(photo, (0, 0), 0.8)  # texture at a few pixels, as aerial ground has
+    dim = photo * np.array([0.88, 0.86, 0.9], np.float32)
+    soft = cv2.GaussianBlur(photo, (0, 0), 1.5)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
+    md, ms = image_metrics(t(dim), t(photo)), image_metrics(t(soft), t(photo))
+    assert md["psnr"] < ms["psnr"]  # the plain score prefers the blur
+    assert md["psnr_matched"] > 60 > ms["psnr_matched"] + 10  # the exposure-free one the detail
+    assert abs(ms["psnr_matched"] - ms["psnr"]) < 1.0  # (a render at the photo's exposure keeps its score)
+    bad = dim.copy()
+    bad[:, 50:] = 1.0  # garbage in the right half, under a mask
+    mask = np.ones((48, 64, 1), np.float32)
+    mask[:, 50:] = 0
+    mb = image_metrics(t(bad), t(photo), t(mask))
+    assert mb["psnr_matched"] > 60 and image_metrics(t(bad), t(photo))["psnr_matched"] < 20
+
+
 @pytest.mark.slow
 def test_real_benchmark_short_run(tmp_path):
     """The benchmark end to end on the real flight at 200x112, 40 iterations: a JSON line per

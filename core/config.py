@@ -265,6 +265,12 @@ class TrainCfg(Strict):
         "layers under the visible surface, which pull the depth, and the mesh, below it: off by "
         "default, on for flights with see-through cover (forest, water)",
     )
+    random_background_from: Float = Field(
+        0.0,
+        description="fraction of iterations where the random background starts (with "
+        "`random_background`): before it the surfaces take their place and depth, after it they "
+        "become opaque",
+    )
     densify_from: Float = Field(0.05, description="fraction of iterations where anchor growth and pruning start")
     densify_until: Float = Field(0.8, description="fraction of iterations where anchor growth and pruning end")
     densify_every: PosInt = Field(100, description="iterations between two growth-and-prune steps")

@@ -532,3 +532,30 @@ def test_gaussian_dropout_keeps_the_expected_opacity_and_counts_only_rendered_ga
         seen[rate] = float(t.stats.denom.sum())
     assert seen[0.0] > 100
     assert abs(seen[0.9] / seen[0.0] - (1 - 0.9 * 21 / 30)) < 0.05
+
+
+def test_the_random_background_starts_where_it_is_told(tiny_run, tmp_path, monkeypatch):
+    """`train.random_background_from`: the training renders have no background before that
+    fraction of the iterations and a fresh random colour at every one after it."""
+    import worker.train as wt
+
+    cfg, scene, run = tiny_run
+    c = cfg.model_copy(deep=True)
+    c.train.coverage = False
+    c.train.iterations = 10
+    c.train.random_background, c.train.random_background_from = True, 0.6
+    seen = []
+    real = wt.render_view
+
+    def spy(*a, **kw):
+        seen.append(kw.get("background"))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(wt, "render_view", spy)
+    t = wt.BlockTrainer(run / "plan", 0, scene, c, tmp_path / "b")
+    for it in range(10):
+        n = len(seen)
+        t.step(it)
+        seen[n + 1 :] = []  # the training render is the step's first (the multi-view terms render more)
+    assert all(b is None for b in seen[:6]) and all(b is not None for b in seen[6:]) and len(seen) == 10
+    assert len({tuple(b.tolist()) for b in seen[6:]}) == 4  # a new colour each iteration

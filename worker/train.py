@@ -164,6 +164,7 @@ class BlockTrainer:
         self.total = total
         self.d_from, self.d_until = int(self.tc.densify_from * total), int(self.tc.densify_until * total)
         self.local_from, self.mv_from = int(self.tc.local_from * total), int(self.tc.multiview_from * total)
+        self.rb_from = int(self.tc.random_background_from * total)
         self.prior_until = max(1, int(self.tc.normal_prior_until * total))
         self.flat_from = int(self.tc.flatten_from * total)
         longest = max([max(v.width, v.height) for v in self.views] or [1])
@@ -315,7 +316,8 @@ class BlockTrainer:
         gt, m = self.image(v.index), self.mask(v.index)
         # a random background each iteration (3DGS's --random_background): a pixel left partly
         # transparent shows a different colour every time, so only opaque surfaces fit the photo
-        bg = torch.rand(3, generator=self.gen).to(self.device) if tc.random_background else None
+        rb = tc.random_background and it >= self.rb_from
+        bg = torch.rand(3, generator=self.gen).to(self.device) if rb else None
         # Gaussian dropout ramps in linearly over the run (DropGaussian's schedule)
         rate = tc.drop_rate * it / self.total
         drop = (lambda n: drop_weights(n, rate, self.gen)) if rate > 0 else None

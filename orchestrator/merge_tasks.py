@@ -279,18 +279,22 @@ def _nodes(per: int) -> list[str]:
     return sorted(n["NodeID"] for n in ray.nodes() if n.get("Alive") and n["Resources"].get("CPU", 0) >= per)
 
 
-def _affinity(nodes: list[str], k: int):
-    """Node `k % len(nodes)`, softly (Ray may still move the task)."""
+def _affinity(nodes: list[str], k: int, spill: bool = False):
+    """Node `k % len(nodes)`, softly (Ray may still move the task); with `spill`, to whichever
+    node has a free slot when that one has none (tasks with nothing kept on a node: one long
+    task does not hold the others back behind it while another node idles)."""
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    return NodeAffinitySchedulingStrategy(nodes[k % len(nodes)], soft=True) if nodes else "DEFAULT"
+    if not nodes:
+        return "DEFAULT"
+    return NodeAffinitySchedulingStrategy(nodes[k % len(nodes)], soft=True, _spill_on_unavailable=spill)
 
 
 def _placer(per: int):
     """place(k): the scheduling strategy of the k-th task: round robin over the alive nodes with
-    `per` CPUs (soft: Ray may still move it), so the work spreads over every node."""
+    `per` CPUs, spilling to a free one (`_affinity`), so the work spreads over every node."""
     nodes = _nodes(per)
-    return lambda k: _affinity(nodes, k)
+    return lambda k: _affinity(nodes, k, spill=True)
 
 
 def _chunks(idx: list[int], per: int) -> list[list[int]]:
@@ -334,7 +338,7 @@ def eval_views(
     held-out views of the model (renders written under `renders`) and of the PLY, the blocks
     `own` (of the run `run_dir`) each rendering its own test views, with `mesh` (merged/mesh_clean.ply, where
     `scene.gt_mesh` is set) the mesh metrics. -> {"model": {name: metrics}, "ply": {name:
-    metrics}, "nodes": {node: views rendered there}, "own": [(name, PSNR)], "mesh": metrics or None}."""
+    metrics}, "nodes": {node: tasks run there}, "own": [(name, PSNR)], "mesh": metrics or None}."""
     import itertools
 
     import ray
@@ -353,15 +357,23 @@ def eval_views(
     ply_tasks = [submit(_ply, str(ply), cfg, plan, c) for c in chunks]
     own_tasks = [submit(_own, ref, cfg, plan, str(run_dir), list(indices), blk) for blk in own]
     out: dict = {"model": {}, "ply": {}, "nodes": {}, "own": [], "mesh": None}
-    for (got, node), c in zip(ray.get(model_tasks), chunks):
+
+    def ran(node):
+        if node is not None:
+            out["nodes"][node] = out["nodes"].get(node, 0) + 1
+
+    for got, node in ray.get(model_tasks):
         out["model"].update(got)
-        out["nodes"][node] = out["nodes"].get(node, 0) + len(c)
-    for got, _ in ray.get(ply_tasks):
+        ran(node)
+    for got, node in ray.get(ply_tasks):
         out["ply"].update(got)
-    for got, _ in ray.get(own_tasks):
+        ran(node)
+    for got, node in ray.get(own_tasks):
         out["own"] += got
+        ran(node)
     if mesh_task is not None:
-        out["mesh"], ok = ray.get(mesh_task)
-        if ok is None:
+        out["mesh"], node = ray.get(mesh_task)
+        if node is None:
             raise ValueError(out["mesh"])
+        ran(node)
     return out

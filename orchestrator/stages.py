@@ -359,7 +359,7 @@ def stage_eval(cfg, scene, plan, run_dir: Path, quiet: bool = False, extra=None)
             per = ev.test_view_metrics(merged, scene, views, dev, tmp / "renders")
     m: dict = {"views": per}
     if tasks:
-        m["eval_nodes"] = nodes  # held-out views rendered per node (Ray tasks)
+        m["eval_nodes"] = nodes  # the evaluation's tasks run per node (Ray tasks)
     if per:
         if not tasks:
             ply = ev.ply_metrics(ply_path, scene, test, dev, plan.tone(), plan.world)

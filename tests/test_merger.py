@@ -464,9 +464,11 @@ def test_tsdf_tiles_and_eval_run_as_ray_tasks_on_both_nodes_of_a_two_node_cluste
     oa, ob = np.lexsort(a["means"].T), np.lexsort(b["means"].T)
     for k in ("means", "sh", "opacities", "scales", "quats"):
         np.testing.assert_allclose(a[k][oa], b[k][ob], atol=1e-5, err_msg=k)
-    # the held-out views too: on both nodes, the same numbers as the driver's, every render written
+    # the evaluation's tasks too: on both nodes, the same numbers as the driver's, every render
+    # written (each task goes to a free node: one view chunk, one PLY chunk, one block's own views
+    # or the mesh metrics)
     assert set(out["eval_nodes"]) == set(out["nodes"]), (out["eval_nodes"], out["nodes"], len(out["views"]))
-    assert sum(out["eval_nodes"].values()) == len(out["views"]) > 1
+    assert sum(out["eval_nodes"].values()) >= 2 * min(len(out["views"]), 4) + 1 and len(out["views"]) > 1
     m = stage_eval(local, scene, plan, one, quiet=True)
     assert list(m["views"]) == list(out["views"])
     for k, v in m["views"].items():

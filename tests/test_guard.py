@@ -27,6 +27,23 @@ def test_the_guard_trips_on_each_kind_of_trouble_and_says_since_when():
     assert t.guard == "psnr" and t.iteration == 70 and t.since == 40  # the window that first fell
 
 
+def test_where_the_random_background_starts_the_guard_takes_new_minima():
+    """The same fall of 12 dB and a loss 20x its minimum: a divergence before `rebase`, the new
+    level after it (where the random background starts); a fall from the new level trips again."""
+    steps = [(0.02, 34)] * 4 + [(0.4, 22)] * 4
+    for rebase in (False, True):
+        g = Guard(ratio=10, psnr_drop=8, patience=2, window=3)
+        trips = []
+        for it, (loss, p) in enumerate(steps, start=1):
+            if rebase and it == 5:
+                g.rebase()
+            trips.append(g.check(it * 10, loss, p))
+        assert any(trips) != rebase, trips
+    for it, p in enumerate([21, 12, 11, 10, 9], start=9):
+        t = g.check(it * 10, 0.4, p)
+    assert t is not None and t.guard == "psnr"
+
+
 def _spiky(trainer, start: int, stop: int, factor: float, once: bool = True):
     """A test hook: from iteration `start` (until `stop`) every learning rate is `factor` x what
     the schedule and the recoveries say, as a blow-up of the optimiser would make it; `once`: only

@@ -86,6 +86,13 @@ class Guard:
         self.psnrs.clear()
         self.psnr_its.clear()
 
+    def rebase(self) -> None:
+        """Where training changes what it scores (the random background starts: a pixel left
+        partly transparent now shows a random colour, so loss and PSNR step down): the minima
+        start again too, else that step reads as a divergence."""
+        self.restart()
+        self.min_loss, self.best_median = math.inf, -math.inf
+
 
 class BlockDiverged(StageError):
     """A block that kept diverging after its recoveries: one line naming it, the guard and the numbers."""

@@ -551,6 +551,8 @@ class BlockTrainer:
                 self.save_checkpoint(it, previews=False)
                 return {"stopped_at": it, "interrupted": True, "checkpoint": str(self.path)}
             done = it + 1
+            if self.guard is not None and tc.random_background and it == self.rb_from > 0:
+                self.guard.rebase()  # the scores step down with the random background, not a divergence
             try:
                 terms = self.step(it)
             except NonFiniteError as e:  # a NaN reached the renderer within a log interval

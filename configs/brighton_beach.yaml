@@ -12,9 +12,10 @@ partition:
   cells: [2, 1]
 train:
   iterations: 3000
-  # on here: the forest and grass are where it was added, and the figures in docs/benchmarks.md
-  # were measured with it (not measured off)
+  # from the start here: the forest and grass are where it was added, and the figures in
+  # docs/benchmarks.md were measured with it so (not measured from half way, the default)
   random_background: true
+  random_background_from: 0.0
 cluster:
   workers: 2
 output: ../runs/brighton_beach

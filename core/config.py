@@ -259,17 +259,16 @@ class TrainCfg(Strict):
         "sky by direction). Off by default: meant for oblique flights, not nadir surveys",
     )
     random_background: Bool = Field(
-        False,
-        description="composite training renders over a random colour so "
-        "that surfaces become opaque (the photos have no holes); it also keeps semi-transparent "
-        "layers under the visible surface, which pull the depth, and the mesh, below it: off by "
-        "default, on for flights with see-through cover (forest, water)",
+        True,
+        description="composite training renders over a random colour (from "
+        "`random_background_from` on) so that surfaces become opaque (the photos have no holes): "
+        "sharper texture (on the demo +2.1 dB at the photos' exposure); from the start it also "
+        "leaves layers under the visible surface that make the mesh noisier",
     )
     random_background_from: Float = Field(
-        0.0,
-        description="fraction of iterations where the random background starts (with "
-        "`random_background`): before it the surfaces take their place and depth, after it they "
-        "become opaque",
+        0.5,
+        description="fraction of iterations where the random background starts: before it the "
+        "surfaces take their place and depth (the mesh), after it they become opaque (the texture)",
     )
     densify_from: Float = Field(0.05, description="fraction of iterations where anchor growth and pruning start")
     densify_until: Float = Field(0.8, description="fraction of iterations where anchor growth and pruning end")

@@ -139,11 +139,10 @@ def fuse_tile(frames, a, b, voxel, trunc, block_count, depth_max, min_weight: fl
         alloc = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(np.where(inside, d, 0).astype(np.float32))))
         dt = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d.astype(np.float32))))
         ct = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.color.astype(np.float32))))
-        # Open3D samples pixel centres at integer coordinates; ours are at +0.5
-        K = f.K.copy()
-        K[0, 2] -= 0.5
-        K[1, 2] -= 0.5
-        intr = o3c.Tensor(K, o3c.float64)
+        # K as it is: Open3D looks a voxel's depth up in pixel floor(u), whose centre is at +0.5 as
+        # ours are (moving the principal point by half a pixel, as here before, left the demo's
+        # exact ground-truth depth fused 2.3 cm below the ground at a 3 cm voxel)
+        intr = o3c.Tensor(f.K, o3c.float64)
         extr = o3c.Tensor(f.viewmat, o3c.float64)
         mult = float(trunc / voxel)  # Open3D takes the truncation in voxels
         try:

@@ -138,6 +138,33 @@ def test_tiled_tsdf_equals_single_grid(tiny_scene):
     assert abs(e1 - e2) <= 0.01 * max(1, len(np.asarray(one.triangles)))
 
 
+def test_exact_depth_fuses_onto_the_surface_without_an_offset(tiny_scene):
+    """The ground truth's exact depth frames fused: the mesh lies on the roofs and the ground, not
+    a fraction of a voxel below them (a half-pixel shift of the frames against Open3D's lookup put
+    it a third of a voxel low), and on the walls within a third of a voxel."""
+    import json
+
+    import open3d as o3d
+
+    from merger.tsdf import fuse
+
+    frames, gt = gt_frames(tiny_scene)
+    voxel = 0.25
+    mesh, _ = fuse(frames, voxel, 4 * voxel, budget_mb=4000, depth_max=80)
+    gt.compute_triangle_normals()
+    V = np.asarray(mesh.vertices)
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(gt))
+    q = rs.compute_closest_points(o3d.core.Tensor(V.astype(np.float32)))
+    N = np.asarray(gt.triangle_normals)[q["primitive_ids"].numpy()]
+    signed = ((V - q["points"].numpy()) * N).sum(1)  # + outside (the normals point out)
+    up = np.array(json.loads((tiny_scene / "demo.json").read_text())["up"])
+    flat, wall = np.abs(N @ up) > 0.9, np.abs(N @ up) < 0.1
+    assert flat.sum() > 1000 and wall.sum() > 100
+    assert abs(np.median(signed[flat])) < 0.05 * voxel and np.median(np.abs(signed[flat])) < 0.15 * voxel
+    assert np.median(np.abs(signed[wall])) < 0.35 * voxel
+
+
 def test_pixel_footprint_of_a_nadir_camera():
     from merger.tsdf import frame_scale, pixel_footprint
 

@@ -165,7 +165,8 @@ class RayShares:
     welded, moved to the outputs' frame, its normals and components: two thirds of the writer's
     time) as a task that reads the tile from the merge's `TileStore` and leaves its share in the
     writer's scratch folder, both in the run folder every node sees; the driver keeps the
-    border vertices' keys and writes the files. Tiles held in memory (no store) stay in the driver."""
+    border vertices' keys and writes the files. Needs the tiles in a store (`stage_merge` always
+    fuses into one)."""
 
     def __init__(self, cfg):
         self.cfg = cfg
@@ -174,12 +175,6 @@ class RayShares:
     def __call__(self, parts, transform, jobs) -> Iterator:
         import ray
 
-        if parts.store is None:
-            from merger.meshfile import tile_share
-
-            for (k, dest), part in zip(jobs, parts()):
-                yield k, tile_share(part, parts.boxes[k], parts.voxel, transform, dest)
-            return
         task = ray.remote(**_resources(self.cfg))(_share)
         place = _placer(max(1, int(self.cfg.cluster.cpus_per_worker)))
         folder = str(parts.store.folder)

@@ -1,9 +1,10 @@
 """Mesh accuracy in ground sampling distances, on the demo and on a second synthetic scene the
 defaults were not tuned on (`core.demo_scene.CITY`: taller buildings, narrower streets, a
-sloping ground, 640x480 photos), each run end to end through the CLI (2x2 blocks).
+sloping ground, 640x480 photos), each run end to end through the CLI (2x2 blocks unless told).
 
     .venv/bin/python -m bench.geometry                         # both scenes, 1,500 iterations a block
     .venv/bin/python -m bench.geometry --scenes demo --iterations 500 --out /tmp/geo
+    .venv/bin/python -m bench.geometry --scenes city --cells 2 1     # the city in two blocks
 
 One JSON line per scene: the merged mesh's precision / recall / F-score against the ground
 truth at 0.25, 0.5 and 1 nadir GSD (cropped to the ground truth's extent, over what a camera
@@ -68,6 +69,7 @@ def main() -> None:
     ap.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES)
     ap.add_argument("--iterations", type=int, default=1500)
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "bench_geometry")
+    ap.add_argument("--cells", nargs=2, type=int, default=[2, 2], metavar=("X", "Y"), help="blocks")
     ap.add_argument("--set", action="append", default=[], help="a config override for every run")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
@@ -75,7 +77,8 @@ def main() -> None:
 
     for name in a.scenes:
         d = scene_dir(name, a.out)
-        run = a.out / f"run_{name}_{a.iterations}"
+        cells = "" if a.cells == [2, 2] else f"_{a.cells[0]}x{a.cells[1]}"
+        run = a.out / f"run_{name}_{a.iterations}{cells}"
         cfg = a.out / f"{name}.yaml"
         cfg.write_text(
             yaml.safe_dump(
@@ -86,7 +89,7 @@ def main() -> None:
                         "gt_mesh": str(d / "gt_mesh.ply"),
                         "test_every": 8,
                     },
-                    "partition": {"cells": [2, 2]},
+                    "partition": {"cells": a.cells},
                     "train": {"iterations": a.iterations},
                     "cluster": {"workers": 2},
                     "output": str(run),
@@ -99,7 +102,7 @@ def main() -> None:
             for s in a.set:
                 cmd += ["--set", s]
             subprocess.run(cmd, cwd=ROOT, check=True)
-        print(json.dumps(row(name, run, time.time() - t0)), flush=True)
+        print(json.dumps(row(name, run, time.time() - t0) | {"cells": a.cells}), flush=True)
 
 
 if __name__ == "__main__":

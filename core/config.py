@@ -139,7 +139,13 @@ class PartitionCfg(Strict):
     v0: Optional[PosFloat] = Field(None, description="coarsest anchor voxel size; default from the scene")
     fork: Annotated[int, StrictType(), Field(ge=2)] = Field(2, description="voxel ratio between two anchor levels")
     base_layer: Annotated[int, StrictType(), Field(ge=0)] = Field(
-        7, description="GigaGS's base layer: the coarsest anchor voxel is the scene extent over fork^base_layer"
+        7,
+        description="GigaGS's base layer: the coarsest anchor voxel is at most the scene extent over fork^base_layer",
+    )
+    anchor_px: Optional[PosFloat] = Field(
+        1.8,
+        description="without partition.v0: the finest anchor voxel's size in pixels of the nearest training "
+        "photos (lowers v0 from base_layer's, never below the SfM points' spacing); null: base_layer's alone",
     )
     min_voxel: Optional[PosFloat] = Field(None, description="finest voxel size allowed (caps K)")
     depth_buffer: tuple[PosInt, PosInt] = Field((160, 120), description="visibility buffer size (w, h)")

@@ -50,13 +50,47 @@ def point_camera_distances(points, track_offsets, track_cams, centers) -> np.nda
     return np.linalg.norm(points[pidx] - centers[track_cams], axis=1)
 
 
-def derive_levels(points, dists, K=None, v0=None, fork=2, base_layer=7, min_voxel=None) -> Levels:
+def point_spacing(points: np.ndarray, sample: int = 200_000, seed: int = 0) -> float:
+    """Median distance from an SfM point to its nearest neighbour (over at most `sample` points,
+    each against all): how far apart the points the anchors grow from lie."""
+    import open3d as o3d
+
+    if len(points) < 2:
+        return 0.0
+    p = points.astype(np.float32)
+    q = p if len(p) <= sample else p[np.random.default_rng(seed).choice(len(p), sample, replace=False)]
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(p))
+    nns.knn_index()
+    _, d2 = nns.knn_search(o3d.core.Tensor(q), 2)
+    return float(np.median(np.sqrt(d2.numpy()[:, 1])))
+
+
+def derive_levels(
+    points,
+    dists,
+    K=None,
+    v0=None,
+    fork=2,
+    base_layer=7,
+    min_voxel=None,
+    focal: float | None = None,
+    anchor_px: float | None = None,
+) -> Levels:
+    """K spans the camera distances (one level per fork of distance); v0 unset: the scene extent
+    over fork^base_layer (GigaGS), lowered, with `focal` (pixels) and `anchor_px`, until the
+    finest level's voxel is `anchor_px` pixels of the nearest photos (d_min / focal each), but
+    never below the SfM points' spacing (coarser levels must bridge neighbouring points). The
+    extent alone ignores the photos' resolution: a 640x480 city's finest anchors were 7 pixels
+    wide, its flat depth error twice the 1.8-pixel lattice's (docs/benchmarks.md)."""
     d_max, d_min = np.quantile(dists, 0.999), np.quantile(dists, 0.001)
     if K is None:
         K = int(round(np.log(d_max / d_min) / np.log(fork))) + 1
     if v0 is None:
         lo, hi = np.quantile(points, 0.005, 0), np.quantile(points, 0.995, 0)
         v0 = float(np.linalg.norm(hi - lo)) / fork**base_layer
+        if focal and anchor_px:
+            finest = fork ** (max(1, K) - 1) * anchor_px * d_min / focal
+            v0 = min(v0, max(finest, point_spacing(points)))
     if min_voxel is not None:
         K = max(1, min(K, int(np.floor(np.log(v0 / min_voxel) / np.log(fork))) + 1))
     origin = tuple(float(x) for x in points.min(0)) if len(points) else (0.0, 0.0, 0.0)

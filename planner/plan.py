@@ -157,7 +157,10 @@ def make_plan(
     t1 = time.perf_counter()
     d = point_camera_distances(pts, scene.track_offsets, scene.track_cams, cc)
     metres = lambda x: None if x is None else x * unit
-    levels = derive_levels(pts, d, pcfg.levels, metres(pcfg.v0), pcfg.fork, pcfg.base_layer, metres(pcfg.min_voxel))
+    focal = float(np.median([c.K[0, 0] for c in scene.cameras]))  # of the training images
+    levels = derive_levels(
+        pts, d, pcfg.levels, metres(pcfg.v0), pcfg.fork, pcfg.base_layer, metres(pcfg.min_voxel), focal, pcfg.anchor_px
+    )
     xyz, level = build_anchors(pts, levels)
     normal = anchor_normals(xyz, pts)
     t2 = time.perf_counter()

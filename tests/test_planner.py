@@ -146,6 +146,8 @@ def test_demo_plan(demo_scene_dir, tmp_path):
         assert len(obliques & set(b.cameras)) > len(obliques & set(b.core_cameras))  # obliques from outside
         assert b.train_anchors > b.core_anchors > 0
     assert sum(b.core_anchors for b in p1.blocks) == p1.n_anchors
+    lv, f = p1.levels, np.median([c.K[0, 0] for c in s.cameras])
+    assert lv.v0 / lv.fork ** (lv.K - 1) / (lv.d_min / f) <= 1.8 + 1e-9  # the finest anchors: 1.8 px at most
     out = write_plan(tmp_path, p1, a1, e1)
     assert (out / "plan.json").is_file() and (out / "partition.png").stat().st_size > 10000
     z = np.load(out / p1.blocks[0].anchor_file)
@@ -196,3 +198,25 @@ def test_anchors_sit_at_their_points_centroid_on_a_level_ground():
         assert len(np.unique(k, axis=0)) == len(k)
         assert np.abs(lv.centres(k, l)[:, 2] - 0.37).max() > 0.02  # the centres are off the plane
     assert np.abs(xyz[:, 2] - 0.37).max() < 1e-9
+
+
+def test_default_v0_follows_the_photos_resolution():
+    """Without partition.v0 the finest level's voxel is anchor_px pixels at the nearest camera
+    distance (d_min / focal a pixel), where that lies between the points' spacing and the
+    extent's rule; a coarser photo leaves the extent's v0, a sparse point cloud stops it at the
+    spacing."""
+    from planner.anchors import derive_levels, point_spacing
+
+    g = np.arange(0.0, 100.0, 0.1)  # 100 x 50 at a spacing of 0.1
+    pts = np.stack(np.meshgrid(g, g[:500]), -1).reshape(-1, 2)
+    pts = np.c_[pts, np.zeros(len(pts))]
+    d = np.r_[np.full(500, 20.0), np.full(500, 80.0)]  # d_min 20, d_max 80: K = 3
+    base = derive_levels(pts, d)
+    assert base.K == 3 and abs(base.v0 - np.linalg.norm(np.ptp(np.quantile(pts, [0.005, 0.995], 0), 0)) / 128) < 1e-9
+    assert abs(point_spacing(pts) - 0.1) < 1e-4  # float32 search
+    fine = derive_levels(pts, d, focal=1000.0, anchor_px=1.8)  # a pixel at 20: 0.02
+    assert abs(fine.voxel(fine.K - 1) - 1.8 * 20 / 1000) < 1e-9 and fine.v0 < base.v0
+    assert derive_levels(pts, d, focal=100.0, anchor_px=1.8).v0 == base.v0  # 0.36 finest: coarser
+    assert abs(derive_levels(pts, d, focal=1e5, anchor_px=1.8).v0 - 0.1) < 1e-4  # the spacing
+    assert derive_levels(pts, d, v0=2.0, focal=1000.0, anchor_px=1.8).v0 == 2.0  # set: kept
+    assert derive_levels(pts, d, focal=1000.0, anchor_px=None).v0 == base.v0

@@ -144,8 +144,14 @@ class PartitionCfg(Strict):
     )
     anchor_px: Optional[PosFloat] = Field(
         1.8,
-        description="without partition.v0: the finest anchor voxel's size in pixels of the nearest training "
-        "photos (lowers v0 from base_layer's, never below the SfM points' spacing); null: base_layer's alone",
+        description="without partition.v0: refine base_layer's v0 in fork steps until the finest anchor voxel is "
+        "this many pixels of the nearest training photos (never below the SfM points' spacing, nor past "
+        "partition.cell_anchors); null: base_layer's v0",
+    )
+    cell_anchors: PosInt = Field(
+        64_000,
+        description="the most anchors one cell may plan when anchor_px refines v0 (training grows up to 4x "
+        "more; the 640x480 demo city plans 48k a cell); raise it where the workers have the memory (GPUs)",
     )
     min_voxel: Optional[PosFloat] = Field(None, description="finest voxel size allowed (caps K)")
     depth_buffer: tuple[PosInt, PosInt] = Field((160, 120), description="visibility buffer size (w, h)")

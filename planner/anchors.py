@@ -3,7 +3,7 @@ at voxel size v_i = v_0 / fork^i. K and v_0 come from the scene unless set."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -65,36 +65,55 @@ def point_spacing(points: np.ndarray, sample: int = 200_000, seed: int = 0) -> f
     return float(np.median(np.sqrt(d2.numpy()[:, 1])))
 
 
-def derive_levels(
-    points,
-    dists,
-    K=None,
-    v0=None,
-    fork=2,
-    base_layer=7,
-    min_voxel=None,
-    focal: float | None = None,
-    anchor_px: float | None = None,
-) -> Levels:
+def derive_levels(points, dists, K=None, v0=None, fork=2, base_layer=7, min_voxel=None) -> Levels:
     """K spans the camera distances (one level per fork of distance); v0 unset: the scene extent
-    over fork^base_layer (GigaGS), lowered, with `focal` (pixels) and `anchor_px`, until the
-    finest level's voxel is `anchor_px` pixels of the nearest photos (d_min / focal each), but
-    never below the SfM points' spacing (coarser levels must bridge neighbouring points). The
-    extent alone ignores the photos' resolution: a 640x480 city's finest anchors were 7 pixels
-    wide, its flat depth error twice the 1.8-pixel lattice's (docs/benchmarks.md)."""
+    over fork^base_layer (GigaGS; `resolution_v0` refines it to the photos' resolution)."""
     d_max, d_min = np.quantile(dists, 0.999), np.quantile(dists, 0.001)
     if K is None:
         K = int(round(np.log(d_max / d_min) / np.log(fork))) + 1
     if v0 is None:
         lo, hi = np.quantile(points, 0.005, 0), np.quantile(points, 0.995, 0)
         v0 = float(np.linalg.norm(hi - lo)) / fork**base_layer
-        if focal and anchor_px:
-            finest = fork ** (max(1, K) - 1) * anchor_px * d_min / focal
-            v0 = min(v0, max(finest, point_spacing(points)))
     if min_voxel is not None:
         K = max(1, min(K, int(np.floor(np.log(v0 / min_voxel) / np.log(fork))) + 1))
     origin = tuple(float(x) for x in points.min(0)) if len(points) else (0.0, 0.0, 0.0)
     return Levels(int(max(1, K)), float(v0), int(fork), float(d_min), float(d_max), origin)
+
+
+def cell_anchor_count(points: np.ndarray, levels: Levels, cell: np.ndarray) -> int:
+    """The most anchors `build_anchors` makes over the points of one cell (`cell`: each point's
+    cell), without building them: unique (cell, voxel) keys per level, packed into one integer."""
+    most = 0
+    for i in range(levels.K):
+        k = levels.keys(points, i)
+        k = k - k.min(0)
+        span = k.max(0) + 1
+        packed = ((np.maximum(cell, 0).astype(np.int64) * span[0] + k[:, 0]) * span[1] + k[:, 1]) * span[2] + k[:, 2]
+        u = np.unique(packed)
+        most += int(np.bincount(u // int(span.prod())).max()) if len(u) else 0
+    return most
+
+
+def resolution_v0(
+    points: np.ndarray, levels: Levels, focal: float, anchor_px: float, budget: int, cell: np.ndarray
+) -> float:
+    """The coarsest voxel that makes the finest level's `anchor_px` pixels of the nearest photos
+    (d_min / focal a pixel; `focal` in pixels of the training images), refining the extent's
+    `levels.v0` in fork steps no further than the SfM points' spacing (coarser levels must bridge
+    neighbouring points) nor past `budget` anchors in one cell (`cell`: each point's cell). The
+    extent alone ignores the photos: the 640x480 city's finest anchors were 7 pixels wide and its
+    flat depth error twice the 1.8-pixel lattice's (docs/benchmarks.md)."""
+    target = levels.fork ** (levels.K - 1) * anchor_px * levels.d_min / focal
+    target = max(target, point_spacing(points))
+    if target >= levels.v0:
+        return levels.v0
+    fits = lambda v: cell_anchor_count(points, replace(levels, v0=v), cell) <= budget
+    v = levels.v0
+    while v / levels.fork > target and fits(v / levels.fork):
+        v /= levels.fork
+    if v / levels.fork <= target and fits(target):
+        return float(target)
+    return float(v)
 
 
 def build_anchors(points: np.ndarray, levels: Levels):

@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict
 from core.atomic import atomic_dir
 
 from . import align as al
-from .anchors import Levels, anchor_normals, build_anchors, derive_levels, point_camera_distances
+from .anchors import Levels, anchor_normals, build_anchors, derive_levels, point_camera_distances, resolution_v0
 from .cells import cell_of, split_cells
 from .georef import Georef
 from .visibility import AnchorGrid, CameraSet, buffer_scale, visible_anchors
@@ -157,15 +157,16 @@ def make_plan(
     t1 = time.perf_counter()
     d = point_camera_distances(pts, scene.track_offsets, scene.track_cams, cc)
     metres = lambda x: None if x is None else x * unit
-    focal = float(np.median([c.K[0, 0] for c in scene.cameras]))  # of the training images
-    levels = derive_levels(
-        pts, d, pcfg.levels, metres(pcfg.v0), pcfg.fork, pcfg.base_layer, metres(pcfg.min_voxel), focal, pcfg.anchor_px
-    )
+    levels = derive_levels(pts, d, pcfg.levels, metres(pcfg.v0), pcfg.fork, pcfg.base_layer, metres(pcfg.min_voxel))
+    m, n = pcfg.cells
+    cells, cam_label = split_cells(cc[:, :2], m, n)
+    if pcfg.v0 is None and pcfg.anchor_px is not None:
+        focal = float(np.median([c.K[0, 0] for c in scene.cameras]))  # of the training images
+        v0 = resolution_v0(pts, levels, focal, pcfg.anchor_px, pcfg.cell_anchors, cell_of(pts[:, :2], cells))
+        levels = derive_levels(pts, d, pcfg.levels, v0, pcfg.fork, pcfg.base_layer, metres(pcfg.min_voxel))
     xyz, level = build_anchors(pts, levels)
     normal = anchor_normals(xyz, pts)
     t2 = time.perf_counter()
-    m, n = pcfg.cells
-    cells, cam_label = split_cells(cc[:, :2], m, n)
     anchor_cell = cell_of(xyz[:, :2], cells)
     assigned, train = assign(cams, xyz, level, levels, anchor_cell, len(cells), progress)
     t3 = time.perf_counter()

@@ -204,8 +204,11 @@ def test_default_v0_follows_the_photos_resolution():
     """Without partition.v0 the finest level's voxel is anchor_px pixels at the nearest camera
     distance (d_min / focal a pixel), where that lies between the points' spacing and the
     extent's rule; a coarser photo leaves the extent's v0, a sparse point cloud stops it at the
-    spacing."""
-    from planner.anchors import derive_levels, point_spacing
+    spacing, and the cell budget stops the refinement at the last fork step that fits, counted
+    as `build_anchors` counts."""
+    from dataclasses import replace
+
+    from planner.anchors import build_anchors, cell_anchor_count, derive_levels, point_spacing, resolution_v0
 
     g = np.arange(0.0, 100.0, 0.1)  # 100 x 50 at a spacing of 0.1
     pts = np.stack(np.meshgrid(g, g[:500]), -1).reshape(-1, 2)
@@ -214,9 +217,17 @@ def test_default_v0_follows_the_photos_resolution():
     base = derive_levels(pts, d)
     assert base.K == 3 and abs(base.v0 - np.linalg.norm(np.ptp(np.quantile(pts, [0.005, 0.995], 0), 0)) / 128) < 1e-9
     assert abs(point_spacing(pts) - 0.1) < 1e-4  # float32 search
-    fine = derive_levels(pts, d, focal=1000.0, anchor_px=1.8)  # a pixel at 20: 0.02
-    assert abs(fine.voxel(fine.K - 1) - 1.8 * 20 / 1000) < 1e-9 and fine.v0 < base.v0
-    assert derive_levels(pts, d, focal=100.0, anchor_px=1.8).v0 == base.v0  # 0.36 finest: coarser
-    assert abs(derive_levels(pts, d, focal=1e5, anchor_px=1.8).v0 - 0.1) < 1e-4  # the spacing
-    assert derive_levels(pts, d, v0=2.0, focal=1000.0, anchor_px=1.8).v0 == 2.0  # set: kept
-    assert derive_levels(pts, d, focal=1000.0, anchor_px=None).v0 == base.v0
+    cell = (pts[:, 0] >= 50).astype(np.int64)  # two cells of 50 x 50
+    for v in (base.v0, 0.3):
+        lv = replace(base, v0=v)
+        most = max(len(build_anchors(pts[cell == c], lv)[0]) for c in (0, 1))
+        assert cell_anchor_count(pts, lv, cell) == most
+    v = lambda focal, budget=10**9: resolution_v0(pts, base, focal, 1.8, budget, cell)
+    fine = replace(base, v0=v(1000.0))  # a pixel at 20: 0.02, the finest voxel 0.036
+    assert abs(fine.voxel(fine.K - 1) - 1.8 * 20 / 1000) < 1e-9
+    assert v(100.0) == base.v0  # 0.36 at the finest level is coarser than the extent's
+    assert abs(v(1e5) - 0.1) < 1e-4  # stopped at the points' spacing
+    n = [cell_anchor_count(pts, replace(base, v0=base.v0 / 2**j), cell) for j in range(3)]
+    assert n[0] < n[1] < n[2] < cell_anchor_count(pts, fine, cell)
+    assert v(1000.0, budget=n[2]) == base.v0 / 4 and v(1000.0, budget=n[1]) == base.v0 / 2
+    assert v(1000.0, budget=n[0] - 1) == base.v0  # nothing finer fits: the extent's
